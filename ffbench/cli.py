@@ -1,0 +1,213 @@
+"""The ``ffbench`` command line: a thin layer over the Python API.
+
+Bad input ends with one line on stderr and exit code 2; ``check`` exits 1
+when a bound fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+from . import runner
+from .check import Check, check as check_result
+from .errors import InputError
+from .metrics import METRICS
+from .scenario import Scenario, read_toml
+
+SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line and exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise InputError("ffbench " + (self.prog.split(" ", 1)[1] if " " in self.prog else ""), "", message)
+
+
+# -- output helpers -----------------------------------------------------------------
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write a file so that a reader sees the old content or the new, never a part."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _fmt(value: float | None) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    return f"{value:.4g}"
+
+
+def _table(rows: list[list[str]], header: list[str]) -> str:
+    widths = [max(len(str(r[i])) for r in rows + [header]) for i in range(len(header))]
+    line = lambda r: "  ".join(str(c).ljust(w) for c, w in zip(r, widths)).rstrip()  # noqa: E731
+    return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in rows])
+
+
+def summary(result: runner.Result) -> str:
+    """A readable table of one run's metrics, with the bounds of ``[expect]``."""
+    s = result.scenario
+    head = f"== {s.name}" + (f": {s.description}" if s.description else "")
+    status = f"DIVERGED at t = {result.diverged_at:.4g} s" if result.diverged else "ok"
+    info = (
+        f"   plant {s.plant.model}, {s.duration:g} s, control {s.controller.rate:g} Hz "
+        f"({s.steps_per_tick} physics steps of {s.physics.timestep:g} s), delay {s.delay_ticks} ticks: {status}"
+    )
+    rows = []
+    for name, value in result.metrics.items():
+        if value is None:
+            continue
+        bound = s.expect.get(name)
+        verdict = "" if bound is None else ("pass" if value <= bound else "FAIL")
+        rows.append([name, _fmt(value), METRICS[name][0], _fmt(bound) if bound is not None else "", verdict])
+    return "\n".join([head, info, _table(rows, ["metric", "value", "unit", "bound", ""])])
+
+
+# -- loading --------------------------------------------------------------------------
+
+
+def _scenario_files(paths: Sequence[str]) -> list[Path]:
+    files: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = sorted(p.glob("*.toml"))
+            if not found:
+                raise InputError(str(p), "", "no scenario files (*.toml) in this directory")
+            files += found
+        elif p.exists():
+            files.append(p)
+        else:
+            raise InputError(str(p), "", "no such file or directory")
+    return files
+
+
+def _load_all(files: Sequence[Path], overrides: Sequence[str]) -> list[Scenario]:
+    """Validate every scenario before anything runs or is written."""
+    scenarios = [runner.load(f, overrides) for f in files]
+    seen: dict[str, str] = {}
+    for s in scenarios:
+        if s.name in seen:
+            raise InputError(s.source, "name", f"{s.name!r} is also the name of {seen[s.name]}; names must differ in one call")
+        seen[s.name] = s.source
+    return scenarios
+
+
+# -- commands -------------------------------------------------------------------------
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    scenarios = _load_all(_scenario_files(args.scenarios), args.set)
+    trace_paths: dict[str, Path] = {}
+    if args.trace:
+        target = Path(args.trace)
+        if len(scenarios) == 1 and not target.is_dir():
+            trace_paths[scenarios[0].name] = target
+        else:
+            if target.exists() and not target.is_dir():
+                raise InputError("--trace", "", f"{target} is a file; with several scenarios give a directory")
+            trace_paths = {s.name: target / f"{s.name}.csv" for s in scenarios}
+    results = []
+    for s in scenarios:
+        result = runner.run(s)
+        results.append(result)
+        print(summary(result), flush=True)
+        print()
+        if s.name in trace_paths:
+            write_atomic(trace_paths[s.name], result.trace.to_csv())
+            print(f"trace: {trace_paths[s.name]}")
+    if args.json:
+        payload = [r.to_json() for r in results]
+        write_atomic(Path(args.json), json.dumps(payload[0] if len(payload) == 1 else payload, indent=2) + "\n")
+        print(f"metrics: {args.json}")
+    return 0
+
+
+def check_table(rows: Sequence[Check]) -> str:
+    body = [
+        [r.scenario, r.metric, _fmt(r.value), "" if r.bound is None else _fmt(r.bound), "pass" if r.passed else "FAIL"]
+        for r in rows
+    ]
+    return _table(body, ["scenario", "metric", "value", "bound", "result"])
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    scenarios = _load_all(_scenario_files(args.paths or [str(SCENARIOS_DIR)]), args.set)
+    rows: list[Check] = []
+    for s in scenarios:
+        result_rows = check_result(runner.run(s))
+        if len(result_rows) == 1 and not args.quiet:
+            print(f"note: {s.name} has no [expect] bounds", file=sys.stderr)
+        rows += result_rows
+    print(check_table(rows))
+    failed = sorted({r.scenario for r in rows if not r.passed})
+    print(f"\n{len(scenarios) - len(failed)} passed, {len(failed)} failed" + (f": {', '.join(failed)}" if failed else ""))
+    return 1 if failed else 0
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    rows = []
+    for f in _scenario_files([args.dir or str(SCENARIOS_DIR)]):
+        raw = read_toml(f)
+        rows.append([f.stem, str(raw.get("description", "")).strip().splitlines()[0] if raw.get("description") else ""])
+    print(_table(rows, ["scenario", "description"]))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="ffbench", description="A MuJoCo physics testbench for feedforward motion control.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    set_help = "override a scenario key, TOML value syntax (e.g. controller.kp=200); repeatable"
+
+    p = sub.add_parser("run", help="run scenarios and print their metrics")
+    p.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario files (.toml) or directories")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
+    p.add_argument("--json", metavar="PATH", help="write name, resolved scenario, metrics, divergence as JSON")
+    p.add_argument("--trace", metavar="PATH", help="write the time series as CSV (a directory for several scenarios)")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("check", help="run scenarios and compare their metrics with [expect]; exit 1 on a failure")
+    p.add_argument("paths", nargs="*", metavar="SCENARIO|DIR", help="default: the shipped scenarios/")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
+    p.add_argument("-q", "--quiet", action="store_true", help="no notes about scenarios without bounds")
+    p.set_defaults(func=cmd_check)
+
+    p = sub.add_parser("list", help="list the shipped scenarios with their descriptions")
+    p.add_argument("--dir", help="another directory of scenarios")
+    p.set_defaults(func=cmd_list)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return args.func(args)
+    except InputError as exc:
+        print(f"ffbench: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"ffbench: error: {exc.filename or ''}: cannot write: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("ffbench: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,149 @@
+"""The fixed-rate control loop around MuJoCo: it orchestrates, nothing more.
+
+At each tick k (time k / rate) the controller reads the measured position x
+and velocity x', computes
+
+    u_k = kp e_k + kv (r'_k - x'_k) + ki I_k + Fff_k,    e_k = r_k - x_k,
+    I_k = I_(k-1) + e_k / rate,
+
+puts u_k in a delay line of n = delay * rate ticks (initially zeros), clips
+the force leaving the line to +-force_limit, writes it to the actuator and
+lets MuJoCo advance the physics steps of one control period with it held
+(zero-order hold). The delay line is the command history itself: the force
+applied at tick k is u_(k-n).
+
+Everything open loop (setpoint, feedforward, ``kp r + kv r' + Fff``) is
+computed for the whole run beforehand; the hot loop touches cached views and
+plain floats only, with no per-step allocation or callback.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from .plant import Plant
+
+_BAD = tuple(int(w) for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQPOS))
+_WARNING_MASK = 255  # MuJoCo's divergence warnings are checked every 256 ticks
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Feedback gains and actuator limits of the sampled loop.
+
+    Attributes:
+        kp: proportional gain [N/m].
+        kv: derivative gain [N s/m].
+        ki: integral gain [N/(m s)].
+        rate: control rate [Hz].
+        delay_ticks: input delay in whole ticks.
+        force_limit: saturation [N].
+        steps_per_tick: physics steps per control period.
+        divergence_limit: |position| beyond this counts as diverged [m].
+        measure_b: feed back mass B (two_mass) instead of A.
+    """
+
+    kp: float
+    kv: float
+    ki: float
+    rate: float
+    delay_ticks: int
+    force_limit: float
+    steps_per_tick: int
+    divergence_limit: float
+    measure_b: bool = False
+
+
+@dataclass(frozen=True)
+class LoopData:
+    """What the loop measured and commanded, tick by tick, up to ``ticks`` (fewer on divergence).
+
+    Attributes:
+        x, v: measured position [m] and velocity [m/s] of the fed-back mass.
+        y: position of the other mass [m] (the same mass for a sliding mass).
+        command: u_k computed at each tick [N].
+        applied: the force applied over the period after each tick [N].
+        ticks: how many ticks ran.
+        diverged: the state left the divergence limit, went non-finite, or MuJoCo flagged it.
+    """
+
+    x: np.ndarray
+    v: np.ndarray
+    y: np.ndarray
+    command: np.ndarray
+    applied: np.ndarray
+    ticks: int
+    diverged: bool
+
+
+def run(plant: Plant, gains: Gains, r: np.ndarray, open_loop: np.ndarray) -> LoopData:
+    """Run the sampled loop for ``len(r)`` ticks.
+
+    Args:
+        plant: the compiled plant.
+        gains: feedback gains and loop timing.
+        r: setpoint position at each tick [m] (for the integral).
+        open_loop: ``kp r + kv r' + Fff`` at each tick [N]: the part of u_k
+            that does not depend on the measurement.
+    """
+    m = plant.model
+    d = mujoco.MjData(m)
+    n = len(r)
+    nd = gains.delay_ticks
+    r_list = r.tolist()
+    c_list = open_loop.tolist()
+    X = [0.0] * n
+    V = [0.0] * n
+    Y = [0.0] * n
+    U = [0.0] * (n + nd)
+
+    iq, iv, io = (plant.qpos_b, plant.qvel_b, plant.qpos_a) if gains.measure_b else (plant.qpos_a, plant.qvel_a, plant.qpos_b)
+    qpos, qvel = d.qpos.item, d.qvel.item
+    ctrl, act = d.ctrl, plant.actuator
+    step, nstep = mujoco.mj_step, gains.steps_per_tick
+    warnings = [d.warning[i] for i in _BAD]
+    kp, kv, kidt = gains.kp, gains.kv, gains.ki / gains.rate
+    fl, lim = gains.force_limit, gains.divergence_limit
+    integral = 0.0
+    ticks, diverged = n, False
+
+    for k in range(n):
+        x = qpos(iq)
+        v = qvel(iv)
+        y = qpos(io)
+        # Comparisons with NaN are false, so a non-finite state lands here too.
+        if not (-lim < x < lim and -lim < y < lim and -1e12 < v < 1e12):
+            ticks, diverged = k, True
+            break
+        X[k] = x
+        V[k] = v
+        Y[k] = y
+        integral += r_list[k] - x
+        U[k + nd] = c_list[k] - kp * x - kv * v + kidt * integral
+        f = U[k]
+        if f > fl:
+            f = fl
+        elif f < -fl:
+            f = -fl
+        ctrl[act] = f
+        step(m, d, nstep)
+        if not k & _WARNING_MASK and any(w.number for w in warnings):
+            ticks, diverged = k + 1, True
+            break
+    if not diverged and any(w.number for w in warnings):
+        diverged = True
+
+    command = np.array(U[nd : nd + ticks])
+    applied = np.clip(np.array(U[:ticks]), -fl, fl)
+    return LoopData(
+        x=np.array(X[:ticks]),
+        v=np.array(V[:ticks]),
+        y=np.array(Y[:ticks]),
+        command=command,
+        applied=applied,
+        ticks=ticks,
+        diverged=diverged,
+    )

@@ -1,0 +1,78 @@
+"""Metrics: scalar figures of a trace, the numbers ``[expect]`` bounds.
+
+Every metric is non-negative, so an ``[expect]`` entry is always an upper
+bound. A metric that does not apply (a phase that never occurs, the B mass of
+a sliding mass) is None.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .trace import PHASES, Trace
+
+_PHASE_METRICS = tuple(f"max_abs_error_{phase}" for phase in PHASES)
+
+#: Metric name -> (unit, meaning).
+METRICS: dict[str, tuple[str, str]] = {
+    "max_abs_error": ("m", "maximum |r - x| of the fed-back mass over the run"),
+    "rms_error": ("m", "root mean square of r - x over the run"),
+    "final_error": ("m", "|r - x| at the last tick"),
+    "overshoot": ("m", "largest excursion of x beyond the setpoint's final value, in the direction of the last move, after it (None for a path that never rests)"),
+    "travel": ("m", "largest |x - x(0)|: how far the fed-back mass moved (0 when friction holds it)"),
+    "max_abs_force": ("N", "maximum |applied force|"),
+    "max_abs_force_feedback": ("N", "maximum |feedback force|"),
+    "max_abs_force_feedforward": ("N", "maximum |feedforward force|"),
+    "max_abs_error_a": ("m", "two_mass: maximum |r - x_a|"),
+    "max_abs_error_b": ("m", "two_mass: maximum |r - x_b| (the load)"),
+    "rms_error_b": ("m", "two_mass: root mean square of r - x_b"),
+    "final_error_b": ("m", "two_mass: |r - x_b| at the last tick"),
+    **{name: ("m", f"maximum |r - x| while the setpoint is {name[len('max_abs_error_'):].replace('_', ' ')}")
+       for name in _PHASE_METRICS},
+}
+METRIC_NAMES = tuple(METRICS)
+
+
+def _max_abs(x: np.ndarray) -> float | None:
+    return float(np.max(np.abs(x))) if len(x) else None
+
+
+def _rms(x: np.ndarray) -> float | None:
+    return float(np.sqrt(np.mean(np.square(x)))) if len(x) else None
+
+
+def _final(x: np.ndarray) -> float | None:
+    return float(abs(x[-1])) if len(x) else None
+
+
+def _overshoot(r: np.ndarray, x: np.ndarray) -> float | None:
+    changes = np.flatnonzero(np.diff(r))
+    if not len(changes) or changes[-1] + 2 >= len(r):
+        return None
+    last = changes[-1] + 1
+    direction = np.sign(r[last] - r[last - 1])
+    return float(max(0.0, np.max(direction * (x[last:] - r[last:]))))
+
+
+def compute(trace: Trace) -> dict[str, float | None]:
+    """All metrics of a trace (see `METRICS`)."""
+    e = trace["error"]
+    out: dict[str, float | None] = {
+        "max_abs_error": _max_abs(e),
+        "rms_error": _rms(e),
+        "final_error": _final(e),
+        "overshoot": _overshoot(trace["setpoint"], trace["position"]),
+        "travel": _max_abs(trace["position"] - trace["position"][0]) if len(trace) else None,
+        "max_abs_force": _max_abs(trace["force"]),
+        "max_abs_force_feedback": _max_abs(trace["force_feedback"]),
+        "max_abs_force_feedforward": _max_abs(trace["force_feedforward"]),
+    }
+    two = "error_b" in trace
+    out["max_abs_error_a"] = _max_abs(trace["error_a"]) if two else None
+    out["max_abs_error_b"] = _max_abs(trace["error_b"]) if two else None
+    out["rms_error_b"] = _rms(trace["error_b"]) if two else None
+    out["final_error_b"] = _final(trace["error_b"]) if two else None
+    phase = trace["phase"]
+    for code, name in enumerate(_PHASE_METRICS):
+        out[name] = _max_abs(e[phase == code])
+    return out

@@ -1,0 +1,166 @@
+"""Plants: an MJCF model with the scenario's parameters applied through `mujoco.MjSpec`.
+
+A model is recognised by its element names (see models/README.md):
+- sliding mass: slide joint ``slide`` with an actuator on it, its body the mass;
+- two mass: slide joints ``slide_a`` (actuated, friction to the ground) and
+  ``slide_b``, joined by the fixed tendon ``spring``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+
+from .errors import InputError
+from .scenario import Plant as PlantParams, Scenario
+
+MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+BUILTIN = ("sliding_mass", "two_mass")
+
+SLIDING_KEYS = ("mass", "viscous", "coulomb")
+TWO_MASS_KEYS = ("mass_a", "mass_b", "viscous", "coulomb", "stiffness", "damping")
+
+
+@dataclass(frozen=True)
+class Plant:
+    """A compiled plant and the ids the loop needs, resolved once.
+
+    Attributes:
+        model: the compiled MuJoCo model (auto-reset disabled).
+        kind: "sliding_mass" or "two_mass".
+        params: the effective physical parameters (scenario values, else the file's).
+        actuator: index of the force actuator.
+        qpos_a, qvel_a: addresses of the (motor-side) mass A; the only mass of a sliding_mass.
+        qpos_b, qvel_b: addresses of the load mass B (equal to A's for a sliding_mass).
+    """
+
+    model: mujoco.MjModel
+    kind: str
+    params: PlantParams
+    actuator: int
+    qpos_a: int
+    qvel_a: int
+    qpos_b: int
+    qvel_b: int
+
+    @property
+    def two_mass(self) -> bool:
+        return self.kind == "two_mass"
+
+
+def model_path(name: str, source: str = "<dict>") -> Path:
+    """The MJCF file of a built-in model name or a path (relative to the scenario file)."""
+    if name in BUILTIN:
+        return MODELS_DIR / name / f"{name}.xml"
+    path = Path(name)
+    if not path.is_absolute() and source not in ("<dict>", ""):
+        path = Path(source).parent / path
+    if not path.is_file():
+        raise InputError(source, "plant.model", f"unknown model {name!r}: not one of {', '.join(BUILTIN)} and no such file")
+    return path
+
+
+def _find(items, name: str):
+    for item in items:
+        if item.name == name:
+            return item
+    return None
+
+
+def build(scenario: Scenario) -> Plant:
+    """Compile the scenario's plant; raises `InputError` for a model it cannot use."""
+    src, p = scenario.source, scenario.plant
+    path = model_path(p.model, src)
+    try:
+        spec = mujoco.MjSpec.from_file(str(path))
+    except Exception as exc:  # MuJoCo raises ValueError with the parser's message
+        raise InputError(src, "plant.model", f"cannot load {path}: {str(exc).strip().splitlines()[0]}") from None
+
+    two = _find(spec.joints, "slide_a") is not None
+    kind = "two_mass" if two else "sliding_mass"
+    joint_a = _find(spec.joints, "slide_a" if two else "slide")
+    if joint_a is None:
+        raise InputError(src, "plant.model", f"{path}: no joint named 'slide' (sliding mass) or 'slide_a' (two mass)")
+    joint_b = _find(spec.joints, "slide_b") if two else joint_a
+    tendon = _find(spec.tendons, "spring") if two else None
+    if two and (joint_b is None or tendon is None):
+        raise InputError(src, "plant.model", f"{path}: a two-mass model needs joint 'slide_b' and tendon 'spring'")
+
+    allowed = TWO_MASS_KEYS if two else SLIDING_KEYS
+    for f in dataclasses.fields(PlantParams):
+        if f.name != "model" and getattr(p, f.name) is not None and f.name not in allowed:
+            raise InputError(src, f"plant.{f.name}", f"does not apply to a {kind} plant (its keys: {', '.join(allowed)})")
+    if scenario.controller.measure == "b" and not two:
+        raise InputError(src, "controller.measure", "'b' needs a two_mass plant; a sliding_mass has one mass")
+
+    body_a = joint_a.parent
+    body_b = joint_b.parent
+    def set_mass(body, mass: float) -> None:
+        body.explicitinertial = True  # a body without <inertial> would take its mass from geoms
+        if not any(body.inertia):
+            body.inertia = [1e-3, 1e-3, 1e-3]
+        body.mass = mass
+
+    if p.viscous is not None:
+        joint_a.damping[0] = p.viscous  # MuJoCo 4: damping is a polynomial, [0] the linear term
+    if p.coulomb is not None:
+        joint_a.frictionloss = p.coulomb
+    if two:
+        if p.mass_a is not None:
+            set_mass(body_a, p.mass_a)
+        if p.mass_b is not None:
+            set_mass(body_b, p.mass_b)
+        if p.stiffness is not None:
+            tendon.stiffness[0] = p.stiffness
+        if p.damping is not None:
+            tendon.damping[0] = p.damping
+    elif p.mass is not None:
+        set_mass(body_a, p.mass)
+
+    spec.option.timestep = scenario.physics.timestep
+    spec.option.integrator = getattr(mujoco.mjtIntegrator, f"mjINT_{scenario.physics.integrator.upper()}")
+    spec.option.noslip_iterations = scenario.physics.noslip_iterations
+    # A blow-up must be reported, not silently reset to the initial state.
+    spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
+    try:
+        model = spec.compile()
+    except Exception as exc:
+        raise InputError(src, "plant.model", f"cannot compile {path}: {str(exc).strip().splitlines()[0]}") from None
+
+    ja = model.joint(joint_a.name)
+    jb = model.joint(joint_b.name)
+    actuators = [i for i in range(model.nu) if model.actuator_trnid[i, 0] == ja.id]
+    if not actuators:
+        raise InputError(src, "plant.model", f"{path}: no actuator on joint {joint_a.name!r}")
+    body_ids = (model.jnt_bodyid[ja.id], model.jnt_bodyid[jb.id])
+    if two:
+        ten = model.tendon("spring").id
+        params = dataclasses.replace(
+            p,
+            mass_a=float(model.body_mass[body_ids[0]]),
+            mass_b=float(model.body_mass[body_ids[1]]),
+            viscous=float(model.dof_damping[ja.dofadr[0]]),
+            coulomb=float(model.dof_frictionloss[ja.dofadr[0]]),
+            stiffness=float(model.tendon_stiffness[ten]),
+            damping=float(model.tendon_damping[ten]),
+        )
+    else:
+        params = dataclasses.replace(
+            p,
+            mass=float(model.body_mass[body_ids[0]]),
+            viscous=float(model.dof_damping[ja.dofadr[0]]),
+            coulomb=float(model.dof_frictionloss[ja.dofadr[0]]),
+        )
+    return Plant(
+        model=model,
+        kind=kind,
+        params=params,
+        actuator=actuators[0],
+        qpos_a=int(ja.qposadr[0]),
+        qvel_a=int(ja.dofadr[0]),
+        qpos_b=int(jb.qposadr[0]),
+        qvel_b=int(jb.dofadr[0]),
+    )

@@ -1,0 +1,376 @@
+"""Scenario files: the schema, loading, ``--set`` overrides and validation.
+
+A scenario is a TOML file with a few top-level keys and the sections
+``[plant]``, ``[physics]``, ``[trajectory]``, ``[controller]``,
+``[feedforward]`` and ``[expect]``. The dataclasses below *are* the schema:
+each field carries its unit, documentation and check, and the loader, the
+``--set`` resolver and the README's key table are all derived from them.
+Units are SI throughout.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+from .errors import InputError
+from .metrics import METRIC_NAMES
+
+# -- field helpers --------------------------------------------------------------
+
+Check = Callable[[Any], str | None]
+
+
+def _positive(value: float) -> str | None:
+    return None if value > 0 else "must be > 0"
+
+
+def _nonnegative(value: float) -> str | None:
+    return None if value >= 0 else "must be >= 0"
+
+
+def _finite(value: float) -> str | None:
+    return None if math.isfinite(value) else "must be finite"
+
+
+def _positive_finite(value: float) -> str | None:
+    return _finite(value) or _positive(value)
+
+
+def _nonnegative_finite(value: float) -> str | None:
+    return _finite(value) or _nonnegative(value)
+
+
+def _one_of(*choices: Any) -> Check:
+    def check(value: Any) -> str | None:
+        if value in choices:
+            return None
+        return "must be one of " + ", ".join(repr(c) for c in choices)
+
+    return check
+
+
+def param(
+    default: Any,
+    kind: type,
+    unit: str = "",
+    doc: str = "",
+    check: Check | None = None,
+    optional: bool = False,
+) -> Any:
+    """A schema field: default, type, unit and check, stored as dataclass metadata.
+
+    Args:
+        default: the value when the file does not give one (``None`` with
+            ``optional``: the model file's own value, or "not used").
+        kind: ``float``, ``int``, ``str`` or ``bool``.
+        unit: the SI unit, in words as in the docs ("N s/m").
+        doc: one line for the README's key table.
+        check: returns an error text for a bad value, or None.
+        optional: the key may be absent (``None``).
+    """
+    meta = {"kind": kind, "unit": unit, "doc": doc, "check": check, "optional": optional}
+    return field(default=default, metadata=meta)
+
+
+# -- the schema -----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Plant:
+    """The plant: an MJCF model and the physical parameters that override its values."""
+
+    model: str = param("sliding_mass", str, doc="a model in models/ (sliding_mass, two_mass) or a path to an MJCF file")
+    mass: float | None = param(None, float, "kg", "mass of the carriage (sliding_mass)", _positive_finite, True)
+    viscous: float | None = param(None, float, "N s/m", "viscous friction to the ground (on mass A for two_mass)", _nonnegative_finite, True)
+    coulomb: float | None = param(None, float, "N", "Coulomb friction level (on mass A for two_mass)", _nonnegative_finite, True)
+    mass_a: float | None = param(None, float, "kg", "motor-side mass A (two_mass)", _positive_finite, True)
+    mass_b: float | None = param(None, float, "kg", "load-side mass B (two_mass)", _positive_finite, True)
+    stiffness: float | None = param(None, float, "N/m", "spring between A and B (two_mass)", _positive_finite, True)
+    damping: float | None = param(None, float, "N s/m", "damper between A and B (two_mass)", _nonnegative_finite, True)
+
+
+@dataclass(frozen=True)
+class Physics:
+    """How MuJoCo integrates the plant."""
+
+    timestep: float = param(1e-4, float, "s", "physics timestep", _positive_finite)
+    integrator: str = param("implicitfast", str, doc="MuJoCo integrator", check=_one_of("implicitfast", "implicit", "Euler", "RK4"))
+    noslip_iterations: int = param(3, int, doc="MuJoCo noslip passes; 3 makes Coulomb friction stick (0: MuJoCo's soft friction, which creeps)", check=_nonnegative)
+    divergence_limit: float = param(1e3, float, "m", "a position beyond +-this counts as diverged", _positive_finite)
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """The setpoint: a point-to-point move of order 0-3, or a cosine path."""
+
+    kind: str = param("point_to_point", str, doc='"point_to_point" or "cosine"', check=_one_of("point_to_point", "cosine"))
+    order: int = param(2, int, doc="0 step, 1 velocity-limited, 2 acceleration-limited, 3 jerk-limited", check=_one_of(0, 1, 2, 3))
+    distance: float = param(1.0, float, "m", "signed length of the move", _finite)
+    max_velocity: float = param(0.2, float, "m/s", "velocity limit (order >= 1)", _positive_finite)
+    max_acceleration: float = param(0.05, float, "m/s^2", "acceleration limit (order >= 2)", _positive_finite)
+    max_jerk: float = param(0.05, float, "m/s^3", "jerk limit (order 3)", _positive_finite)
+    start: float = param(0.0, float, "s", "time at rest before the move (or before the cosine starts)", _nonnegative_finite)
+    back_and_forth: bool = param(False, bool, doc="move, pause, then move back to the start")
+    pause: float = param(0.5, float, "s", "pause between the two moves of back_and_forth", _nonnegative_finite)
+    amplitude: float = param(1.0, float, "m", "cosine: r(t) = amplitude (1 - cos(2 pi frequency (t - start)))", _finite)
+    frequency: float = param(0.2, float, "Hz", "cosine frequency", _positive_finite)
+
+
+@dataclass(frozen=True)
+class Controller:
+    """The fixed-rate PD(+I) feedback loop, its input delay and saturation."""
+
+    rate: float = param(1000.0, float, "Hz", "control rate; the period must be a whole number of physics steps", _positive_finite)
+    kp: float = param(40.0, float, "N/m", "proportional gain", _nonnegative_finite)
+    kv: float = param(8.0, float, "N s/m", "derivative gain, on (setpoint velocity - measured velocity)", _nonnegative_finite)
+    ki: float = param(0.0, float, "N/(m s)", "integral gain, on the running integral of the error", _nonnegative_finite)
+    delay: float = param(0.0, float, "s", "input delay; a force computed at tick k is applied from tick k + delay*rate", _nonnegative_finite)
+    force_limit: float = param(math.inf, float, "N", "actuator saturation, +-force_limit", _positive)
+    measure: str = param("a", str, doc='two_mass: the mass whose position is fed back, "a" or "b"', check=_one_of("a", "b"))
+
+
+@dataclass(frozen=True)
+class Feedforward:
+    """Feedforward force Fff = kfa a + kfv v + kfc sign(v), on the setpoint at t + lookahead."""
+
+    kfa: float = param(0.0, float, "N s^2/m", "acceleration term (the mass)", _finite)
+    kfv: float = param(0.0, float, "N s/m", "viscous term", _finite)
+    kfc: float = param(0.0, float, "N", "Coulomb term, kfc sign(setpoint velocity)", _finite)
+    lookahead: float = param(0.0, float, "s", "feedforward evaluated on the setpoint at t + lookahead", _nonnegative_finite)
+
+
+SECTIONS: dict[str, type] = {
+    "plant": Plant,
+    "physics": Physics,
+    "trajectory": Trajectory,
+    "controller": Controller,
+    "feedforward": Feedforward,
+}
+TOP_LEVEL = ("name", "description", "duration")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario: every key resolved to its value.
+
+    Attributes:
+        name: the scenario's name (default: the file's stem).
+        description: what it shows.
+        duration: simulated time, in seconds.
+        expect: upper bounds on metrics, checked by ``ffbench check``.
+        source: where it came from (a path, or "<dict>"), for messages.
+    """
+
+    name: str
+    description: str
+    duration: float
+    plant: Plant = Plant()
+    physics: Physics = Physics()
+    trajectory: Trajectory = Trajectory()
+    controller: Controller = Controller()
+    feedforward: Feedforward = Feedforward()
+    expect: Mapping[str, float] = field(default_factory=dict)
+    source: str = "<dict>"
+
+    # Derived once, checked at validation: the loop never re-derives them.
+    @property
+    def steps_per_tick(self) -> int:
+        """Physics steps per control period."""
+        return round(1.0 / (self.controller.rate * self.physics.timestep))
+
+    @property
+    def delay_ticks(self) -> int:
+        """The input delay in whole control ticks."""
+        return round(self.controller.delay * self.controller.rate)
+
+    @property
+    def n_ticks(self) -> int:
+        """Control ticks in the run: t = k / rate for k = 0 .. n_ticks - 1, the last at `duration`."""
+        return int(math.floor(self.duration * self.controller.rate + 1e-9)) + 1
+
+    def to_dict(self) -> dict[str, Any]:
+        """The resolved scenario as plain data (the TOML layout); unset optional keys are left out."""
+        out: dict[str, Any] = {"name": self.name, "description": self.description, "duration": self.duration}
+        for section in SECTIONS:
+            values = dataclasses.asdict(getattr(self, section))
+            out[section] = {k: v for k, v in values.items() if v is not None}
+        out["expect"] = dict(self.expect)
+        return out
+
+    def replace(self, **changes: Any) -> "Scenario":
+        return dataclasses.replace(self, **changes)
+
+
+# -- loading --------------------------------------------------------------------
+
+
+def schema_keys() -> dict[str, dataclasses.Field]:
+    """Every settable dotted key (``section.key``) with its schema field."""
+    keys: dict[str, dataclasses.Field] = {}
+    for section, cls in SECTIONS.items():
+        for f in dataclasses.fields(cls):
+            keys[f"{section}.{f.name}"] = f
+    return keys
+
+
+def _suggest(name: str, candidates: Sequence[str]) -> str:
+    close = difflib.get_close_matches(name, candidates, n=1, cutoff=0.6)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+def _coerce(source: str, key: str, value: Any, f: dataclasses.Field) -> Any:
+    kind = f.metadata["kind"]
+    if kind is float:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif kind is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    else:
+        ok = isinstance(value, kind)
+    if not ok:
+        raise InputError(source, key, f"expected {kind.__name__}, got {type(value).__name__} {value!r}")
+    check = f.metadata["check"]
+    problem = check(value) if check else None
+    if problem:
+        raise InputError(source, key, f"{problem} (got {value!r})")
+    return value
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` from ``--set``: VALUE in TOML syntax, a bare word taken as a string."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise InputError("--set", text, "expected KEY=VALUE, e.g. controller.kp=200")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key, value
+
+
+def apply_overrides(raw: dict[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
+    """A copy of the raw scenario data with ``--set`` overrides applied (keys checked)."""
+    data = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
+    known = list(schema_keys()) + list(TOP_LEVEL)
+    for text in overrides:
+        key, value = parse_override(text)
+        if key in TOP_LEVEL:
+            data[key] = value
+            continue
+        section, _, name = key.partition(".")
+        if section == "expect" and name:
+            if name not in METRIC_NAMES:
+                raise InputError("--set", key, "unknown metric" + _suggest(name, METRIC_NAMES))
+        elif key not in known:
+            raise InputError("--set", key, "unknown key" + _suggest(key, known))
+        sub = data.setdefault(section, {})
+        if not isinstance(sub, dict):
+            raise InputError("--set", key, f"[{section}] is not a table in the scenario")
+        sub[name] = value
+    return data
+
+
+def _build_section(source: str, section: str, cls: type, raw: Any) -> Any:
+    if not isinstance(raw, dict):
+        raise InputError(source, section, f"expected a table [{section}], got {type(raw).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key in raw:
+        if key not in fields:
+            raise InputError(source, f"{section}.{key}", "unknown key" + _suggest(key, list(fields)))
+    values = {key: _coerce(source, f"{section}.{key}", value, fields[key]) for key, value in raw.items()}
+    return cls(**values)
+
+
+def _build_expect(source: str, raw: Any) -> dict[str, float]:
+    if not isinstance(raw, dict):
+        raise InputError(source, "expect", f"expected a table [expect], got {type(raw).__name__}")
+    out = {}
+    for key, value in raw.items():
+        if key not in METRIC_NAMES:
+            raise InputError(source, f"expect.{key}", "unknown metric" + _suggest(key, METRIC_NAMES))
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+            raise InputError(source, f"expect.{key}", f"expected a bound >= 0, got {value!r}")
+        out[key] = float(value)
+    return out
+
+
+def _check_consistency(s: Scenario) -> None:
+    """Cross-key rules: whole physics steps per tick, whole delay ticks, a move that fits."""
+    src = s.source
+    ratio = 1.0 / (s.controller.rate * s.physics.timestep)
+    if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6 * ratio:
+        raise InputError(
+            src,
+            "controller.rate",
+            f"control period 1/{s.controller.rate:g} s is not a whole number of physics steps "
+            f"of {s.physics.timestep:g} s ({ratio:.6g} steps)",
+        )
+    ticks = s.controller.delay * s.controller.rate
+    if abs(ticks - round(ticks)) > 1e-6 * max(1.0, ticks):
+        raise InputError(
+            src,
+            "controller.delay",
+            f"{s.controller.delay:g} s is not a whole number of control ticks at {s.controller.rate:g} Hz ({ticks:.6g} ticks)",
+        )
+    if s.duration * s.controller.rate < 1:
+        raise InputError(src, "duration", f"{s.duration:g} s is shorter than one control period")
+
+
+def from_dict(raw: Mapping[str, Any], source: str = "<dict>", default_name: str = "scenario") -> Scenario:
+    """Validate raw scenario data (as read from TOML) into a `Scenario`.
+
+    Raises:
+        InputError: naming the source, the key and what is wrong.
+    """
+    allowed = list(TOP_LEVEL) + list(SECTIONS) + ["expect"]
+    for key in raw:
+        if key not in allowed:
+            raise InputError(source, key, "unknown key" + _suggest(key, allowed))
+    if "duration" not in raw:
+        raise InputError(source, "duration", "missing required key (simulated time in seconds)")
+    duration = raw["duration"]
+    if isinstance(duration, bool) or not isinstance(duration, (int, float)) or not (0 < duration < math.inf):
+        raise InputError(source, "duration", f"expected a finite number of seconds > 0, got {duration!r}")
+    for key in ("name", "description"):
+        if key in raw and not isinstance(raw[key], str):
+            raise InputError(source, key, f"expected a string, got {type(raw[key]).__name__}")
+    sections = {name: _build_section(source, name, cls, raw.get(name, {})) for name, cls in SECTIONS.items()}
+    scenario = Scenario(
+        name=raw.get("name", default_name),
+        description=raw.get("description", ""),
+        duration=float(duration),
+        expect=_build_expect(source, raw.get("expect", {})),
+        source=source,
+        **sections,
+    )
+    _check_consistency(scenario)
+    return scenario
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """The raw data of a TOML file; unreadable or invalid files raise `InputError`."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(str(path), "", "no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(str(path), "", f"cannot read: {exc}") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(str(path), "", f"invalid TOML: {exc}") from None
+
+
+def load(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:
+    """Load and validate a scenario file, with ``--set`` style overrides (``"controller.kp=200"``)."""
+    path = Path(path)
+    raw = apply_overrides(read_toml(path), overrides)
+    return from_dict(raw, source=str(path), default_name=path.stem)

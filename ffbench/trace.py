@@ -1,0 +1,112 @@
+"""The trace: the one result type that metrics, recordings, plots and checks read.
+
+Time plus labelled signal arrays of equal length, checked on construction, in
+the manner of python-control's ``TimeResponseData``. Sample k is control tick
+k at time ``t[k] = k / rate``: the state measured at that tick and the forces
+computed there; ``force`` is the force applied over the period after it (the
+one computed ``delay`` ticks earlier, clipped).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, Mapping
+
+import numpy as np
+
+#: Motion phases of the setpoint, as stored in the ``phase`` column.
+PHASES = ("at_rest", "accelerating", "constant_velocity", "decelerating")
+
+#: Every column: unit and meaning. Two-mass plants add the ``*_a``/``*_b`` ones.
+COLUMNS: dict[str, tuple[str, str]] = {
+    "t": ("s", "time of the control tick"),
+    "setpoint": ("m", "setpoint position r"),
+    "setpoint_velocity": ("m/s", "setpoint velocity r'"),
+    "setpoint_acceleration": ("m/s^2", "setpoint acceleration r''"),
+    "setpoint_jerk": ("m/s^3", "setpoint jerk"),
+    "setpoint_snap": ("m/s^4", "setpoint snap"),
+    "position": ("m", "measured position x (of the fed-back mass)"),
+    "velocity": ("m/s", "measured velocity x'"),
+    "error": ("m", "tracking error r - x"),
+    "force_p": ("N", "feedback, proportional part kp e"),
+    "force_i": ("N", "feedback, integral part ki int(e)"),
+    "force_d": ("N", "feedback, derivative part kv (r' - x')"),
+    "force_feedback": ("N", "feedback force, p + i + d"),
+    "ff_acceleration": ("N", "feedforward, kfa a"),
+    "ff_velocity": ("N", "feedforward, kfv v"),
+    "ff_coulomb": ("N", "feedforward, kfc sign(v)"),
+    "force_feedforward": ("N", "feedforward force (sum of the ff_* parts)"),
+    "force_command": ("N", "feedback + feedforward computed at this tick"),
+    "force": ("N", "force applied over the next period (delayed, clipped)"),
+    "phase": ("", "setpoint motion phase: " + ", ".join(f"{i} {p}" for i, p in enumerate(PHASES))),
+    "position_a": ("m", "two_mass: position of mass A"),
+    "position_b": ("m", "two_mass: position of mass B"),
+    "error_a": ("m", "two_mass: r - x_a"),
+    "error_b": ("m", "two_mass: r - x_b"),
+}
+
+
+@dataclass(frozen=True)
+class Trace:
+    """Time series of one run.
+
+    Attributes:
+        columns: name -> 1-D float array, all of one length, including ``t``.
+        rate: the control rate, in Hz.
+        diverged_at: time of divergence in seconds (the trace ends there), or None.
+    """
+
+    columns: Mapping[str, np.ndarray]
+    rate: float
+    diverged_at: float | None = None
+    _n: int = field(init=False, repr=False, default=0)
+
+    def __post_init__(self) -> None:
+        if "t" not in self.columns:
+            raise ValueError("a trace needs a 't' column")
+        n = len(self.columns["t"])
+        for name, values in self.columns.items():
+            if name not in COLUMNS:
+                raise ValueError(f"unknown trace column {name!r}")
+            if np.shape(values) != (n,):
+                raise ValueError(f"trace column {name!r} has shape {np.shape(values)}, expected ({n},)")
+        object.__setattr__(self, "_n", n)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.columns[name]
+
+    def __contains__(self, name: object) -> bool:
+        return name in self.columns
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.columns)
+
+    def __len__(self) -> int:
+        return self._n
+
+    @property
+    def t(self) -> np.ndarray:
+        return self.columns["t"]
+
+    @property
+    def diverged(self) -> bool:
+        return self.diverged_at is not None
+
+    def to_csv(self) -> str:
+        """The trace as CSV text with a header row, at full float precision."""
+        buf = io.StringIO()
+        names = list(self.columns)
+        data = np.column_stack([self.columns[n] for n in names])
+        np.savetxt(buf, data, fmt="%.17g", delimiter=",", header=",".join(names), comments="")
+        return buf.getvalue()
+
+    @classmethod
+    def read_csv(cls, path: str | Path, rate: float) -> "Trace":
+        """Read back a trace written by `to_csv`."""
+        with open(path, newline="") as fh:
+            rows = list(csv.reader(fh))
+        names, data = rows[0], np.array(rows[1:], dtype=float).reshape(-1, len(rows[0]))
+        return cls({n: data[:, i] for i, n in enumerate(names)}, rate=rate)

@@ -1,0 +1,21 @@
+<mujoco model="two_mass scene">
+  <include file="two_mass.xml"/>
+
+  <visual>
+    <headlight diffuse="0.6 0.6 0.6" ambient="0.3 0.3 0.3" specular="0 0 0"/>
+  </visual>
+
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.25 0.3 0.35" rgb2="0.2 0.25 0.3"
+      width="512" height="512"/>
+    <material name="grid" texture="grid" texrepeat="8 8" reflectance="0.1"/>
+  </asset>
+
+  <worldbody>
+    <light name="top" pos="0 0 3" dir="0 0 -1"/>
+    <geom name="floor" type="plane" size="3 1 0.05" material="grid" contype="0" conaffinity="0"/>
+    <geom name="rail" type="box" pos="0.5 0 0.005" size="1.5 0.01 0.005" rgba="0.6 0.6 0.6 1"
+      contype="0" conaffinity="0"/>
+    <camera name="side" pos="0.5 -2.5 0.6" xyaxes="1 0 0 0 0.25 1"/>
+  </worldbody>
+</mujoco>
