@@ -1,0 +1,149 @@
+"""The command line: outputs, exit codes, and one clear line for every kind of bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+
+from reference import ROOT, SCENARIOS
+
+GOOD = """
+duration = 2.0
+[plant]
+mass = 1.0
+[trajectory]
+order = 2
+distance = 0.1
+max_velocity = 0.2
+max_acceleration = 1.0
+[controller]
+kp = 40.0
+kv = 8.0
+"""
+
+
+def ffbench(*args: str, cwd=ROOT) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "ffbench", *map(str, args)], cwd=cwd, capture_output=True, text=True, timeout=300)
+
+
+def write(tmp_path, name: str, text: str):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+BAD = [
+    # (file text, extra args, what the one line must say)
+    ("duration = 2.0\n[plant\nmass = 1", [], ["invalid TOML", "line 2"]),
+    (GOOD.replace("kp = 40.0", "kpp = 40.0"), [], ["controller.kpp", "unknown key", "did you mean 'kp'"]),
+    (GOOD.replace("duration = 2.0", ""), [], ["duration", "missing required key"]),
+    (GOOD.replace("kp = 40.0", 'kp = "high"'), [], ["controller.kp", "expected float", "'high'"]),
+    (GOOD.replace("mass = 1.0", "mass = -1.0"), [], ["plant.mass", "must be > 0", "-1.0"]),
+    (GOOD + "rate = 0.0\n", [], ["controller.rate", "must be > 0"]),
+    (GOOD + "rate = 3000.0\n", [], ["controller.rate", "not a whole number of physics steps"]),
+    (GOOD + "delay = 0.0015\n", [], ["controller.delay", "not a whole number of control ticks"]),
+    (GOOD.replace("mass = 1.0", 'model = "three_mass"'), [], ["plant.model", "unknown model 'three_mass'"]),
+    (GOOD.replace("mass = 1.0", "mass_b = 1.0"), [], ["plant.mass_b", "does not apply to a sliding_mass"]),
+    (GOOD + "[expect]\nmax_abs_eror = 1.0\n", [], ["expect.max_abs_eror", "unknown metric", "max_abs_error"]),
+    (GOOD + "[trajectry]\norder = 1\n", [], ["trajectry", "unknown key", "did you mean 'trajectory'"]),
+    (GOOD.replace("order = 2", "order = 7"), [], ["trajectory.order", "must be one of"]),
+    (GOOD, ["--set", "controller.kpp=1"], ["--set", "controller.kpp", "did you mean 'controller.kp'"]),
+    (GOOD, ["--set", "controller.kp=abc"], ["controller.kp", "expected float", "'abc'"]),
+    (GOOD, ["--set", "nonsense"], ["--set", "expected KEY=VALUE"]),
+    (GOOD, ["--bogus-flag"], ["unrecognized arguments: --bogus-flag"]),
+]
+
+
+@pytest.mark.parametrize("text, extra, needles", BAD, ids=[n[0] for _, _, n in BAD])
+def test_bad_input_is_one_line_and_exit_2(tmp_path, text, extra, needles):
+    path = write(tmp_path, "bad.toml", text)
+    out = tmp_path / "out.json"
+    out.write_text("precious")
+    proc = ffbench("run", path, "--json", out, *extra)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, f"expected one line, got:\n{proc.stderr}"
+    assert "Traceback" not in proc.stderr
+    for needle in needles:
+        assert needle in lines[0], f"{needle!r} not in {lines[0]!r}"
+    if "--bogus-flag" not in extra and "--set" not in extra:
+        assert str(path) in lines[0] or "bad.toml" in lines[0], "the message names the file"
+    assert out.read_text() == "precious", "an existing output was touched"
+
+
+def test_missing_file_and_several_scenarios_validated_before_running(tmp_path):
+    proc = ffbench("run", tmp_path / "nope.toml")
+    assert proc.returncode == 2 and "nope.toml: no such file" in proc.stderr
+    good = write(tmp_path, "good.toml", GOOD)
+    bad = write(tmp_path, "bad.toml", GOOD.replace("kp = 40.0", "kp = -4.0"))
+    out = tmp_path / "m.json"
+    proc = ffbench("run", good, bad, "--json", out)
+    assert proc.returncode == 2 and "bad.toml: controller.kp: must be >= 0" in proc.stderr
+    assert "== good" not in proc.stdout, "nothing runs before every scenario is valid"
+    assert not out.exists()
+
+
+def test_run_writes_json_and_trace(tmp_path):
+    out, trace = tmp_path / "m.json", tmp_path / "t.csv"
+    proc = ffbench("run", SCENARIOS / "notes-friction-full-ff.toml", "--json", out, "--trace", trace, "--set", "controller.kp=80")
+    assert proc.returncode == 0, proc.stderr
+    assert "max_abs_error" in proc.stdout and "notes-friction-full-ff" in proc.stdout
+    data = json.loads(out.read_text())
+    assert set(data) >= {"name", "scenario", "metrics", "diverged", "diverged_at"}
+    assert data["name"] == "notes-friction-full-ff" and data["diverged"] is False and data["diverged_at"] is None
+    assert data["scenario"]["controller"]["kp"] == 80.0
+    assert data["scenario"]["controller"]["force_limit"] == "inf"
+    for name in ["max_abs_error", "rms_error", "max_abs_force", "final_error", "max_abs_error_accelerating",
+                 "max_abs_error_constant_velocity", "max_abs_error_decelerating", "max_abs_error_at_rest"]:
+        assert isinstance(data["metrics"][name], float), name
+    with open(trace) as fh:
+        rows = list(csv.reader(fh))
+    header = rows[0]
+    for col in ["t", "setpoint", "position", "velocity", "error", "force_feedback", "force_feedforward", "force"]:
+        assert col in header, col
+    assert len(rows) - 1 == 4501
+    errors = [abs(float(r[header.index("error")])) for r in rows[1:]]
+    assert max(errors) == pytest.approx(data["metrics"]["max_abs_error"], rel=1e-12)
+
+
+def test_several_scenarios_json_list_and_two_mass_columns(tmp_path):
+    out, traces = tmp_path / "m.json", tmp_path / "traces"
+    proc = ffbench("run", SCENARIOS / "handbook-two-mass-k1.toml", SCENARIOS / "notes-pd-order2.toml", "--json", out, "--trace", traces)
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())
+    assert [d["name"] for d in data] == ["handbook-two-mass-k1", "notes-pd-order2"]
+    assert data[0]["metrics"]["max_abs_error_b"] is not None and data[1]["metrics"]["max_abs_error_b"] is None
+    assert data[0]["scenario"]["plant"]["coulomb"] == pytest.approx(2.943)
+    header = (traces / "handbook-two-mass-k1.csv").read_text().splitlines()[0].split(",")
+    assert {"position_a", "position_b"} <= set(header)
+
+
+def test_every_shipped_scenario_passes_check():
+    proc = ffbench("check", "-q")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    n = len(list(SCENARIOS.glob("*.toml")))
+    assert f"{n} passed, 0 failed" in proc.stdout
+
+
+def test_check_fails_with_exit_1_on_a_broken_bound():
+    proc = ffbench("check", SCENARIOS / "notes-pd-order2.toml", "--set", "expect.max_abs_error=1e-6")
+    assert proc.returncode == 1
+    assert "FAIL" in proc.stdout and "0 passed, 1 failed: notes-pd-order2" in proc.stdout
+
+
+def test_check_fails_on_divergence(tmp_path):
+    path = write(tmp_path, "unstable.toml", GOOD.replace("kp = 40.0", "kp = 1e6\ndelay = 0.005").replace("duration = 2.0", "duration = 5.0"))
+    proc = ffbench("check", path)
+    assert proc.returncode == 1
+    assert "diverged" in proc.stdout and "FAIL" in proc.stdout
+
+
+def test_list_shows_shipped_scenarios():
+    proc = ffbench("list")
+    assert proc.returncode == 0
+    for f in SCENARIOS.glob("*.toml"):
+        assert f.stem in proc.stdout
