@@ -19,6 +19,7 @@ plain floats only, with no per-step allocation or callback.
 
 from __future__ import annotations
 
+from array import array
 from dataclasses import dataclass
 
 import mujoco
@@ -93,16 +94,18 @@ def run(plant: Plant, gains: Gains, r: np.ndarray, open_loop: np.ndarray) -> Loo
     d = mujoco.MjData(m)
     n = len(r)
     nd = gains.delay_ticks
-    r_list = r.tolist()
-    c_list = open_loop.tolist()
-    X = [0.0] * n
-    V = [0.0] * n
-    Y = [0.0] * n
-    U = [0.0] * (n + nd)
+    # array('d') stores plain doubles (8 bytes, no float objects) and numpy reads it without a copy.
+    r_in = array("d", r.tobytes())
+    c_in = array("d", open_loop.tobytes())
+    X = array("d", bytes(8 * n))
+    V = array("d", bytes(8 * n))
+    Y = array("d", bytes(8 * n))
+    U = array("d", bytes(8 * (n + nd)))
 
     iq, iv, io = (plant.qpos_b, plant.qvel_b, plant.qpos_a) if gains.measure_b else (plant.qpos_a, plant.qvel_a, plant.qpos_b)
-    qpos, qvel = d.qpos.item, d.qvel.item
-    ctrl, act = d.ctrl, plant.actuator
+    # Memoryviews of MuJoCo's own buffers: indexing them reads and writes plain floats.
+    qpos, qvel, ctrl = memoryview(d.qpos), memoryview(d.qvel), memoryview(d.ctrl)
+    act = plant.actuator
     step, nstep = mujoco.mj_step, gains.steps_per_tick
     warnings = [d.warning[i] for i in _BAD]
     kp, kv, kidt = gains.kp, gains.kv, gains.ki / gains.rate
@@ -111,18 +114,19 @@ def run(plant: Plant, gains: Gains, r: np.ndarray, open_loop: np.ndarray) -> Loo
     ticks, diverged = n, False
 
     for k in range(n):
-        x = qpos(iq)
-        v = qvel(iv)
-        y = qpos(io)
-        # Comparisons with NaN are false, so a non-finite state lands here too.
-        if not (-lim < x < lim and -lim < y < lim and -1e12 < v < 1e12):
+        x = qpos[iq]
+        v = qvel[iv]
+        y = qpos[io]
+        # Comparisons with NaN are false, so a non-finite state lands here too
+        # (a non-finite velocity makes the position non-finite one step later).
+        if not (-lim < x < lim and -lim < y < lim):
             ticks, diverged = k, True
             break
         X[k] = x
         V[k] = v
         Y[k] = y
-        integral += r_list[k] - x
-        U[k + nd] = c_list[k] - kp * x - kv * v + kidt * integral
+        integral += r_in[k] - x
+        U[k + nd] = c_in[k] - kp * x - kv * v + kidt * integral
         f = U[k]
         if f > fl:
             f = fl
@@ -136,12 +140,13 @@ def run(plant: Plant, gains: Gains, r: np.ndarray, open_loop: np.ndarray) -> Loo
     if not diverged and any(w.number for w in warnings):
         diverged = True
 
-    command = np.array(U[nd : nd + ticks])
-    applied = np.clip(np.array(U[:ticks]), -fl, fl)
+    as_np = lambda a, lo, hi: np.frombuffer(a, dtype=float)[lo:hi]  # noqa: E731
+    command = as_np(U, nd, nd + ticks)
+    applied = np.clip(as_np(U, 0, ticks), -fl, fl)
     return LoopData(
-        x=np.array(X[:ticks]),
-        v=np.array(V[:ticks]),
-        y=np.array(Y[:ticks]),
+        x=as_np(X, 0, ticks),
+        v=as_np(V, 0, ticks),
+        y=as_np(Y, 0, ticks),
         command=command,
         applied=applied,
         ticks=ticks,

@@ -15,19 +15,19 @@ _PHASE_METRICS = tuple(f"max_abs_error_{phase}" for phase in PHASES)
 
 #: Metric name -> (unit, meaning).
 METRICS: dict[str, tuple[str, str]] = {
-    "max_abs_error": ("m", "maximum |r - x| of the fed-back mass over the run"),
+    "max_abs_error": ("m", "maximum abs(r - x) of the fed-back mass over the run"),
     "rms_error": ("m", "root mean square of r - x over the run"),
-    "final_error": ("m", "|r - x| at the last tick"),
+    "final_error": ("m", "abs(r - x) at the last tick"),
     "overshoot": ("m", "largest excursion of x beyond the setpoint's final value, in the direction of the last move, after it (None for a path that never rests)"),
-    "travel": ("m", "largest |x - x(0)|: how far the fed-back mass moved (0 when friction holds it)"),
-    "max_abs_force": ("N", "maximum |applied force|"),
-    "max_abs_force_feedback": ("N", "maximum |feedback force|"),
-    "max_abs_force_feedforward": ("N", "maximum |feedforward force|"),
-    "max_abs_error_a": ("m", "two_mass: maximum |r - x_a|"),
-    "max_abs_error_b": ("m", "two_mass: maximum |r - x_b| (the load)"),
+    "travel": ("m", "largest abs(x - x(0)): how far the fed-back mass moved (0 when friction holds it)"),
+    "max_abs_force": ("N", "maximum abs(applied force)"),
+    "max_abs_force_feedback": ("N", "maximum abs(feedback force)"),
+    "max_abs_force_feedforward": ("N", "maximum abs(feedforward force)"),
+    "max_abs_error_a": ("m", "two_mass: maximum abs(r - x_a)"),
+    "max_abs_error_b": ("m", "two_mass: maximum abs(r - x_b) (the load)"),
     "rms_error_b": ("m", "two_mass: root mean square of r - x_b"),
-    "final_error_b": ("m", "two_mass: |r - x_b| at the last tick"),
-    **{name: ("m", f"maximum |r - x| while the setpoint is {name[len('max_abs_error_'):].replace('_', ' ')}")
+    "final_error_b": ("m", "two_mass: abs(r - x_b) at the last tick"),
+    **{name: ("m", f"maximum abs(r - x) while the setpoint is {name[len('max_abs_error_'):].replace('_', ' ')}")
        for name in _PHASE_METRICS},
 }
 METRIC_NAMES = tuple(METRICS)

@@ -85,7 +85,8 @@ def run(s: Scenario) -> Result:
     c = s.controller
     t = np.arange(s.n_ticks) / c.rate
     ref = sp.sample(t)
-    ff_parts = feedforward.static_terms(sp.sample(t + s.feedforward.lookahead), s.feedforward)
+    ahead = sp.sample(t + s.feedforward.lookahead) if s.feedforward.lookahead else ref
+    ff_parts = feedforward.static_terms(ahead, s.feedforward)
     ff = feedforward.total(ff_parts)
 
     data = loop.run(plant, gains_of(s), ref.position, c.kp * ref.position + c.kv * ref.velocity + ff)

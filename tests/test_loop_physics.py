@@ -221,3 +221,24 @@ def test_handbook_k7_grows_and_k1_k3_settle():
         late, early = e[t > t[-1] - 10].max(), e[(t > 10) & (t < 20)].max()
         assert (late > 5 * early) == unstable, f"K={K}: error {early:.3g} at 10-20 s, {late:.3g} in the last 10 s"
         assert res.diverged == unstable, f"K={K}: diverged {res.diverged} (at {res.diverged_at})"
+
+
+def test_loop_equals_open_loop_rollout_of_its_applied_forces():
+    """Zero-order hold: replaying the recorded forces, one per physics step, in mujoco.rollout gives the same positions."""
+    import mujoco
+    from mujoco import rollout
+
+    from ffbench import plant
+
+    s = ffbench.load(SCENARIOS / "handbook-two-mass-k20-ff.toml", ["duration=3", "controller.delay=0.004"])
+    res = ffbench.run(s)
+    model = plant.build(s).model
+    data = mujoco.MjData(model)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    initial = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, data, initial, spec)
+    controls = np.repeat(res.trace["force"], s.steps_per_tick)[None, :, None]
+    states, _ = rollout.rollout(model, data, initial[None], controls)
+    at_ticks = states[0, s.steps_per_tick - 1 :: s.steps_per_tick, 1:3]  # qpos of A and B after each period
+    np.testing.assert_array_equal(at_ticks[:-1, 0], res.trace["position_a"][1:])
+    np.testing.assert_array_equal(at_ticks[:-1, 1], res.trace["position_b"][1:])
