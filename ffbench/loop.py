@@ -21,6 +21,8 @@ from __future__ import annotations
 
 from array import array
 from dataclasses import dataclass
+from time import perf_counter
+from typing import Callable
 
 import mujoco
 import numpy as np
@@ -65,6 +67,7 @@ class LoopData:
     Attributes:
         x, v: measured position [m] and velocity [m/s] of the fed-back mass.
         y: position of the other mass [m] (the same mass for a sliding mass).
+        integral: I_k, the running sum of e / rate up to tick k [m s].
         command: u_k computed at each tick [N].
         applied: the force applied over the period after each tick [N].
         ticks: how many ticks ran.
@@ -74,13 +77,24 @@ class LoopData:
     x: np.ndarray
     v: np.ndarray
     y: np.ndarray
+    integral: np.ndarray
     command: np.ndarray
     applied: np.ndarray
     ticks: int
     diverged: bool
 
 
-def run(plant: Plant, gains: Gains, r: np.ndarray, open_loop: np.ndarray) -> LoopData:
+Progress = Callable[[LoopData], None]
+
+
+def run(
+    plant: Plant,
+    gains: Gains,
+    r: np.ndarray,
+    open_loop: np.ndarray,
+    progress: Progress | None = None,
+    progress_every: float = 0.25,
+) -> LoopData:
     """Run the sampled loop for ``len(r)`` ticks.
 
     Args:
@@ -89,6 +103,10 @@ def run(plant: Plant, gains: Gains, r: np.ndarray, open_loop: np.ndarray) -> Loo
         r: setpoint position at each tick [m] (for the integral).
         open_loop: ``kp r + kv r' + Fff`` at each tick [N]: the part of u_k
             that does not depend on the measurement.
+        progress: called with the data so far (views, valid until the loop
+            ends) about every `progress_every` seconds of wall time, for
+            streaming; not called for the final data, which is returned.
+        progress_every: wall-clock seconds between progress calls.
     """
     m = plant.model
     d = mujoco.MjData(m)
@@ -100,6 +118,7 @@ def run(plant: Plant, gains: Gains, r: np.ndarray, open_loop: np.ndarray) -> Loo
     X = array("d", bytes(8 * n))
     V = array("d", bytes(8 * n))
     Y = array("d", bytes(8 * n))
+    integral_out = array("d", bytes(8 * n))
     U = array("d", bytes(8 * (n + nd)))
 
     iq, iv, io = (plant.qpos_b, plant.qvel_b, plant.qpos_a) if gains.measure_b else (plant.qpos_a, plant.qvel_a, plant.qpos_b)
@@ -112,6 +131,8 @@ def run(plant: Plant, gains: Gains, r: np.ndarray, open_loop: np.ndarray) -> Loo
     fl, lim = gains.force_limit, gains.divergence_limit
     integral = 0.0
     ticks, diverged = n, False
+    _data = _views(X, V, Y, integral_out, U, nd, fl)
+    next_progress = perf_counter() + progress_every
 
     for k in range(n):
         x = qpos[iq]
@@ -126,6 +147,7 @@ def run(plant: Plant, gains: Gains, r: np.ndarray, open_loop: np.ndarray) -> Loo
         V[k] = v
         Y[k] = y
         integral += r_in[k] - x
+        integral_out[k] = integral
         U[k + nd] = c_in[k] - kp * x - kv * v + kidt * integral
         f = U[k]
         if f > fl:
@@ -134,21 +156,32 @@ def run(plant: Plant, gains: Gains, r: np.ndarray, open_loop: np.ndarray) -> Loo
             f = -fl
         ctrl[act] = f
         step(m, d, nstep)
-        if not k & _WARNING_MASK and any(w.number for w in warnings):
-            ticks, diverged = k + 1, True
-            break
+        if not k & _WARNING_MASK:
+            if any(w.number for w in warnings):
+                ticks, diverged = k + 1, True
+                break
+            if progress is not None and perf_counter() >= next_progress:
+                progress(_data(k + 1, False))
+                next_progress = perf_counter() + progress_every
     if not diverged and any(w.number for w in warnings):
         diverged = True
+    return _data(ticks, diverged)
 
-    as_np = lambda a, lo, hi: np.frombuffer(a, dtype=float)[lo:hi]  # noqa: E731
-    command = as_np(U, nd, nd + ticks)
-    applied = np.clip(as_np(U, 0, ticks), -fl, fl)
-    return LoopData(
-        x=as_np(X, 0, ticks),
-        v=as_np(V, 0, ticks),
-        y=as_np(Y, 0, ticks),
-        command=command,
-        applied=applied,
-        ticks=ticks,
-        diverged=diverged,
-    )
+
+def _views(X, V, Y, I, U, nd: int, fl: float):
+    """A function making LoopData of the first `ticks` ticks from the loop's buffers."""
+
+    def data(ticks: int, diverged: bool) -> LoopData:
+        as_np = lambda a, lo, hi: np.frombuffer(a, dtype=float)[lo:hi]  # noqa: E731
+        return LoopData(
+            x=as_np(X, 0, ticks),
+            v=as_np(V, 0, ticks),
+            y=as_np(Y, 0, ticks),
+            integral=as_np(I, 0, ticks),
+            command=as_np(U, nd, nd + ticks),
+            applied=np.clip(as_np(U, 0, ticks), -fl, fl),
+            ticks=ticks,
+            diverged=diverged,
+        )
+
+    return data

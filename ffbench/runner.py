@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -78,51 +78,89 @@ def gains_of(s: Scenario) -> loop.Gains:
     )
 
 
-def run(s: Scenario) -> Result:
-    """Simulate a validated scenario and measure it."""
-    plant = plant_mod.build(s)
-    sp = setpoint_mod.build(s)
-    c = s.controller
-    t = np.arange(s.n_ticks) / c.rate
+@dataclass(frozen=True)
+class _Plan:
+    """Everything open loop, computed for the whole run before it starts."""
+
+    t: np.ndarray
+    ref: setpoint_mod.Samples
+    ff_parts: dict[str, np.ndarray]
+    ff: np.ndarray
+    phase: np.ndarray
+
+
+def _plan(s: Scenario, sp: setpoint_mod.Setpoint) -> _Plan:
+    t = np.arange(s.n_ticks) / s.controller.rate
     ref = sp.sample(t)
     ahead = sp.sample(t + s.feedforward.lookahead) if s.feedforward.lookahead else ref
     ff_parts = feedforward.static_terms(ahead, s.feedforward)
-    ff = feedforward.total(ff_parts)
+    return _Plan(t, ref, ff_parts, feedforward.total(ff_parts), setpoint_mod.phases(ref).astype(float))
 
-    data = loop.run(plant, gains_of(s), ref.position, c.kp * ref.position + c.kv * ref.velocity + ff)
 
-    n = data.ticks
-    e = ref.position[:n] - data.x
+def _columns(s: Scenario, two_mass: bool, plan: _Plan, data: loop.LoopData, k0: int, k1: int) -> dict[str, np.ndarray]:
+    """The trace columns of ticks k0 .. k1-1, elementwise from the loop's data (so any slice equals the whole's)."""
+    c, ref, sl = s.controller, plan.ref, slice(k0, k1)
+    x, v = data.x[sl], data.v[sl]
+    r, rv = ref.position[sl], ref.velocity[sl]
+    e = r - x
     cols: dict[str, np.ndarray] = {
-        "t": t[:n],
-        "setpoint": ref.position[:n],
-        "setpoint_velocity": ref.velocity[:n],
-        "setpoint_acceleration": ref.acceleration[:n],
-        "setpoint_jerk": ref.jerk[:n],
-        "setpoint_snap": np.broadcast_to(ref.snap, t.shape)[:n].astype(float),
-        "position": data.x,
-        "velocity": data.v,
+        "t": plan.t[sl],
+        "setpoint": r,
+        "setpoint_velocity": rv,
+        "setpoint_acceleration": ref.acceleration[sl],
+        "setpoint_jerk": ref.jerk[sl],
+        "setpoint_snap": np.broadcast_to(ref.snap, plan.t.shape)[sl].astype(float),
+        "position": x,
+        "velocity": v,
         "error": e,
         "force_p": c.kp * e,
-        "force_i": c.ki / c.rate * np.cumsum(e),
-        "force_d": c.kv * (ref.velocity[:n] - data.v),
+        "force_i": c.ki / c.rate * data.integral[sl],
+        "force_d": c.kv * (rv - v),
     }
     cols["force_feedback"] = cols["force_p"] + cols["force_i"] + cols["force_d"]
-    cols.update({name: values[:n] for name, values in ff_parts.items()})
-    cols["force_feedforward"] = ff[:n]
-    cols["force_command"] = data.command
-    cols["force"] = data.applied
-    cols["phase"] = setpoint_mod.phases(ref)[:n].astype(float)
-    if plant.two_mass:
-        xa, xb = (data.y, data.x) if c.measure == "b" else (data.x, data.y)
-        cols.update(position_a=xa, position_b=xb, error_a=ref.position[:n] - xa, error_b=ref.position[:n] - xb)
+    cols.update({name: values[sl] for name, values in plan.ff_parts.items()})
+    cols["force_feedforward"] = plan.ff[sl]
+    cols["force_command"] = data.command[sl]
+    cols["force"] = data.applied[sl]
+    cols["phase"] = plan.phase[sl]
+    if two_mass:
+        xa, xb = (data.y[sl], x) if c.measure == "b" else (x, data.y[sl])
+        cols.update(position_a=xa, position_b=xb, error_a=r - xa, error_b=r - xb)
+    return cols
 
-    diverged_at = None
-    if data.diverged:
-        diverged_at = float(t[min(n, len(t) - 1)])
-    trace = Trace(cols, rate=c.rate, diverged_at=diverged_at)
-    resolved = s.replace(plant=plant.params)
-    return Result(scenario=resolved, trace=trace, metrics=metrics.compute(trace))
+
+#: Called during a run with each new stretch of the trace, in order (for streaming).
+OnChunk = Callable[[Trace], None]
+
+
+def run(s: Scenario, on_chunk: OnChunk | None = None) -> Result:
+    """Simulate a validated scenario and measure it.
+
+    Args:
+        s: the scenario.
+        on_chunk: if given, called during the run with consecutive pieces of
+            the trace as they are simulated (about four times a second of wall
+            time), and with the last piece at the end; the pieces together
+            equal the result's trace, sample for sample.
+    """
+    plant = plant_mod.build(s)
+    sp = setpoint_mod.build(s)
+    c = s.controller
+    plan = _plan(s, sp)
+    sent = 0
+
+    def chunk(data: loop.LoopData, diverged_at: float | None = None) -> None:
+        nonlocal sent
+        if on_chunk is not None and data.ticks > sent:
+            on_chunk(Trace(_columns(s, plant.two_mass, plan, data, sent, data.ticks), rate=c.rate, diverged_at=diverged_at))
+            sent = data.ticks
+
+    data = loop.run(plant, gains_of(s), plan.ref.position, c.kp * plan.ref.position + c.kv * plan.ref.velocity + plan.ff,
+                    progress=chunk if on_chunk else None)
+    diverged_at = float(plan.t[min(data.ticks, len(plan.t) - 1)]) if data.diverged else None
+    chunk(data, diverged_at)
+    trace = Trace(_columns(s, plant.two_mass, plan, data, 0, data.ticks), rate=c.rate, diverged_at=diverged_at)
+    return Result(scenario=s.replace(plant=plant.params), trace=trace, metrics=metrics.compute(trace))
 
 
 def load(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:
