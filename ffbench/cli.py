@@ -12,6 +12,7 @@ import math
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Sequence
 
@@ -112,6 +113,24 @@ def _load_all(files: Sequence[Path], overrides: Sequence[str]) -> list[Scenario]
 # -- commands -------------------------------------------------------------------------
 
 
+def default_rrd(scenarios: Sequence[Scenario]) -> Path:
+    """runs/<name>.rrd, or runs/<a>+<b>+....rrd for several scenarios (shortened when long)."""
+    names = [s.name for s in scenarios]
+    stem = "+".join(names)
+    if len(stem) > 100:
+        stem = f"{names[0]}+{len(names) - 1}-more"
+    return Path("runs") / f"{stem}.rrd"
+
+
+def _wait_for_interrupt(url: str) -> None:
+    print(f"serving the recording at {url} until Ctrl-C", flush=True)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     scenarios = _load_all(_scenario_files(args.scenarios), args.set)
     trace_paths: dict[str, Path] = {}
@@ -123,19 +142,50 @@ def cmd_run(args: argparse.Namespace) -> int:
             if target.exists() and not target.is_dir():
                 raise InputError("--trace", "", f"{target} is a file; with several scenarios give a directory")
             trace_paths = {s.name: target / f"{s.name}.csv" for s in scenarios}
+    rrd = None if args.no_rrd else Path(args.rrd) if args.rrd else default_rrd(scenarios)
+    if args.plot and Path(args.plot).suffix.lower() != ".png":
+        raise InputError("--plot", args.plot, "the figure is written as PNG: give a path ending in .png")
+
+    recorder = None
+    if rrd is not None or args.spawn or args.connect or args.serve:
+        from .recording import Recorder  # rerun is imported only when recording
+
+        recorder = Recorder(scenarios, path=rrd, spawn=args.spawn, connect=args.connect, serve=args.serve,
+                            grpc_port=args.grpc_port, web_port=args.web_port)
+        if recorder.web_url:
+            print(f"web viewer: {recorder.web_url}", flush=True)
     results = []
-    for s in scenarios:
-        result = runner.run(s)
-        results.append(result)
-        print(summary(result), flush=True)
-        print()
-        if s.name in trace_paths:
-            write_atomic(trace_paths[s.name], result.trace.to_csv())
-            print(f"trace: {trace_paths[s.name]}")
+    try:
+        for s in scenarios:
+            result = runner.run(s, on_chunk=recorder.stream(s.name) if recorder else None)
+            if recorder:
+                recorder.finish(result)
+            results.append(result)
+            print(summary(result), flush=True)
+            print()
+            if s.name in trace_paths:
+                write_atomic(trace_paths[s.name], result.trace.to_csv())
+                print(f"trace: {trace_paths[s.name]}")
+    except BaseException:
+        if recorder:
+            recorder.close(complete=False)
+        raise
     if args.json:
         payload = [r.to_json() for r in results]
         write_atomic(Path(args.json), json.dumps(payload[0] if len(payload) == 1 else payload, indent=2) + "\n")
         print(f"metrics: {args.json}")
+    if args.plot:
+        from . import plots
+
+        plots.save(results, Path(args.plot))
+        print(f"plot: {args.plot}")
+    if recorder:
+        recorder.close()
+        if rrd is not None:
+            print(f"recording: {rrd}   (open it with: rerun {rrd})")
+        if args.serve:
+            _wait_for_interrupt(recorder.web_url)
+            recorder.shutdown()
     return 0
 
 
@@ -180,6 +230,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
     p.add_argument("--json", metavar="PATH", help="write name, resolved scenario, metrics, divergence as JSON")
     p.add_argument("--trace", metavar="PATH", help="write the time series as CSV (a directory for several scenarios)")
+    p.add_argument("--plot", metavar="PATH.png", help="write a figure: position, error with its bound, forces (several scenarios: overlaid)")
+    rec = p.add_argument_group("rerun recording")
+    rec.add_argument("--rrd", metavar="PATH", help="where to save the recording (default runs/<name>.rrd)")
+    rec.add_argument("--no-rrd", action="store_true", help="do not save a recording")
+    rec.add_argument("--spawn", action="store_true", help="open a rerun viewer and stream to it while simulating")
+    rec.add_argument("--connect", metavar="URL", help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    rec.add_argument("--serve", action="store_true", help="serve a web viewer (for a machine without a screen); prints its URL, serves until Ctrl-C")
+    rec.add_argument("--grpc-port", type=int, default=9876, help="port of the gRPC server for --serve / --spawn (default 9876)")
+    rec.add_argument("--web-port", type=int, default=9090, help="port of the web viewer for --serve (default 9090)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("check", help="run scenarios and compare their metrics with [expect]; exit 1 on a failure")

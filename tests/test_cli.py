@@ -6,10 +6,11 @@ import csv
 import json
 import subprocess
 import sys
+import tempfile
 
 import pytest
 
-from reference import ROOT, SCENARIOS
+from reference import SCENARIOS
 
 GOOD = """
 duration = 2.0
@@ -26,8 +27,10 @@ kv = 8.0
 """
 
 
-def ffbench(*args: str, cwd=ROOT) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "ffbench", *map(str, args)], cwd=cwd, capture_output=True, text=True, timeout=300)
+def ffbench(*args: str) -> subprocess.CompletedProcess:
+    """The CLI, run in a fresh temporary directory (its default recording goes to runs/ there)."""
+    with tempfile.TemporaryDirectory() as cwd:
+        return subprocess.run([sys.executable, "-m", "ffbench", *map(str, args)], cwd=cwd, capture_output=True, text=True, timeout=300)
 
 
 def write(tmp_path, name: str, text: str):

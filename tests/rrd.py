@@ -1,0 +1,55 @@
+"""Reading a saved rerun recording back (rerun.chunk.RrdReader), for the tests."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+from rerun.chunk import RrdReader
+
+
+def scalars(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Entity path (without the leading /) -> (sim_time in seconds, values), sorted by time."""
+    parts: dict[str, list] = defaultdict(list)
+    for chunk in RrdReader(str(path)).stream():
+        if chunk.is_static or "sim_time" not in chunk.timeline_names:
+            continue
+        rb = chunk.to_record_batch()
+        if "Scalars:scalars" not in rb.schema.names:
+            continue
+        t = rb.column("sim_time").cast("int64").to_numpy() / 1e9
+        v = np.array([row[0] for row in rb.column("Scalars:scalars").to_pylist()])
+        parts[chunk.entity_path.lstrip("/")].append((t, v))
+    out = {}
+    for name, pieces in parts.items():
+        t = np.concatenate([p[0] for p in pieces])
+        v = np.concatenate([p[1] for p in pieces])
+        order = np.argsort(t, kind="stable")
+        out[name] = (t[order], v[order])
+    return out
+
+
+def entities(path: Path) -> set[str]:
+    return {c.entity_path.lstrip("/") for c in RrdReader(str(path)).stream()}
+
+
+def static_text(path: Path, entity: str) -> str:
+    for chunk in RrdReader(str(path)).stream():
+        if chunk.entity_path.lstrip("/") == entity and chunk.is_static:
+            rb = chunk.to_record_batch()
+            return rb.column("TextDocument:text").to_pylist()[0][0]
+    raise KeyError(entity)
+
+
+def blueprint_views(path: Path) -> list[tuple[str, str, str]]:
+    """(class, name, origin) of every view in the recording's default blueprint."""
+    reader = RrdReader(str(path))
+    (bp,) = reader.blueprints()
+    views = []
+    for chunk in reader.stream(store=bp):
+        rb = chunk.to_record_batch()
+        if "ViewBlueprint:class_identifier" in rb.schema.names:
+            col = lambda n: rb.column(n).to_pylist()[0][0]  # noqa: E731
+            views.append((col("ViewBlueprint:class_identifier"), col("ViewBlueprint:display_name"), col("ViewBlueprint:space_origin")))
+    return views
