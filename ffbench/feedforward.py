@@ -12,18 +12,25 @@ from .scenario import Feedforward
 from .setpoint import Samples
 
 #: The trace columns of the feedforward parts, in the order they are summed.
-PARTS = ("ff_acceleration", "ff_velocity", "ff_coulomb")
+PARTS = ("ff_acceleration", "ff_velocity", "ff_coulomb", "ff_jerk", "ff_snap", "ff_inverse")
 
 
 def static_terms(sp: Samples, ff: Feedforward) -> dict[str, np.ndarray]:
-    """The course notes' feedforward, Fff = kfa a + kfv v + kfc sign(v), part by part [N]."""
+    """Hand-set gains, Fff = kfa a + kfv v + kfc sign(v) + kfj jerk + kfs snap, part by part [N]."""
     return {
         "ff_acceleration": ff.kfa * sp.acceleration,
         "ff_velocity": ff.kfv * sp.velocity,
         "ff_coulomb": ff.kfc * np.sign(sp.velocity),
+        "ff_jerk": ff.kfj * sp.jerk,
+        "ff_snap": ff.kfs * sp.snap,
     }
+
+
+def complete(parts: dict[str, np.ndarray], n: int) -> dict[str, np.ndarray]:
+    """Every part in `PARTS`, zeros where a design has none (so traces of all modes have the same columns)."""
+    return {name: np.asarray(parts[name], dtype=float) if name in parts else np.zeros(n) for name in PARTS}
 
 
 def total(parts: dict[str, np.ndarray]) -> np.ndarray:
     """The feedforward force: the sum of its parts [N]."""
-    return np.sum([parts[name] for name in PARTS], axis=0)
+    return np.sum([parts[name] for name in PARTS if name in parts], axis=0)

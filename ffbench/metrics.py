@@ -7,6 +7,8 @@ a sliding mass) is None.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .trace import PHASES, Trace
@@ -27,6 +29,10 @@ METRICS: dict[str, tuple[str, str]] = {
     "max_abs_error_b": ("m", "two_mass: maximum abs(r - x_b) (the load)"),
     "rms_error_b": ("m", "two_mass: root mean square of r - x_b"),
     "final_error_b": ("m", "two_mass: abs(r - x_b) at the last tick"),
+    "residual_vibration": ("m", "peak-to-peak of the load's position (B for two_mass) from the end of the setpoint's motion to the end of the run"),
+    "settling_time": ("s", "time from the end of the setpoint's motion until the load stays within analysis.settle_band of the setpoint (inf: not within the run)"),
+    "move_time": ("s", "from the start to the end of the setpoint's motion"),
+    "shaper_duration": ("s", "the shaper's move-time penalty: the time of its last impulse (0 without a shaper)"),
     **{name: ("m", f"maximum abs(r - x) while the setpoint is {name[len('max_abs_error_'):].replace('_', ' ')}")
        for name in _PHASE_METRICS},
 }
@@ -54,8 +60,38 @@ def _overshoot(r: np.ndarray, x: np.ndarray) -> float | None:
     return float(max(0.0, np.max(direction * (x[last:] - r[last:]))))
 
 
-def compute(trace: Trace) -> dict[str, float | None]:
-    """All metrics of a trace (see `METRICS`)."""
+def _motion_window(phase: np.ndarray) -> tuple[int, int] | None:
+    """First moving tick and the first tick of the final rest, or None if the setpoint never comes to rest."""
+    moving = np.flatnonzero(phase != 0)
+    if not len(moving) or moving[-1] + 1 >= len(phase):
+        return None
+    return int(moving[0]), int(moving[-1]) + 1
+
+
+def _vibration(trace: Trace, settle_band: float) -> dict[str, float | None]:
+    window = _motion_window(trace["phase"]) if len(trace) else None
+    if window is None:
+        return {"residual_vibration": None, "settling_time": None, "move_time": None}
+    first, end = window
+    t = trace.t
+    load = trace["position_b"] if "position_b" in trace else trace["position"]
+    after = load[end:]
+    outside = np.flatnonzero(np.abs(trace["setpoint"][end:] - after) > settle_band)
+    if not len(outside):
+        settle = 0.0
+    elif outside[-1] + 1 < len(after):
+        settle = float(t[end + outside[-1] + 1] - t[end])
+    else:
+        settle = math.inf
+    return {
+        "residual_vibration": float(np.ptp(after)),
+        "settling_time": settle,
+        "move_time": float(t[end] - t[first]),
+    }
+
+
+def compute(trace: Trace, settle_band: float = 1e-3) -> dict[str, float | None]:
+    """All metrics of a trace (see `METRICS`); `shaper_duration` is the runner's, from the scenario."""
     e = trace["error"]
     out: dict[str, float | None] = {
         "max_abs_error": _max_abs(e),
@@ -72,6 +108,8 @@ def compute(trace: Trace) -> dict[str, float | None]:
     out["max_abs_error_b"] = _max_abs(trace["error_b"]) if two else None
     out["rms_error_b"] = _rms(trace["error_b"]) if two else None
     out["final_error_b"] = _final(trace["error_b"]) if two else None
+    out.update(_vibration(trace, settle_band))
+    out["shaper_duration"] = None
     phase = trace["phase"]
     for code, name in enumerate(_PHASE_METRICS):
         out[name] = _max_abs(e[phase == code])

@@ -9,7 +9,8 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from . import feedforward, loop, metrics, plant as plant_mod, scenario as scenario_mod, setpoint as setpoint_mod
+from . import feedforward, inverse, linear, loop, metrics, plant as plant_mod, scenario as scenario_mod, setpoint as setpoint_mod, shaper as shaper_mod
+from .errors import InputError
 from .scenario import Scenario
 from .trace import Trace
 
@@ -83,39 +84,71 @@ class _Plan:
     """Everything open loop, computed for the whole run before it starts."""
 
     t: np.ndarray
-    ref: setpoint_mod.Samples
+    ref: setpoint_mod.Samples  # the setpoint (after the shaper)
+    reference: np.ndarray  # what the feedback compares the measured mass with
+    reference_velocity: np.ndarray
     ff_parts: dict[str, np.ndarray]
     ff: np.ndarray
     phase: np.ndarray
+    shaper: shaper_mod.Impulses | None
 
 
-def _plan(s: Scenario, sp: setpoint_mod.Setpoint) -> _Plan:
+def shaped(s: Scenario, plant: plant_mod.Plant, sp: setpoint_mod.Setpoint) -> tuple[setpoint_mod.Setpoint, shaper_mod.Impulses | None]:
+    """The setpoint after the scenario's shaper; frequency and damping default to the closed loop's least damped mode."""
+    sh = s.shaper
+    if sh.kind == "none":
+        return sp, None
+    frequency, damping = sh.frequency, sh.damping
+    if frequency is None or damping is None:
+        mode = linear.least_damped_oscillatory(linear.closed_loop_modes(plant, s))
+        if mode is None:
+            raise InputError(s.source, "shaper.frequency", "the closed loop has no oscillatory mode to shape for: give frequency and damping")
+        frequency = mode.frequency if frequency is None else frequency
+        damping = mode.damping if damping is None else damping
+    if damping >= 1:
+        raise InputError(s.source, "shaper.damping", f"must be < 1 for a shaper (got {damping:g})")
+    imp = shaper_mod.impulses(sh.kind, frequency, damping, sh.tolerance)
+    return shaper_mod.Shaped(sp, imp), imp
+
+
+def _plan(s: Scenario, plant: plant_mod.Plant) -> _Plan:
+    sp, imp = shaped(s, plant, setpoint_mod.build(s))
     t = np.arange(s.n_ticks) / s.controller.rate
     ref = sp.sample(t)
-    ahead = sp.sample(t + s.feedforward.lookahead) if s.feedforward.lookahead else ref
-    ff_parts = feedforward.static_terms(ahead, s.feedforward)
-    return _Plan(t, ref, ff_parts, feedforward.total(ff_parts), setpoint_mod.phases(ref).astype(float))
+    ff = s.feedforward
+    ahead = ff.lookahead + (0.5 / s.controller.rate if ff.hold_compensation else 0.0)
+    if ff.mode == "gains":
+        design = inverse.Design(feedforward.static_terms(sp.sample(t + ahead) if ahead else ref, ff), ref.position, ref.velocity)
+    elif ff.mode == "model":
+        design = inverse.continuous(s, plant.params, plant.two_mass, sp, t, ahead)
+    else:
+        design, _ = inverse.sampled(s, plant.params, plant.two_mass, sp, t)
+    parts = feedforward.complete(design.parts, len(t))
+    return _Plan(t, ref, design.reference, design.reference_velocity, parts, feedforward.total(parts),
+                 setpoint_mod.phases(ref).astype(float), imp)
 
 
 def _columns(s: Scenario, two_mass: bool, plan: _Plan, data: loop.LoopData, k0: int, k1: int) -> dict[str, np.ndarray]:
     """The trace columns of ticks k0 .. k1-1, elementwise from the loop's data (so any slice equals the whole's)."""
     c, ref, sl = s.controller, plan.ref, slice(k0, k1)
     x, v = data.x[sl], data.v[sl]
-    r, rv = ref.position[sl], ref.velocity[sl]
-    e = r - x
+    r = ref.position[sl]
+    ex = plan.reference[sl] - x
     cols: dict[str, np.ndarray] = {
         "t": plan.t[sl],
         "setpoint": r,
-        "setpoint_velocity": rv,
+        "setpoint_velocity": ref.velocity[sl],
         "setpoint_acceleration": ref.acceleration[sl],
         "setpoint_jerk": ref.jerk[sl],
         "setpoint_snap": np.broadcast_to(ref.snap, plan.t.shape)[sl].astype(float),
+        "reference": plan.reference[sl],
+        "reference_velocity": plan.reference_velocity[sl],
         "position": x,
         "velocity": v,
-        "error": e,
-        "force_p": c.kp * e,
+        "error": r - x,
+        "force_p": c.kp * ex,
         "force_i": c.ki / c.rate * data.integral[sl],
-        "force_d": c.kv * (rv - v),
+        "force_d": c.kv * (plan.reference_velocity[sl] - v),
     }
     cols["force_feedback"] = cols["force_p"] + cols["force_i"] + cols["force_d"]
     cols.update({name: values[sl] for name, values in plan.ff_parts.items()})
@@ -144,9 +177,8 @@ def run(s: Scenario, on_chunk: OnChunk | None = None) -> Result:
             equal the result's trace, sample for sample.
     """
     plant = plant_mod.build(s)
-    sp = setpoint_mod.build(s)
     c = s.controller
-    plan = _plan(s, sp)
+    plan = _plan(s, plant)
     sent = 0
 
     def chunk(data: loop.LoopData, diverged_at: float | None = None) -> None:
@@ -155,12 +187,14 @@ def run(s: Scenario, on_chunk: OnChunk | None = None) -> Result:
             on_chunk(Trace(_columns(s, plant.two_mass, plan, data, sent, data.ticks), rate=c.rate, diverged_at=diverged_at))
             sent = data.ticks
 
-    data = loop.run(plant, gains_of(s), plan.ref.position, c.kp * plan.ref.position + c.kv * plan.ref.velocity + plan.ff,
-                    progress=chunk if on_chunk else None)
+    open_loop = c.kp * plan.reference + c.kv * plan.reference_velocity + plan.ff
+    data = loop.run(plant, gains_of(s), plan.reference, open_loop, progress=chunk if on_chunk else None)
     diverged_at = float(plan.t[min(data.ticks, len(plan.t) - 1)]) if data.diverged else None
     chunk(data, diverged_at)
     trace = Trace(_columns(s, plant.two_mass, plan, data, 0, data.ticks), rate=c.rate, diverged_at=diverged_at)
-    return Result(scenario=s.replace(plant=plant.params), trace=trace, metrics=metrics.compute(trace))
+    measured = metrics.compute(trace, settle_band=s.analysis.settle_band)
+    measured["shaper_duration"] = plan.shaper.duration if plan.shaper else (0.0 if s.shaper.kind == "none" else None)
+    return Result(scenario=s.replace(plant=plant.params), trace=trace, metrics=measured)
 
 
 def load(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:

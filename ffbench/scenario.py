@@ -110,11 +110,12 @@ class Trajectory:
     """The setpoint: a point-to-point move of order 0-3, or a cosine path."""
 
     kind: str = param("point_to_point", str, doc='"point_to_point" or "cosine"', check=_one_of("point_to_point", "cosine"))
-    order: int = param(2, int, doc="0 step, 1 velocity-limited, 2 acceleration-limited, 3 jerk-limited", check=_one_of(0, 1, 2, 3))
+    order: int = param(2, int, doc="0 step, 1 velocity-limited, 2 acceleration-limited, 3 jerk-limited, 4 snap-limited", check=_one_of(0, 1, 2, 3, 4))
     distance: float = param(1.0, float, "m", "signed length of the move", _finite)
     max_velocity: float = param(0.2, float, "m/s", "velocity limit (order >= 1)", _positive_finite)
     max_acceleration: float = param(0.05, float, "m/s^2", "acceleration limit (order >= 2)", _positive_finite)
-    max_jerk: float = param(0.05, float, "m/s^3", "jerk limit (order 3)", _positive_finite)
+    max_jerk: float = param(0.05, float, "m/s^3", "jerk limit (order >= 3)", _positive_finite)
+    max_snap: float = param(0.05, float, "m/s^4", "snap limit (order 4)", _positive_finite)
     start: float = param(0.0, float, "s", "time at rest before the move (or before the cosine starts)", _nonnegative_finite)
     back_and_forth: bool = param(False, bool, doc="move, pause, then move back to the start")
     pause: float = param(0.5, float, "s", "pause between the two moves of back_and_forth", _nonnegative_finite)
@@ -135,14 +136,52 @@ class Controller:
     measure: str = param("a", str, doc='two_mass: the mass whose position is fed back, "a" or "b"', check=_one_of("a", "b"))
 
 
+MODEL_PARAMETERS = ("mass", "viscous", "coulomb", "mass_a", "mass_b", "stiffness", "damping")
+
+
+def _model_error(value: Any) -> str | None:
+    if isinstance(value, dict):
+        for key, v in value.items():
+            if key not in MODEL_PARAMETERS:
+                return f"unknown plant parameter {key!r}{_suggest(key, MODEL_PARAMETERS)}; one of {', '.join(MODEL_PARAMETERS)}"
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not -1 < v < math.inf:
+                return f"{key}: expected a relative error > -1, got {v!r}"
+        return None
+    return None if -1 < value < math.inf else "must be a relative error > -1 (0.05 for +5 %)"
+
+
 @dataclass(frozen=True)
 class Feedforward:
-    """Feedforward force Fff = kfa a + kfv v + kfc sign(v), on the setpoint at t + lookahead."""
+    """Feedforward: hand-set gains (mode "gains"), the plant inverse ("model") or its sampled inverse ("sampled")."""
 
+    mode: str = param("gains", str, doc='"gains": kfa a + kfv v + kfc sign(v) + kfj jerk + kfs snap; "model": the continuous plant inverse from the plant parameters; "sampled": the exact inverse of the ZOH-sampled loop, ZPETC for zeros it cannot invert', check=_one_of("gains", "model", "sampled"))
     kfa: float = param(0.0, float, "N s^2/m", "acceleration term (the mass)", _finite)
     kfv: float = param(0.0, float, "N s/m", "viscous term", _finite)
     kfc: float = param(0.0, float, "N", "Coulomb term, kfc sign(setpoint velocity)", _finite)
-    lookahead: float = param(0.0, float, "s", "feedforward evaluated on the setpoint at t + lookahead", _nonnegative_finite)
+    kfj: float = param(0.0, float, "N s^3/m", "jerk term", _finite)
+    kfs: float = param(0.0, float, "N s^4/m", "snap term", _finite)
+    lookahead: float = param(0.0, float, "s", "feedforward evaluated on the setpoint at t + lookahead (gains, model)", _nonnegative_finite)
+    hold_compensation: bool = param(False, bool, doc="add half a control period to the lookahead: the zero-order hold's average delay (gains, model)")
+    target: str = param("b", str, doc='two_mass, model and sampled modes: the mass that must follow the setpoint, "a" or "b" (the load)', check=_one_of("a", "b"))
+    model_error: Any = param(0.0, float, "", "model and sampled modes: design from plant parameters scaled by (1 + error); a number, or a table per parameter ({mass_b = 0.1})", _model_error)
+    zpetc_margin: float = param(0.1, float, "", "sampled mode: a zero outside the unit circle, or on the left half-plane within this margin of it, is not inverted but handled by ZPETC", _nonnegative_finite)
+
+
+@dataclass(frozen=True)
+class Shaper:
+    """Command shaping: the reference and its derivatives convolved with a shaper's impulses."""
+
+    kind: str = param("none", str, doc='"none", "zv", "zvd", "mzv", "ei" or "2hump_ei"', check=_one_of("none", "zv", "zvd", "mzv", "ei", "2hump_ei"))
+    frequency: float | None = param(None, float, "Hz", "natural frequency of the mode to cancel (default: the least damped oscillatory mode of the closed loop, as `ffbench modes` reports it)", _positive_finite, True)
+    damping: float | None = param(None, float, "", "damping ratio of that mode (default: the closed loop's, as with frequency)", _nonnegative_finite, True)
+    tolerance: float = param(0.05, float, "", "ei: the vibration allowed at the design frequency (0.05: 5 %)", _positive_finite)
+
+
+@dataclass(frozen=True)
+class Analysis:
+    """Settings of the metrics."""
+
+    settle_band: float = param(1e-3, float, "m", "settling_time: the band around the final setpoint the load must stay in", _positive_finite)
 
 
 SECTIONS: dict[str, type] = {
@@ -151,6 +190,8 @@ SECTIONS: dict[str, type] = {
     "trajectory": Trajectory,
     "controller": Controller,
     "feedforward": Feedforward,
+    "shaper": Shaper,
+    "analysis": Analysis,
 }
 TOP_LEVEL = ("name", "description", "duration")
 
@@ -175,6 +216,8 @@ class Scenario:
     trajectory: Trajectory = Trajectory()
     controller: Controller = Controller()
     feedforward: Feedforward = Feedforward()
+    shaper: Shaper = Shaper()
+    analysis: Analysis = Analysis()
     expect: Mapping[str, float] = field(default_factory=dict)
     source: str = "<dict>"
 
@@ -226,7 +269,10 @@ def _suggest(name: str, candidates: Sequence[str]) -> str:
 
 def _coerce(source: str, key: str, value: Any, f: dataclasses.Field) -> Any:
     kind = f.metadata["kind"]
-    if kind is float:
+    if f.name == "model_error" and isinstance(value, dict):
+        ok = True
+        value = {k: float(v) if isinstance(v, int) and not isinstance(v, bool) else v for k, v in value.items()}
+    elif kind is float:
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
         value = float(value) if ok else value
     elif kind is int:
@@ -321,6 +367,14 @@ def _check_consistency(s: Scenario) -> None:
         )
     if s.duration * s.controller.rate < 1:
         raise InputError(src, "duration", f"{s.duration:g} s is shorter than one control period")
+    ff = s.feedforward
+    if ff.mode != "gains":
+        for key in ("kfa", "kfv", "kfc", "kfj", "kfs"):
+            if getattr(ff, key) != 0.0:
+                raise InputError(src, f"feedforward.{key}", f"set, but mode = {ff.mode!r} derives the feedforward from the plant; use mode = \"gains\" for hand-set gains")
+    if ff.mode == "sampled" and (ff.lookahead or ff.hold_compensation):
+        raise InputError(src, "feedforward.lookahead" if ff.lookahead else "feedforward.hold_compensation",
+                         "not used in mode = \"sampled\": its look-ahead is the delay plus what ZPETC needs, taken from the known setpoint")
 
 
 def from_dict(raw: Mapping[str, Any], source: str = "<dict>", default_name: str = "scenario") -> Scenario:

@@ -3,12 +3,15 @@
 Point-to-point moves are piecewise polynomials with a constant highest
 derivative per segment (`Piecewise`): orders 2 and 3 take their segments from
 ruckig's offline profile (exact jerk per phase), order 1 is a constant-velocity
-ramp, order 0 a step. A cosine path is analytic (`Cosine`). Both sample
+ramp, order 0 a step, order 4 the jerk-limited profile smoothed by a moving
+average (`smooth`, exact: constant snap per segment). A cosine path is
+analytic (`Cosine`). Both sample
 vectorised at any times, so the feedforward can look ahead between ticks.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Protocol
@@ -68,8 +71,52 @@ class Piecewise:
             velocity=v + h * (a + h * (j / 2 + h * s / 6)),
             acceleration=a + h * (j + h * s / 2),
             jerk=j + h * s,
-            snap=s,
+            snap=s + 0.0 * h,
         )
+
+    def integral(self, t: np.ndarray) -> np.ndarray:
+        """The antiderivative of the position (from the first breakpoint) [m s]."""
+        t = np.asarray(t, dtype=float)
+        widths = np.diff(self.t0)
+        p, v, a, j, s = (self.state[:-1, n] for n in range(5))
+        w = widths
+        full = w * (p + w * (v / 2 + w * (a / 6 + w * (j / 24 + w * s / 120))))
+        cum = np.concatenate([[0.0], np.cumsum(full)])
+        i = np.clip(np.searchsorted(self.t0, t, side="right") - 1, 0, len(self.t0) - 1)
+        h = np.maximum(t - self.t0[i], 0.0)
+        p, v, a, j, s = (self.state[i, n] for n in range(5))
+        return cum[i] + h * (p + h * (v / 2 + h * (a / 6 + h * (j / 24 + h * s / 120))))
+
+
+def smooth(base: Piecewise, window: float) -> Piecewise:
+    """The moving average of `base` over `window` seconds, exactly: it gains one order.
+
+    s(t) = (1/T) int_(t-T)^t p, so s^(n) = (p^(n-1)(t) - p^(n-1)(t-T)) / T: a
+    constant-jerk profile becomes one with constant snap between the
+    breakpoints of the original and those shifted by T.
+    """
+    T = window
+
+    def on_breakpoints(times: np.ndarray) -> np.ndarray:
+        # t0 + T - T may land a rounding error before t0, in the previous phase: put it back on t0.
+        i = np.clip(np.searchsorted(base.t0, times), 0, len(base.t0) - 1)
+        for j in (i, np.maximum(i - 1, 0)):
+            close = np.abs(times - base.t0[j]) <= 1e-9 * max(1.0, T)
+            times = np.where(close, base.t0[j], times)
+        return times
+
+    knots = np.unique(np.concatenate([base.t0, base.t0 + T]))
+    now, before = base.sample(on_breakpoints(knots)), base.sample(on_breakpoints(knots - T))
+    state = np.column_stack(
+        [
+            (base.integral(knots) - base.integral(knots - T)) / T,
+            (now.position - before.position) / T,
+            (now.velocity - before.velocity) / T,
+            (now.acceleration - before.acceleration) / T,
+            (now.jerk - before.jerk) / T,
+        ]
+    )
+    return Piecewise(t0=knots, state=state, end=base.end + T)
 
 
 @dataclass(frozen=True)
@@ -136,7 +183,20 @@ def _single_move(tr: Trajectory, source: str) -> tuple[list[float], list[list[fl
 
 
 def point_to_point(tr: Trajectory, source: str = "<dict>") -> Piecewise:
-    """The move of `tr` (order 0-3), optionally there and back with a pause."""
+    """The move of `tr` (order 0-4), optionally there and back with a pause.
+
+    Order 4 is the order-3 (jerk-limited) move smoothed by a moving average of
+    T = max_jerk / max_snap, which keeps velocity, acceleration and jerk within
+    their limits and bounds the snap by max_jerk / T = max_snap, unless the
+    jerk reverses within T; then T is doubled, which bounds it again.
+    """
+    if tr.order == 4:
+        base = point_to_point(dataclasses.replace(tr, order=3), source)
+        window = tr.max_jerk / tr.max_snap
+        sm = smooth(base, window)
+        if np.max(np.abs(sm.state[:, 4])) > tr.max_snap * (1 + 1e-9):
+            sm = smooth(base, 2 * window)
+        return sm
     times, states = _single_move(tr, source)
     move_time = times[-1]
     t0 = [tr.start + t for t in times]

@@ -30,10 +30,10 @@ def test_matches_ruckig_at_time(order, jerk):
     np.testing.assert_allclose(s.acceleration, a, atol=1e-12 if order == 3 else 0.06, err_msg="acceleration vs ruckig")
 
 
-@pytest.mark.parametrize("order", [1, 2, 3])
+@pytest.mark.parametrize("order", [1, 2, 3, 4])
 @pytest.mark.parametrize("distance", [1.0, -0.4])
 def test_limits_and_end_state(order, distance):
-    lim = dict(max_velocity=0.2, max_acceleration=0.05, max_jerk=0.04)
+    lim = dict(max_velocity=0.2, max_acceleration=0.05, max_jerk=0.04, max_snap=0.03)
     sp = move(order=order, distance=distance, start=1.0, **lim)
     s = sp.sample(T)
     tol = 1 + 1e-9
@@ -42,22 +42,46 @@ def test_limits_and_end_state(order, distance):
         assert np.max(np.abs(s.acceleration)) <= lim["max_acceleration"] * tol
     if order >= 3:
         assert np.max(np.abs(s.jerk)) <= lim["max_jerk"] * tol
+    if order >= 4:
+        assert np.max(np.abs(s.snap)) <= lim["max_snap"] * tol
     assert np.all(s.position[T < 1.0] == 0.0)
     assert s.position[-1] == pytest.approx(distance, abs=1e-12)
     assert s.velocity[-1] == 0.0 and s.acceleration[-1] == 0.0
     assert np.all(np.sign(s.velocity[s.velocity != 0]) == np.sign(distance))
 
 
-@pytest.mark.parametrize("order", [1, 2, 3])
-def test_derivatives_are_consistent(order):
-    """Position is the integral of velocity, velocity of acceleration, acceleration of jerk."""
-    s = move(order=order, distance=1.0, max_velocity=0.2, max_acceleration=0.05, max_jerk=0.04, start=1.0).sample(T)
+@pytest.mark.parametrize(
+    "order, limits",
+    [(1, {}), (2, {}), (3, {}), (4, {}), (4, dict(max_velocity=0.5, max_acceleration=0.5, max_jerk=2.0, max_snap=10.0, start=0.5))],
+)
+def test_derivatives_are_consistent(order, limits):
+    """Position is the integral of velocity, velocity of acceleration, ..., jerk of snap."""
+    kw = dict(max_velocity=0.2, max_acceleration=0.05, max_jerk=0.04, max_snap=0.1, start=1.0) | limits
+    s = move(order=order, distance=1.0, **kw).sample(T)
     dt = T[1] - T[0]
-    pairs = [("position", "velocity"), ("velocity", "acceleration"), ("acceleration", "jerk")][: order]
+    pairs = [("position", "velocity"), ("velocity", "acceleration"), ("acceleration", "jerk"), ("jerk", "snap")][: order]
     for f, df in pairs:
         integral = np.concatenate([[0.0], np.cumsum((getattr(s, df)[1:] + getattr(s, df)[:-1]) / 2 * dt)])
         scale = np.max(np.abs(getattr(s, f))) or 1.0
-        assert np.max(np.abs(getattr(s, f) - getattr(s, f)[0] - integral)) < 1e-3 * scale, f"{f} vs integral of {df}"
+        tol = 1e-3 * scale
+        if df == "snap":
+            # The snap jumps between grid points: the trapezoidal rule is off by up to jump * dt / 2 there.
+            tol += dt * np.max(np.abs(s.snap))
+        assert np.max(np.abs(getattr(s, f) - getattr(s, f)[0] - integral)) < tol, f"{f} vs integral of {df}"
+
+
+def test_order4_is_the_moving_average_of_order3():
+    """Snap-limited = the jerk-limited move averaged over T = max_jerk / max_snap (numerical reference)."""
+    kw = dict(distance=1.0, max_velocity=0.5, max_acceleration=0.5, max_jerk=2.0, start=0.5)
+    base = move(order=3, **kw).sample(T)
+    s4 = move(order=4, max_snap=10.0, **kw)
+    dt = T[1] - T[0]
+    W = round(0.2 / dt)
+    # The average over [t - T, t] by the trapezoidal rule.
+    cum = np.concatenate([[0.0], np.cumsum((base.position[1:] + base.position[:-1]) / 2 * dt)])
+    avg = (cum[W:] - cum[:-W]) / 0.2
+    np.testing.assert_allclose(s4.sample(T[W:]).position, avg, atol=1e-7)
+    assert s4.end == pytest.approx(move(order=3, **kw).end + 0.2)
 
 
 def test_step_and_back_and_forth():

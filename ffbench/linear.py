@@ -1,0 +1,133 @@
+"""Linear analysis: the plant's modes from MuJoCo's linearisation, and the poles of the sampled loop.
+
+The plant is linearised by MuJoCo itself (`mujoco.mjd_transitionFD`, finite
+differences of one physics step) with Coulomb friction removed, which is not
+linear. One control period is that step map applied `steps_per_tick` times
+with the force held: the sampled plant as the loop sees it, integrator
+included. Closing the loop adds the delay line and the integral state.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from .plant import Plant
+from .scenario import Scenario
+
+
+@dataclass(frozen=True)
+class Mode:
+    """One eigenvalue, as a continuous-time pole.
+
+    Attributes:
+        s: the pole [1/s].
+        frequency: natural frequency |s| / (2 pi) [Hz].
+        damping: damping ratio -Re(s) / |s| (1 for a real pole; 0 for a pole at 0).
+        z: the discrete pole of the sampled loop (None for plant modes).
+    """
+
+    s: complex
+    frequency: float
+    damping: float
+    z: complex | None = None
+
+    @property
+    def oscillatory(self) -> bool:
+        return abs(self.s.imag) > 1e-9 * max(1.0, abs(self.s))
+
+
+def _mode(s: complex, z: complex | None = None) -> Mode:
+    mag = abs(s)
+    return Mode(s=s, frequency=mag / (2 * math.pi), damping=(-s.real / mag) if mag > 1e-12 else 0.0, z=z)
+
+
+def step_matrices(plant: Plant) -> tuple[np.ndarray, np.ndarray]:
+    """A, B of one physics step about rest, friction removed: dx+ = A dx + B du, x = (q, v)."""
+    m = copy.copy(plant.model)
+    m.dof_frictionloss[:] = 0.0
+    m.opt.noslip_iterations = 0
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    nx = 2 * m.nv + m.na
+    A = np.zeros((nx, nx))
+    B = np.zeros((nx, m.nu))
+    mujoco.mjd_transitionFD(m, d, 1e-6, True, A, B, None, None)
+    return A, B
+
+
+def tick_matrices(plant: Plant, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """The map over one control period of `steps` physics steps with the force held."""
+    A, B = step_matrices(plant)
+    Phi = np.linalg.matrix_power(A, steps)
+    Gam = sum(np.linalg.matrix_power(A, i) for i in range(steps)) @ B
+    return Phi, Gam
+
+
+def plant_modes(plant: Plant) -> list[Mode]:
+    """The plant's poles (friction removed), from MuJoCo's linearisation of one physics step."""
+    A, _ = step_matrices(plant)
+    dt = plant.model.opt.timestep
+    return sorted((_mode(complex(np.log(complex(z)) / dt)) for z in np.linalg.eigvals(A)), key=lambda md: md.frequency)
+
+
+def closed_loop_matrix(plant: Plant, s: Scenario) -> np.ndarray:
+    """The sampled closed loop, state (x, u_(k-1) .. u_(k-n), I_(k-1)), for zero setpoint.
+
+    u_k = -kp y_k - kv y'_k + (ki / rate) I_k, I_k = I_(k-1) - y_k, and the
+    force applied over period k is u_(k-n), n the delay in ticks.
+    """
+    c = s.controller
+    Phi, Gam = tick_matrices(plant, s.steps_per_tick)
+    nv = plant.model.nv
+    nx = Phi.shape[0]
+    iq, iv = (plant.qpos_b, plant.qvel_b) if c.measure == "b" else (plant.qpos_a, plant.qvel_a)
+    C = np.zeros(nx)
+    C[iq] = 1.0
+    Cv = np.zeros(nx)
+    Cv[nv + iv] = 1.0
+    kidt = c.ki / c.rate
+    Kx = -(c.kp + kidt) * C - c.kv * Cv  # u_k = Kx x_k + kidt I_(k-1)
+    nd = s.delay_ticks
+    n = nx + nd + 1
+    M = np.zeros((n, n))
+    ii = nx + nd  # index of I_(k-1)
+    g = Gam[:, 0]
+    if nd == 0:
+        M[:nx, :nx] = Phi + np.outer(g, Kx)
+        M[:nx, ii] = g * kidt
+    else:
+        M[:nx, :nx] = Phi
+        M[:nx, nx + nd - 1] = g  # the oldest command is applied
+        M[nx, :nx] = Kx  # u_k enters the line
+        M[nx, ii] = kidt
+        for j in range(1, nd):
+            M[nx + j, nx + j - 1] = 1.0
+    M[ii, :nx] = -C
+    M[ii, ii] = 1.0
+    if c.ki == 0:  # no integral state: drop it (a pole at 1 that the loop does not have)
+        keep = [i for i in range(n) if i != ii]
+        M = M[np.ix_(keep, keep)]
+    return M
+
+
+def closed_loop_modes(plant: Plant, s: Scenario) -> list[Mode]:
+    """Poles of the sampled closed loop, largest |z| first."""
+    rate = s.controller.rate
+    zs = np.linalg.eigvals(closed_loop_matrix(plant, s))
+    modes = []
+    for z in zs:
+        z = complex(z)
+        sc = complex(np.log(z) * rate) if abs(z) > 1e-300 else complex(-math.inf)
+        modes.append(_mode(sc, z) if math.isfinite(sc.real) else Mode(s=sc, frequency=math.inf, damping=1.0, z=z))
+    return sorted(modes, key=lambda md: -abs(md.z))
+
+
+def least_damped_oscillatory(modes: list[Mode]) -> Mode | None:
+    """The oscillatory mode with the smallest damping ratio (below the Nyquist frequency)."""
+    osc = [md for md in modes if md.oscillatory and math.isfinite(md.frequency) and (md.z is None or abs(np.angle(md.z)) < math.pi - 1e-6)]
+    return min(osc, key=lambda md: md.damping) if osc else None
