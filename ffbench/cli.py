@@ -211,6 +211,36 @@ def cmd_check(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def cmd_modes(args: argparse.Namespace) -> int:
+    from . import linear, plant as plant_mod
+
+    (path,) = _scenario_files([args.scenario])
+    s = runner.load(path, args.set)
+    plant = plant_mod.build(s)
+    c = s.controller
+    pm = linear.plant_modes(plant)
+    cl = linear.closed_loop_modes(plant, s)
+    rho = max(abs(m.z) for m in cl)
+    stable = rho <= 1 + 1e-9
+    least = linear.least_damped_oscillatory(cl)
+    print(f"== {s.name}: plant {s.plant.model}, friction removed (MuJoCo's linearisation of one physics step)")
+    rows = [[f"{m.frequency:.4g}", f"{m.damping:.4g}", f"{m.s.real:.4g} {m.s.imag:+.4g}j"] for m in pm]
+    print(_table(rows, ["f [Hz]", "damping", "pole s [1/s]"]))
+    print(f"\nclosed loop, sampled at {c.rate:g} Hz, delay {s.delay_ticks} ticks, kp {c.kp:g}, kv {c.kv:g}, ki {c.ki:g}")
+    rows = [[f"{abs(m.z):.6g}", f"{m.frequency:.4g}", f"{m.damping:.4g}", "UNSTABLE" if abs(m.z) > 1 + 1e-9 else ""] for m in cl]
+    print(_table(rows, ["|z|", "f [Hz]", "damping", ""]))
+    verdict = "stable" if stable else "UNSTABLE"
+    print(f"\n{verdict}: largest discrete pole magnitude {rho:.6g}")
+    if least is not None:
+        print(f"least damped oscillatory closed-loop mode (the shaper's default): {least.frequency:.6g} Hz, damping {least.damping:.6g}")
+    if args.json:
+        as_json = lambda ms: [{"frequency": m.frequency, "damping": m.damping, "s": [m.s.real, m.s.imag], **({"z": [m.z.real, m.z.imag], "abs_z": abs(m.z)} if m.z is not None else {})} for m in ms]  # noqa: E731
+        data = {"name": s.name, "plant_modes": as_json(pm), "closed_loop": as_json(cl), "max_abs_z": rho, "stable": stable,
+                "least_damped": None if least is None else {"frequency": least.frequency, "damping": least.damping}}
+        write_atomic(Path(args.json), json.dumps(runner._json_safe(data), indent=2) + "\n")
+    return 0
+
+
 def cmd_list(args: argparse.Namespace) -> int:
     rows = []
     for f in _scenario_files([args.dir or str(SCENARIOS_DIR)]):
@@ -246,6 +276,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
     p.add_argument("-q", "--quiet", action="store_true", help="no notes about scenarios without bounds")
     p.set_defaults(func=cmd_check)
+
+    p = sub.add_parser("modes", help="natural frequencies of the plant and the poles of the sampled closed loop")
+    p.add_argument("scenario", metavar="SCENARIO")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
+    p.add_argument("--json", metavar="PATH", help="write the modes and poles as JSON")
+    p.set_defaults(func=cmd_modes)
 
     p = sub.add_parser("list", help="list the shipped scenarios with their descriptions")
     p.add_argument("--dir", help="another directory of scenarios")

@@ -48,6 +48,7 @@ class Series:
 
 SERIES: tuple[Series, ...] = (
     Series("setpoint", "signals/position/setpoint", "setpoint", (140, 140, 140)),
+    Series("reference", "signals/position/reference", "feedback reference", (188, 189, 34)),
     Series("position", "signals/position/measured", "measured", (31, 119, 180)),
     Series("position_a", "signals/position/a", "mass A", (23, 190, 207)),
     Series("position_b", "signals/position/b", "mass B (load)", (255, 127, 14)),
@@ -61,6 +62,9 @@ SERIES: tuple[Series, ...] = (
     Series("ff_acceleration", "signals/force/ff/acceleration", "ff acceleration", (23, 190, 207)),
     Series("ff_velocity", "signals/force/ff/velocity", "ff velocity", (188, 189, 34)),
     Series("ff_coulomb", "signals/force/ff/coulomb", "ff Coulomb", (140, 86, 75)),
+    Series("ff_jerk", "signals/force/ff/jerk", "ff jerk", (247, 182, 210)),
+    Series("ff_snap", "signals/force/ff/snap", "ff snap", (199, 199, 199)),
+    Series("ff_inverse", "signals/force/ff/inverse", "ff sampled inverse", (31, 119, 180)),
     Series("force_p", "signals/force/fb/p", "fb P", (227, 119, 194)),
     Series("force_i", "signals/force/fb/i", "fb I", (127, 127, 127)),
     Series("force_d", "signals/force/fb/d", "fb D", (255, 187, 120)),

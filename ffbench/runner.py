@@ -105,8 +105,9 @@ def shaped(s: Scenario, plant: plant_mod.Plant, sp: setpoint_mod.Setpoint) -> tu
             raise InputError(s.source, "shaper.frequency", "the closed loop has no oscillatory mode to shape for: give frequency and damping")
         frequency = mode.frequency if frequency is None else frequency
         damping = mode.damping if damping is None else damping
-    if damping >= 1:
-        raise InputError(s.source, "shaper.damping", f"must be < 1 for a shaper (got {damping:g})")
+    if not 0 <= damping < 1:
+        what = "the closed loop is unstable (negative damping): give frequency and damping" if damping < 0 else "must be < 1 for a shaper"
+        raise InputError(s.source, "shaper.damping", f"{what} (got {damping:g})")
     imp = shaper_mod.impulses(sh.kind, frequency, damping, sh.tolerance)
     return shaper_mod.Shaped(sp, imp), imp
 

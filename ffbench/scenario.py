@@ -164,7 +164,7 @@ class Feedforward:
     hold_compensation: bool = param(False, bool, doc="add half a control period to the lookahead: the zero-order hold's average delay (gains, model)")
     target: str = param("b", str, doc='two_mass, model and sampled modes: the mass that must follow the setpoint, "a" or "b" (the load)', check=_one_of("a", "b"))
     model_error: Any = param(0.0, float, "", "model and sampled modes: design from plant parameters scaled by (1 + error); a number, or a table per parameter ({mass_b = 0.1})", _model_error)
-    zpetc_margin: float = param(0.1, float, "", "sampled mode: a zero outside the unit circle, or on the left half-plane within this margin of it, is not inverted but handled by ZPETC", _nonnegative_finite)
+    zpetc_margin: float = param(0.01, float, "", "sampled mode: a zero outside the unit circle, or on the left half-plane within this margin of it (its inverse would ring at the Nyquist rate for over 1/margin ticks), is not inverted but handled by ZPETC", _nonnegative_finite)
 
 
 @dataclass(frozen=True)
