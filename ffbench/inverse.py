@@ -98,40 +98,45 @@ def continuous(s: Scenario, true: PlantParams, two_mass: bool, sp: Setpoint, t: 
         return Design(parts, ref_now.position, ref_now.velocity)
 
     ma, mb, k, c, b, fc = (p[n] for n in ("mass_a", "mass_b", "stiffness", "damping", "viscous", "coulomb"))
-    # The filters run on a fine grid of their own from before the move (at rest), then are sampled.
+    now, later = ref_now, sp.sample(t + ahead)
+    # Filtered signals run on a fine grid of their own from rest, then are sampled; the rest is sampled directly.
     h = min(1e-3, 0.02 * math.sqrt(mb / k))
     fine, f = _fine_samples(sp, np.concatenate([t, t + ahead]), h)
+
+    def filtered(num, den, field: str):
+        y = _filter(num, den, fine, getattr(f, field))
+        return lambda when: np.interp(when, fine, y)
+
     if s.feedforward.target == "b":
         tau = c / k
-        lp = (lambda u: _filter([1.0], [tau, 1.0], fine, u)) if tau > 0 else (lambda u: u)
-        d, dv, da = (mb / k * lp(x) for x in (f.acceleration, f.jerk, f.snap))
-        xa, va, aa = f.position + d, f.velocity + dv, f.acceleration + da
-        xb, vb = f.position, f.velocity
-        force = {
-            "ff_acceleration": (ma + mb) * f.acceleration,
-            "ff_snap": ma * da,  # mA mB / k r'''' when c = 0: the spring's share
-            "ff_velocity": b * va,
-            "ff_coulomb": fc * np.sign(np.where(np.abs(va) > 1e-12, va, 0.0)),
+
+        def offset(field: str):  # d = xA* - r and its derivatives: (mB / k) LPF of r'', r''' and the snap
+            if tau == 0:
+                return lambda when: mb / k * getattr(sp.sample(when), field)
+            return filtered([mb / k], [tau, 1.0], field)
+
+        d, dv, da = offset("acceleration"), offset("jerk"), offset("snap")
+        va_later = later.velocity + dv(t + ahead)
+        parts = {
+            "ff_acceleration": (ma + mb) * later.acceleration,
+            "ff_snap": ma * da(t + ahead),  # (mA mB / k) snap when c = 0: the spring's share
+            "ff_velocity": b * va_later,
+            "ff_coulomb": fc * np.sign(np.where(np.abs(va_later) > 1e-12, va_later, 0.0)),
         }
+        xa, va = now.position + d(t), now.velocity + dv(t)
+        xb, vb = now.position, now.velocity
     else:
         H = ([c, k], [mb, c, k])
-        xb = _filter(*H, fine, f.position)
-        vb = _filter(*H, fine, f.velocity)
-        ab = _filter(*H, fine, f.acceleration)
-        xa, va = f.position, f.velocity
-        force = {
-            "ff_acceleration": ma * f.acceleration + mb * ab,
-            "ff_velocity": b * f.velocity,
-            "ff_coulomb": fc * np.sign(f.velocity),
+        ab = filtered(*H, "acceleration")
+        parts = {
+            "ff_acceleration": ma * later.acceleration + mb * ab(t + ahead),
+            "ff_velocity": b * later.velocity,
+            "ff_coulomb": fc * np.sign(later.velocity),
         }
-    at = lambda x, when: np.interp(when, fine, x)  # noqa: E731
-    parts = {name: at(x, t + ahead) for name, x in force.items()}
-    if measure_b:
-        ref, ref_v = at(xb, t), at(vb, t)
-    else:
-        ref, ref_v = at(xa, t), at(va, t)
+        xa, va = now.position, now.velocity
+        xb, vb = filtered(*H, "position")(t), filtered(*H, "velocity")(t)
+    ref, ref_v = (xb, vb) if measure_b else (xa, va)
     return Design(parts, ref, ref_v)
-
 
 # -- sampled inverse ---------------------------------------------------------------------
 

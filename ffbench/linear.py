@@ -42,6 +42,8 @@ class Mode:
 
 
 def _mode(s: complex, z: complex | None = None) -> Mode:
+    if abs(s) < 1e-4:  # a rigid-body pole, which finite differences leave a rounding error off 0
+        s = 0j
     mag = abs(s)
     return Mode(s=s, frequency=mag / (2 * math.pi), damping=(-s.real / mag) if mag > 1e-12 else 0.0, z=z)
 
