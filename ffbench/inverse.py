@@ -35,7 +35,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import signal
 
 from .scenario import MODEL_PARAMETERS, Plant as PlantParams, Scenario
 from .setpoint import Samples, Setpoint
@@ -68,8 +67,16 @@ def model_parameters(true: PlantParams, error) -> dict[str, float]:
     return out
 
 
+def _signal():
+    # scipy.signal costs about 70 MB of resident memory: imported only by the modes that need it.
+    from scipy import signal
+
+    return signal
+
+
 def _filter(num, den, t: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Continuous filter num/den applied to u(t) from rest, on a grid fine enough for it."""
+    signal = _signal()
     poles = np.roots(den) if len(den) > 1 else np.array([])
     fastest = max([abs(p) for p in poles] + [1e-9])
     h = min(t[1] - t[0] if len(t) > 1 else 1.0, 0.05 / fastest, 1e-3)
@@ -178,6 +185,7 @@ class Zpetc:
 
     def feedforward(self, r: np.ndarray) -> np.ndarray:
         """u(k) for k = 0 .. len(r) - preview - 1, from r(k) given for k = 0 .. len(r) - 1 (at rest before 0)."""
+        signal = _signal()
         n = len(r) - self.preview
         w = np.zeros(n)
         for i, coef in enumerate(self.bu):  # Bu(q): the reversed polynomial, future samples
@@ -204,6 +212,7 @@ def zpetc_design(num_z: np.ndarray, den_z: np.ndarray, delay_ticks: int, margin:
 
 def sampled(s: Scenario, true: PlantParams, two_mass: bool, sp: Setpoint, t: np.ndarray) -> tuple[Design, Zpetc]:
     """The sampled inverse (mode "sampled") with ZPETC; see the module docstring."""
+    signal = _signal()
     c, ff = s.controller, s.feedforward
     p = model_parameters(true, ff.model_error)
     A, B = plant_state_space(p, two_mass)

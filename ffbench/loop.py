@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from array import array
 from dataclasses import dataclass
+from math import floor
 from time import perf_counter
 from typing import Callable
 
@@ -47,6 +48,8 @@ class Gains:
         steps_per_tick: physics steps per control period.
         divergence_limit: |position| beyond this counts as diverged [m].
         measure_b: feed back mass B (two_mass) instead of A.
+        resolution: sensor quantisation step [m] (0: none).
+        velocity_difference: the velocity fed back is the backward difference of the reading.
     """
 
     kp: float
@@ -58,6 +61,8 @@ class Gains:
     steps_per_tick: int
     divergence_limit: float
     measure_b: bool = False
+    resolution: float = 0.0
+    velocity_difference: bool = False
 
 
 @dataclass(frozen=True)
@@ -65,7 +70,9 @@ class LoopData:
     """What the loop measured and commanded, tick by tick, up to ``ticks`` (fewer on divergence).
 
     Attributes:
-        x, v: measured position [m] and velocity [m/s] of the fed-back mass.
+        x: true position of the fed-back mass [m].
+        xm: the sensor's reading of it [m] (noise, quantisation), what the feedback sees.
+        v: the velocity the feedback sees [m/s].
         y: position of the other mass [m] (the same mass for a sliding mass).
         integral: I_k, the running sum of e / rate up to tick k [m s].
         command: u_k computed at each tick [N].
@@ -75,6 +82,7 @@ class LoopData:
     """
 
     x: np.ndarray
+    xm: np.ndarray
     v: np.ndarray
     y: np.ndarray
     integral: np.ndarray
@@ -94,6 +102,7 @@ def run(
     open_loop: np.ndarray,
     progress: Progress | None = None,
     progress_every: float = 0.25,
+    noise: np.ndarray | None = None,
 ) -> LoopData:
     """Run the sampled loop for ``len(r)`` ticks.
 
@@ -107,6 +116,7 @@ def run(
             ends) about every `progress_every` seconds of wall time, for
             streaming; not called for the final data, which is returned.
         progress_every: wall-clock seconds between progress calls.
+        noise: position noise added to the reading at each tick [m] (None: none).
     """
     m = plant.model
     d = mujoco.MjData(m)
@@ -116,7 +126,11 @@ def run(
     r_in = array("d", r.tobytes())
     c_in = array("d", open_loop.tobytes())
     X = array("d", bytes(8 * n))
+    XM = array("d", bytes(8 * n))
     V = array("d", bytes(8 * n))
+    N = array("d", (noise if noise is not None else np.zeros(n)).tobytes())
+    q, diff, rate = gains.resolution, gains.velocity_difference, gains.rate
+    previous = 0.0
     Y = array("d", bytes(8 * n))
     integral_out = array("d", bytes(8 * n))
     U = array("d", bytes(8 * (n + nd)))
@@ -131,24 +145,32 @@ def run(
     fl, lim = gains.force_limit, gains.divergence_limit
     integral = 0.0
     ticks, diverged = n, False
-    _data = _views(X, V, Y, integral_out, U, nd, fl)
+    _data = _views(X, XM, V, Y, integral_out, U, nd, fl)
     next_progress = perf_counter() + progress_every
 
     for k in range(n):
         x = qpos[iq]
-        v = qvel[iv]
         y = qpos[io]
         # Comparisons with NaN are false, so a non-finite state lands here too
         # (a non-finite velocity makes the position non-finite one step later).
         if not (-lim < x < lim and -lim < y < lim):
             ticks, diverged = k, True
             break
+        xm = x + N[k]
+        if q:
+            xm = floor(xm / q + 0.5) * q
+        if diff:
+            v = (xm - previous) * rate if k else 0.0
+            previous = xm
+        else:
+            v = qvel[iv]
         X[k] = x
+        XM[k] = xm
         V[k] = v
         Y[k] = y
-        integral += r_in[k] - x
+        integral += r_in[k] - xm
         integral_out[k] = integral
-        U[k + nd] = c_in[k] - kp * x - kv * v + kidt * integral
+        U[k + nd] = c_in[k] - kp * xm - kv * v + kidt * integral
         f = U[k]
         if f > fl:
             f = fl
@@ -168,13 +190,14 @@ def run(
     return _data(ticks, diverged)
 
 
-def _views(X, V, Y, I, U, nd: int, fl: float):
+def _views(X, XM, V, Y, I, U, nd: int, fl: float):
     """A function making LoopData of the first `ticks` ticks from the loop's buffers."""
 
     def data(ticks: int, diverged: bool) -> LoopData:
         as_np = lambda a, lo, hi: np.frombuffer(a, dtype=float)[lo:hi]  # noqa: E731
         return LoopData(
             x=as_np(X, 0, ticks),
+            xm=as_np(XM, 0, ticks),
             v=as_np(V, 0, ticks),
             y=as_np(Y, 0, ticks),
             integral=as_np(I, 0, ticks),

@@ -76,6 +76,8 @@ def gains_of(s: Scenario) -> loop.Gains:
         steps_per_tick=s.steps_per_tick,
         divergence_limit=s.physics.divergence_limit,
         measure_b=c.measure == "b",
+        resolution=s.sensor.resolution,
+        velocity_difference=s.sensor.velocity == "difference",
     )
 
 
@@ -132,9 +134,9 @@ def _plan(s: Scenario, plant: plant_mod.Plant) -> _Plan:
 def _columns(s: Scenario, two_mass: bool, plan: _Plan, data: loop.LoopData, k0: int, k1: int) -> dict[str, np.ndarray]:
     """The trace columns of ticks k0 .. k1-1, elementwise from the loop's data (so any slice equals the whole's)."""
     c, ref, sl = s.controller, plan.ref, slice(k0, k1)
-    x, v = data.x[sl], data.v[sl]
+    x, xm, v = data.x[sl], data.xm[sl], data.v[sl]
     r = ref.position[sl]
-    ex = plan.reference[sl] - x
+    ex = plan.reference[sl] - xm
     cols: dict[str, np.ndarray] = {
         "t": plan.t[sl],
         "setpoint": r,
@@ -145,6 +147,7 @@ def _columns(s: Scenario, two_mass: bool, plan: _Plan, data: loop.LoopData, k0: 
         "reference": plan.reference[sl],
         "reference_velocity": plan.reference_velocity[sl],
         "position": x,
+        "sensor_position": xm,
         "velocity": v,
         "error": r - x,
         "force_p": c.kp * ex,
@@ -189,7 +192,10 @@ def run(s: Scenario, on_chunk: OnChunk | None = None) -> Result:
             sent = data.ticks
 
     open_loop = c.kp * plan.reference + c.kv * plan.reference_velocity + plan.ff
-    data = loop.run(plant, gains_of(s), plan.reference, open_loop, progress=chunk if on_chunk else None)
+    noise = None
+    if s.sensor.noise:
+        noise = np.random.default_rng(s.sensor.seed).normal(0.0, s.sensor.noise, s.n_ticks)
+    data = loop.run(plant, gains_of(s), plan.reference, open_loop, progress=chunk if on_chunk else None, noise=noise)
     diverged_at = float(plan.t[min(data.ticks, len(plan.t) - 1)]) if data.diverged else None
     chunk(data, diverged_at)
     trace = Trace(_columns(s, plant.two_mass, plan, data, 0, data.ticks), rate=c.rate, diverged_at=diverged_at)

@@ -178,6 +178,20 @@ class Shaper:
 
 
 @dataclass(frozen=True)
+class Sensor:
+    """The position sensor the feedback reads (the defaults: ideal)."""
+
+    noise: float = param(0.0, float, "m", "standard deviation of white position noise", _nonnegative_finite)
+    resolution: float = param(0.0, float, "m", "encoder quantisation step (0: none)", _nonnegative_finite)
+    velocity: str = param("measured", str, doc='"measured": the joint velocity; "difference": backward difference of the measured position', check=_one_of("measured", "difference"))
+    seed: int = param(0, int, doc="seed of the noise (the same seed, the same noise)", check=_nonnegative)
+
+    @property
+    def ideal(self) -> bool:
+        return self.noise == 0 and self.resolution == 0 and self.velocity == "measured"
+
+
+@dataclass(frozen=True)
 class Analysis:
     """Settings of the metrics."""
 
@@ -191,6 +205,7 @@ SECTIONS: dict[str, type] = {
     "controller": Controller,
     "feedforward": Feedforward,
     "shaper": Shaper,
+    "sensor": Sensor,
     "analysis": Analysis,
 }
 TOP_LEVEL = ("name", "description", "duration")
@@ -217,6 +232,7 @@ class Scenario:
     controller: Controller = Controller()
     feedforward: Feedforward = Feedforward()
     shaper: Shaper = Shaper()
+    sensor: Sensor = Sensor()
     analysis: Analysis = Analysis()
     expect: Mapping[str, float] = field(default_factory=dict)
     source: str = "<dict>"
