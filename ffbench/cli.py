@@ -241,6 +241,89 @@ def cmd_modes(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_tune(args: argparse.Namespace) -> int:
+    import tomli_w
+
+    from . import tune as tune_mod
+
+    (path,) = _scenario_files([args.scenario])
+    s = runner.load(path, args.set)
+    if args.write and Path(args.write).suffix != ".toml":
+        raise InputError("--write", args.write, "the tuned scenario is TOML: give a path ending in .toml")
+    t = tune_mod.tune(s, max_runs=args.runs)
+    exp = t.experiment.trajectory
+    print(f"== tuning {s.name}: forward and back {exp.distance:g} m, order {exp.order}, v {exp.max_velocity:.3g} m/s, "
+          f"a {exp.max_acceleration:.3g} m/s^2, PD kp {s.controller.kp:g} kv {s.controller.kv:g}, "
+          f"{'ideal sensor' if s.sensor.ideal else f'sensor noise {s.sensor.noise:g} m, resolution {s.sensor.resolution:g} m'}")
+    rows = []
+    for name in t.least_squares.gains:
+        true = t.truth.get(name)
+        row = [name]
+        for m in (t.least_squares, t.phase):
+            g = m.gains.get(name)
+            row += [f"{g:.5g}" if g is not None else "-",
+                    f"{100 * (g - true) / true:+.2f} %" if g is not None and true else "-"]
+        row.append(f"{true:.5g}" if true is not None else "-")
+        rows.append(row)
+    print(_table(rows, ["gain", "least squares", "error", "phase procedure", "error", "true plant"]))
+    print()
+    print(f"max tracking error (sensor): PD alone {t.error_before:.3g} m"
+          + (" (over-compensated)" if t.overcompensated_before else ""))
+    for m in (t.least_squares, t.phase):
+        err = t.error_after[m.name]
+        flag = " (OVER-COMPENSATED: the error opposes the acceleration)" if t.overcompensated_after[m.name] else ""
+        print(f"  {m.name:16s} {err:.3g} m, {t.error_before / err:.0f}x lower, after {m.runs} runs{flag}")
+    gains = t.least_squares.gains
+    section = tomli_w.dumps({"feedforward": {k: round(v, 6) for k, v in gains.items()}})
+    if args.write:
+        data = s.to_dict()
+        data["feedforward"] = {**data["feedforward"], "mode": "gains", **{k: round(v, 6) for k, v in gains.items()}}
+        data["name"] = Path(args.write).stem
+        data["description"] = f"{s.description} Feedforward tuned by ffbench tune (least squares).".strip()
+        data["expect"] = {}
+        write_atomic(Path(args.write), tomli_w.dumps(data))
+        print(f"\ntuned scenario: {args.write}")
+    else:
+        print("\nthe least-squares gains, to paste into the scenario:\n" + section)
+    return 0
+
+
+def cmd_learn(args: argparse.Namespace) -> int:
+    import tomli_w
+
+    from . import learn as learn_mod
+
+    (path,) = _scenario_files([args.scenario])
+    s = runner.load(path, args.set)
+    if args.trials < 1:
+        raise InputError("--trials", str(args.trials), "must be at least 1")
+    if args.lead is not None and args.lead < 0:
+        raise InputError("--lead", str(args.lead), "must be >= 0 samples")
+    result = learn_mod.learn(s, trials=args.trials, gain=args.gain, lead=args.lead, cutoff=args.cutoff, model_error=args.model_error)
+    how = f"gain {args.gain:g}, lead {args.lead} samples" if args.lead is not None else f"model-based L (model error {args.model_error:g}), gain {args.gain:g}"
+    print(f"== learning {s.name}: {how}, Q cut-off {args.cutoff or s.controller.rate / 20:g} Hz")
+    first = result.trials[0].max_abs_error
+    rows = [[str(t.index), f"{t.rms_error:.4g}", f"{t.max_abs_error:.4g}", f"{first / t.max_abs_error:.1f}x" if t.max_abs_error else "-"] for t in result.trials]
+    print(_table(rows, ["trial", "rms error [m]", "max error [m]", "better than trial 0"]))
+    state = "DIVERGED: learning stopped" if result.diverged else ("converged" if result.converged else f"stopped after {len(result.trials)} trials")
+    print(f"\n{state}; max error {first:.3g} -> {result.trials[-1].max_abs_error:.3g} m ({result.improvement:.0f}x)")
+    print("the learned feedforward fitted on the basis (rms residual %.3g N):" % result.fit_rms)
+    print("  " + ", ".join(f"{k} = {v:.5g}" for k, v in result.gains.items()))
+    if not args.no_rrd:
+        from .recording import record_learning
+
+        rrd = Path(args.rrd) if args.rrd else Path("runs") / f"{s.name}-learn.rrd"
+        record_learning(result, rrd)
+        print(f"recording: {rrd}   (open it with: rerun {rrd})")
+    if args.write:
+        data = s.to_dict()
+        data["feedforward"] = {**data["feedforward"], "mode": "gains", **{k: round(v, 6) for k, v in result.gains.items()}}
+        data["name"], data["expect"] = Path(args.write).stem, {}
+        write_atomic(Path(args.write), tomli_w.dumps(data))
+        print(f"scenario with the fitted gains: {args.write}")
+    return 1 if result.diverged else 0
+
+
 def cmd_list(args: argparse.Namespace) -> int:
     rows = []
     for f in _scenario_files([args.dir or str(SCENARIOS_DIR)]):
@@ -282,6 +365,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
     p.add_argument("--json", metavar="PATH", help="write the modes and poles as JSON")
     p.set_defaults(func=cmd_modes)
+
+    p = sub.add_parser("tune", help="identify the feedforward gains by the course notes' tuning experiment and score them")
+    p.add_argument("scenario", metavar="SCENARIO")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
+    p.add_argument("--write", metavar="PATH.toml", help="write the scenario with the tuned gains (default: print the [feedforward] section)")
+    p.add_argument("--runs", type=int, default=10, help="at most this many runs per method (default 10)")
+    p.set_defaults(func=cmd_tune)
+
+    p = sub.add_parser("learn", help="iterative learning control on the scenario's move; fits the learned force on the feedforward basis")
+    p.add_argument("scenario", metavar="SCENARIO")
+    p.add_argument("--trials", type=int, default=10, help="at most this many trials (default 10)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
+    p.add_argument("--gain", type=float, default=1.0, help="learning gain alpha (default 1)")
+    p.add_argument("--lead", type=int, metavar="SAMPLES", help="no model: L = gain times the error this many samples ahead")
+    p.add_argument("--cutoff", type=float, metavar="HZ", help="Q filter cut-off (default: a twentieth of the control rate)")
+    p.add_argument("--model-error", type=float, default=0.0, help="relative error of the model used for L (e.g. 0.2)")
+    p.add_argument("--rrd", metavar="PATH", help="recording of the trials (default runs/<name>-learn.rrd)")
+    p.add_argument("--no-rrd", action="store_true", help="do not record")
+    p.add_argument("--write", metavar="PATH.toml", help="write the scenario with the fitted gains")
+    p.set_defaults(func=cmd_learn)
 
     p = sub.add_parser("list", help="list the shipped scenarios with their descriptions")
     p.add_argument("--dir", help="another directory of scenarios")

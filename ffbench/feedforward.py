@@ -12,7 +12,7 @@ from .scenario import Feedforward
 from .setpoint import Samples
 
 #: The trace columns of the feedforward parts, in the order they are summed.
-PARTS = ("ff_acceleration", "ff_velocity", "ff_coulomb", "ff_jerk", "ff_snap", "ff_inverse")
+PARTS = ("ff_acceleration", "ff_velocity", "ff_coulomb", "ff_jerk", "ff_snap", "ff_inverse", "ff_learned")
 
 
 def static_terms(sp: Samples, ff: Feedforward) -> dict[str, np.ndarray]:

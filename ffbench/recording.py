@@ -65,6 +65,7 @@ SERIES: tuple[Series, ...] = (
     Series("ff_jerk", "signals/force/ff/jerk", "ff jerk", (247, 182, 210)),
     Series("ff_snap", "signals/force/ff/snap", "ff snap", (199, 199, 199)),
     Series("ff_inverse", "signals/force/ff/inverse", "ff sampled inverse", (31, 119, 180)),
+    Series("ff_learned", "signals/force/ff/learned", "ff learned (ILC)", (214, 39, 40)),
     Series("force_p", "signals/force/fb/p", "fb P", (227, 119, 194)),
     Series("force_i", "signals/force/fb/i", "fb I", (127, 127, 127)),
     Series("force_d", "signals/force/fb/d", "fb D", (255, 187, 120)),
@@ -321,3 +322,39 @@ class Recorder:
         """Stop serving (after `close`)."""
         if self.enabled and self.serve:
             self.rec.disconnect()
+
+
+def record_learning(result, path: Path) -> None:
+    """A recording of an ILC run: each trial's error and learned force, and the max error per trial."""
+    rec = rr.RecordingStream("ffbench", recording_id=str(uuid.uuid4()))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    n = len(result.trials)
+    bp = rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.TimeSeriesView(name="max error per trial", origin="/learn/max_abs_error"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="error, every trial", origin="/learn", contents=[f"+ /learn/trial_{i:02d}/error" for i in range(n)]),
+                rrb.TimeSeriesView(name="learned force, every trial", origin="/learn", contents=[f"+ /learn/trial_{i:02d}/ff_learned" for i in range(n)]),
+            ),
+            column_shares=[1, 2],
+        ),
+        collapse_panels=True,
+    )
+    rec.set_sinks(rr.FileSink(str(tmp)), default_blueprint=bp)
+    for t in result.trials:
+        color = PALETTE[t.index % len(PALETTE)]
+        times = _time_column(t.t)
+        for name, values in (("error", t.error), ("ff_learned", t.learned[: len(t.t)])):
+            entity = f"learn/trial_{t.index:02d}/{name}"
+            rec.log(entity, rr.SeriesLines(colors=[color], names=[f"trial {t.index} {name}"]), static=True)
+            rec.send_columns(entity, indexes=[times], columns=rr.Scalars.columns(scalars=values))
+    rec.log("learn/max_abs_error", rr.SeriesLines(colors=[(214, 39, 40)], names=["max error"]), static=True)
+    rec.send_columns(
+        "learn/max_abs_error",
+        indexes=[rr.TimeColumn("trial", sequence=[t.index for t in result.trials])],
+        columns=rr.Scalars.columns(scalars=[t.max_abs_error for t in result.trials]),
+    )
+    rec.flush()
+    rec.disconnect()
+    os.replace(tmp, path)

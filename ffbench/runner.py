@@ -114,7 +114,7 @@ def shaped(s: Scenario, plant: plant_mod.Plant, sp: setpoint_mod.Setpoint) -> tu
     return shaper_mod.Shaped(sp, imp), imp
 
 
-def _plan(s: Scenario, plant: plant_mod.Plant) -> _Plan:
+def _plan(s: Scenario, plant: plant_mod.Plant, learned: np.ndarray | None = None) -> _Plan:
     sp, imp = shaped(s, plant, setpoint_mod.build(s))
     t = np.arange(s.n_ticks) / s.controller.rate
     ref = sp.sample(t)
@@ -126,6 +126,8 @@ def _plan(s: Scenario, plant: plant_mod.Plant) -> _Plan:
         design = inverse.continuous(s, plant.params, plant.two_mass, sp, t, ahead)
     else:
         design, _ = inverse.sampled(s, plant.params, plant.two_mass, sp, t)
+    if learned is not None:
+        design.parts["ff_learned"] = np.asarray(learned, dtype=float)[: len(t)]
     parts = feedforward.complete(design.parts, len(t))
     return _Plan(t, ref, design.reference, design.reference_velocity, parts, feedforward.total(parts),
                  setpoint_mod.phases(ref).astype(float), imp)
@@ -170,7 +172,7 @@ def _columns(s: Scenario, two_mass: bool, plan: _Plan, data: loop.LoopData, k0: 
 OnChunk = Callable[[Trace], None]
 
 
-def run(s: Scenario, on_chunk: OnChunk | None = None) -> Result:
+def run(s: Scenario, on_chunk: OnChunk | None = None, learned: np.ndarray | None = None) -> Result:
     """Simulate a validated scenario and measure it.
 
     Args:
@@ -179,10 +181,11 @@ def run(s: Scenario, on_chunk: OnChunk | None = None) -> Result:
             the trace as they are simulated (about four times a second of wall
             time), and with the last piece at the end; the pieces together
             equal the result's trace, sample for sample.
+        learned: an extra feedforward force at each tick [N] (iterative learning control).
     """
     plant = plant_mod.build(s)
     c = s.controller
-    plan = _plan(s, plant)
+    plan = _plan(s, plant, learned)
     sent = 0
 
     def chunk(data: loop.LoopData, diverged_at: float | None = None) -> None:

@@ -44,6 +44,7 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "ff_jerk": ("N", "feedforward, kfj jerk"),
     "ff_snap": ("N", "feedforward, kfs snap (model mode, two_mass target b: the spring's share, mA xA*'' - mA r'')"),
     "ff_inverse": ("N", "feedforward of the sampled inverse (mode sampled), without its Coulomb part"),
+    "ff_learned": ("N", "feedforward learned by iterative learning control (ffbench learn)"),
     "force_feedforward": ("N", "feedforward force (sum of the ff_* parts)"),
     "force_command": ("N", "feedback + feedforward computed at this tick"),
     "force": ("N", "force applied over the next period (delayed, clipped)"),
