@@ -26,11 +26,30 @@ class Check:
     passed: bool
 
 
+def check_sweep(s, workers: int | None = None) -> list[Check]:
+    """The [expect] bounds on sweep percentiles (p95_max_abs_error, ...): runs the scenario's [sweep]."""
+    from . import sweep
+
+    wanted = sweep.bounds(s)
+    if not wanted:
+        return []
+    p = sweep.plan(s)
+    rows = sweep.run_sweep(p.samples, None, workers=workers, progress=False)
+    summary = sweep.summarise(rows, p.grid, p.vary)
+    out = []
+    for key, bound in wanted.items():
+        value = sweep.measured(summary, key)
+        out.append(Check(s.name, key, value, bound, value is not None and value <= bound))
+    return out
+
+
 def check(result: Result) -> list[Check]:
     """Every ``[expect]`` bound of the result's scenario, plus "did not diverge"."""
     name = result.name
     rows = [Check(name, "diverged", result.diverged_at, None, not result.diverged)]
     for metric, bound in result.scenario.expect.items():
+        if metric.split("_", 1)[0] in ("p50", "p95", "p99", "pmax"):
+            continue  # a sweep's percentile: check_sweep
         value = result.metrics.get(metric)
         rows.append(Check(name, metric, value, bound, value is not None and not result.diverged and value <= bound))
     return rows

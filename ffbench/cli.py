@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Sequence
 
 from . import runner
-from .check import Check, check as check_result
+from .check import Check, check as check_result, check_sweep
 from .errors import InputError
 from .metrics import METRICS
 from .scenario import Scenario, read_toml
@@ -201,7 +201,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     scenarios = _load_all(_scenario_files(args.paths or [str(SCENARIOS_DIR)]), args.set)
     rows: list[Check] = []
     for s in scenarios:
-        result_rows = check_result(runner.run(s))
+        result_rows = check_result(runner.run(s)) + check_sweep(s)
         if len(result_rows) == 1 and not args.quiet:
             print(f"note: {s.name} has no [expect] bounds", file=sys.stderr)
         rows += result_rows
@@ -324,6 +324,65 @@ def cmd_learn(args: argparse.Namespace) -> int:
     return 1 if result.diverged else 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from . import sweep
+
+    (path,) = _scenario_files([args.scenario])
+    s = runner.load(path, args.set)
+    if args.workers is not None and args.workers < 1:
+        raise InputError("--workers", str(args.workers), "must be at least 1")
+    if args.resume and not args.out:
+        raise InputError("--resume", "", "needs --out DIR, where the finished samples are")
+    p = sweep.plan(s, args.grid, args.vary, args.samples, args.seed)
+    if not p.grid and not p.vary:
+        raise InputError(str(path), "sweep", "nothing to sweep: give --grid or --vary (or a [sweep] section)")
+    out = Path(args.out) if args.out else None
+    print(f"== sweep {s.name}: {len(p.samples)} samples ({', '.join(f'{k} over {len(v)} values' for k, v in p.grid) or 'no grid'}; "
+          f"{', '.join(v.describe() for v in p.vary) or 'no Monte Carlo'}), "
+          f"seed {p.seed}, executor {args.executor}", flush=True)
+    try:
+        rows = sweep.run_sweep(p.samples, out, args.executor, args.workers, args.address, args.resume, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        kept = len(sweep.read_table(out / "samples.csv")) if out and (out / "samples.csv").exists() else 0
+        print(f"\nffbench: interrupted; {kept} finished samples kept in {out}/samples.csv" + (" (continue with --resume)" if out else ""), file=sys.stderr)
+        return 130
+    summary = sweep.summarise(rows, p.grid, p.vary)
+    shown = [m for m in ("max_abs_error", "max_abs_error_b", "rms_error", "residual_vibration", "max_abs_force") if m in summary.metrics]
+    shown += [k.split("_", 1)[1] for k in sweep.bounds(s) if k.split("_", 1)[1] not in shown]
+    table = [[m, *(_fmt(summary.metrics[m][q]) for q in sweep.PERCENTILES)] for m in shown if m in summary.metrics]
+    print(_table(table, ["metric (combined)", "p50", "p95", "p99", "max"]))
+    b = summary.budget.get("max_abs_error")
+    if b:
+        print("\nerror budget of max_abs_error (one source at a time):")
+        print(_table([[k, _fmt(math.sqrt(v["variance"])), f"{100 * v['share']:.1f} %", str(v["rank"])] for k, v in sorted(b.items(), key=lambda kv: kv[1]["rank"])],
+                     ["source", "std [m]", "share of variance", "rank"]))
+    if summary.grid:
+        print("\ngrid:")
+        print(_table([[", ".join(f"{k}={v}" for k, v in g["point"].items()), *(_fmt(g["max_abs_error"][q]) if g["max_abs_error"] else "-" for q in ("p50", "p95", "pmax"))] for g in summary.grid],
+                     ["point", "p50 max_abs_error", "p95", "max"]))
+    if summary.diverged:
+        print(f"\nDIVERGED: {len(summary.diverged)} samples: {', '.join(map(str, summary.diverged[:20]))}" + (" ..." if len(summary.diverged) > 20 else ""))
+    for key, bound in sweep.bounds(s).items():
+        value = sweep.measured(summary, key)
+        print(f"[expect] {key} = {_fmt(bound)}: measured {_fmt(value)} {'pass' if value is not None and value <= bound else 'FAIL'}")
+    if out:
+        written = sweep.write_outputs(out, rows, summary, p.base, p.grid, p.vary)
+        if args.worst:
+            from .recording import Recorder
+            from .scenario import from_dict
+
+            combined = [r for r in rows if r["group"] == "combined"]
+            worst = sorted(combined, key=lambda r: -(math.inf if r["diverged"] else (r["max_abs_error"] or 0)))[: args.worst]
+            scen = [from_dict(p.samples[r["index"]].scenario, source=f"sample {r['index']}", default_name=f"sample-{r['index']}") for r in worst]
+            rec = Recorder(scen, path=out / "worst.rrd")
+            for sc in scen:
+                rec.finish(runner.run(sc, on_chunk=rec.stream(sc.name)))
+            rec.close()
+            written.append(out / "worst.rrd")
+        print("\nwritten: " + ", ".join(str(w) for w in written))
+    return 0
+
+
 def cmd_list(args: argparse.Namespace) -> int:
     rows = []
     for f in _scenario_files([args.dir or str(SCENARIOS_DIR)]):
@@ -385,6 +444,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-rrd", action="store_true", help="do not record")
     p.add_argument("--write", metavar="PATH.toml", help="write the scenario with the fitted gains")
     p.set_defaults(func=cmd_learn)
+
+    p = sub.add_parser("sweep", help="grids and Monte Carlo over tolerances and gains: percentiles and an error budget")
+    p.add_argument("scenario", metavar="SCENARIO")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
+    p.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...", help="a grid axis (the cartesian product of all); repeatable")
+    p.add_argument("--vary", action="append", default=[], metavar="KEY=WIDTH", help="a Monte Carlo source: 5%% (uniform), normal:2%%, or absolute widths; repeatable")
+    p.add_argument("--samples", type=int, help="Monte Carlo draws per grid point (default: [sweep] samples, 100)")
+    p.add_argument("--seed", type=int, help="the sweep's seed (default: [sweep] seed, 0)")
+    p.add_argument("--out", metavar="DIR", help="write samples.csv, summary.json, plots and worst.rrd here")
+    p.add_argument("--workers", type=int, help="processes (default: all cores)")
+    p.add_argument("--executor", choices=("local", "ray"), default="local", help="local process pool (default) or a Ray cluster")
+    p.add_argument("--address", help="Ray: the cluster's address (default: start a local Ray)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted sweep from the samples in --out")
+    p.add_argument("--worst", type=int, default=3, help="record the traces of the N worst samples to DIR/worst.rrd (default 3; 0: none)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("list", help="list the shipped scenarios with their descriptions")
     p.add_argument("--dir", help="another directory of scenarios")

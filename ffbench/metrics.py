@@ -38,6 +38,10 @@ METRICS: dict[str, tuple[str, str]] = {
 }
 METRIC_NAMES = tuple(METRICS)
 
+#: Percentiles of a sweep that `[expect]` can bound: p50_max_abs_error, p95_..., p99_..., pmax_... (the worst).
+SWEEP_PREFIXES = ("p50", "p95", "p99", "pmax")
+SWEEP_METRIC_NAMES = tuple(f"{p}_{m}" for p in SWEEP_PREFIXES for m in METRIC_NAMES)
+
 
 def _max_abs(x: np.ndarray) -> float | None:
     return float(np.max(np.abs(x))) if len(x) else None

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from .errors import InputError
-from .metrics import METRIC_NAMES
+from .metrics import METRIC_NAMES, SWEEP_METRIC_NAMES
 
 # -- field helpers --------------------------------------------------------------
 
@@ -191,6 +191,26 @@ class Sensor:
         return self.noise == 0 and self.resolution == 0 and self.velocity == "measured"
 
 
+def _sweep_table(value: Any) -> str | None:
+    if not isinstance(value, dict):
+        return "expected a table"
+    known = [k for k in schema_keys() if not k.startswith("sweep.")]
+    for key in value:
+        if key not in known:
+            return f"unknown scenario key {key!r}{_suggest(key, known)}"
+    return None
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """The robustness study that `ffbench sweep` and the p50_/p95_/p99_/pmax_ bounds of `ffbench check` run."""
+
+    vary: Any = param(None, dict, "", 'Monte Carlo sources, key = width: {"plant.mass" = "5%", "plant.coulomb" = "normal:2%"} (uniform by default; absolute without %)', _sweep_table, True)
+    grid: Any = param(None, dict, "", 'grid, key = list of values: {"controller.kp" = [20, 40, 80]} (the cartesian product)', _sweep_table, True)
+    samples: int = param(100, int, doc="Monte Carlo draws per grid point, and per source one at a time", check=_positive)
+    seed: int = param(0, int, doc="the sweep's seed; sample i draws from default_rng([seed, i])", check=_nonnegative)
+
+
 @dataclass(frozen=True)
 class Analysis:
     """Settings of the metrics."""
@@ -207,6 +227,7 @@ SECTIONS: dict[str, type] = {
     "shaper": Shaper,
     "sensor": Sensor,
     "analysis": Analysis,
+    "sweep": Sweep,
 }
 TOP_LEVEL = ("name", "description", "duration")
 
@@ -234,6 +255,7 @@ class Scenario:
     shaper: Shaper = Shaper()
     sensor: Sensor = Sensor()
     analysis: Analysis = Analysis()
+    sweep: Sweep = Sweep()
     expect: Mapping[str, float] = field(default_factory=dict)
     source: str = "<dict>"
 
@@ -257,7 +279,7 @@ class Scenario:
         """The resolved scenario as plain data (the TOML layout); unset optional keys are left out."""
         out: dict[str, Any] = {"name": self.name, "description": self.description, "duration": self.duration}
         for section in SECTIONS:
-            values = dataclasses.asdict(getattr(self, section))
+            values = {f.name: getattr(getattr(self, section), f.name) for f in dataclasses.fields(SECTIONS[section])}
             out[section] = {k: v for k, v in values.items() if v is not None}
         out["expect"] = dict(self.expect)
         return out
@@ -288,6 +310,8 @@ def _coerce(source: str, key: str, value: Any, f: dataclasses.Field) -> Any:
     if f.name == "model_error" and isinstance(value, dict):
         ok = True
         value = {k: float(v) if isinstance(v, int) and not isinstance(v, bool) else v for k, v in value.items()}
+    elif kind is dict:
+        ok = isinstance(value, dict)
     elif kind is float:
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
         value = float(value) if ok else value
@@ -296,7 +320,7 @@ def _coerce(source: str, key: str, value: Any, f: dataclasses.Field) -> Any:
     else:
         ok = isinstance(value, kind)
     if not ok:
-        raise InputError(source, key, f"expected {kind.__name__}, got {type(value).__name__} {value!r}")
+        raise InputError(source, key, f"expected {'a table' if kind is dict else kind.__name__}, got {type(value).__name__} {value!r}")
     check = f.metadata["check"]
     problem = check(value) if check else None
     if problem:
@@ -328,8 +352,8 @@ def apply_overrides(raw: dict[str, Any], overrides: Sequence[str]) -> dict[str, 
             continue
         section, _, name = key.partition(".")
         if section == "expect" and name:
-            if name not in METRIC_NAMES:
-                raise InputError("--set", key, "unknown metric" + _suggest(name, METRIC_NAMES))
+            if name not in METRIC_NAMES and name not in SWEEP_METRIC_NAMES:
+                raise InputError("--set", key, "unknown metric" + _suggest(name, METRIC_NAMES + SWEEP_METRIC_NAMES))
         elif key not in known:
             raise InputError("--set", key, "unknown key" + _suggest(key, known))
         sub = data.setdefault(section, {})
@@ -355,8 +379,8 @@ def _build_expect(source: str, raw: Any) -> dict[str, float]:
         raise InputError(source, "expect", f"expected a table [expect], got {type(raw).__name__}")
     out = {}
     for key, value in raw.items():
-        if key not in METRIC_NAMES:
-            raise InputError(source, f"expect.{key}", "unknown metric" + _suggest(key, METRIC_NAMES))
+        if key not in METRIC_NAMES and key not in SWEEP_METRIC_NAMES:
+            raise InputError(source, f"expect.{key}", "unknown metric" + _suggest(key, METRIC_NAMES + SWEEP_METRIC_NAMES))
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
             raise InputError(source, f"expect.{key}", f"expected a bound >= 0, got {value!r}")
         out[key] = float(value)
