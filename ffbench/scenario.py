@@ -107,7 +107,7 @@ class Physics:
 
 @dataclass(frozen=True)
 class Trajectory:
-    """The setpoint: a point-to-point move of order 0-3, or a cosine path."""
+    """The setpoint: a point-to-point move of order 0-4, or a cosine path."""
 
     kind: str = param("point_to_point", str, doc='"point_to_point" or "cosine"', check=_one_of("point_to_point", "cosine"))
     order: int = param(2, int, doc="0 step, 1 velocity-limited, 2 acceleration-limited, 3 jerk-limited, 4 snap-limited", check=_one_of(0, 1, 2, 3, 4))

@@ -127,3 +127,27 @@ def test_cli_sweep_outputs(tmp_path):
     assert any(e.endswith("signals/error") for e in entities(out / "worst.rrd"))
     bad = subprocess.run([sys.executable, "-m", "ffbench", "sweep", SCENARIOS / "notes-friction-full-ff.toml", "--vary", "plant.mas=5%"], capture_output=True, text=True)
     assert bad.returncode == 2 and "did you mean 'plant.mass'" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_ctrl_c_keeps_finished_samples_and_resume_completes(tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "ffbench", "sweep", str(SCENARIOS / "notes-pd-order2.toml"), "--set", "duration=4",
+           "--vary", "plant.mass=5%", "--samples", "400", "--out", str(out), "--no-progress", "--worst", "0"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    table = out / "samples.csv"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not table.exists() or len(table.read_text().splitlines()) < 12):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "finished samples kept" in err and "--resume" in err
+    kept = sweep.read_table(table)
+    assert 10 <= len(kept) < 400
+    assert subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=600).returncode == 0
+    s = ffbench.load(SCENARIOS / "notes-pd-order2.toml", ["duration=4"])
+    whole = tmp_path / "whole"
+    sweep.run_sweep(sweep.plan(s, (), ["plant.mass=5%"], samples=400).samples, whole, progress=False)
+    assert table.read_text() == (whole / "samples.csv").read_text()
