@@ -78,7 +78,12 @@ def summary(result: runner.Result) -> str:
         bound = s.expect.get(name)
         verdict = "" if bound is None else ("pass" if value <= bound else "FAIL")
         rows.append([name, _fmt(value), METRICS[name][0], _fmt(bound) if bound is not None else "", verdict])
-    return "\n".join([head, info, _table(rows, ["metric", "value", "unit", "bound", ""])])
+    lines = [head, info, _table(rows, ["metric", "value", "unit", "bound", ""])]
+    from .tune import overcompensated
+
+    if result.metrics.get("max_abs_force_feedforward") and len(result.trace) and overcompensated(result.trace):
+        lines.append("   note: over-compensated feedforward: while accelerating, the error has the opposite sign to the acceleration")
+    return "\n".join(lines)
 
 
 # -- loading --------------------------------------------------------------------------

@@ -120,3 +120,9 @@ def test_learning_recording(tmp_path):
     assert {"learn/trial_00/error", "learn/trial_02/ff_learned", "learn/max_abs_error"} <= ents
     got = scalars(path)
     np.testing.assert_array_equal(got["learn/trial_01/error"][1], r.trials[1].error)
+
+
+def test_run_reports_overcompensation(tmp_path):
+    run = lambda name: subprocess.run([sys.executable, "-m", "ffbench", "run", SCENARIOS / f"{name}.toml", "--no-rrd"], capture_output=True, text=True, cwd=tmp_path)  # noqa: E731
+    assert "over-compensated feedforward" in run("notes-friction-overtuned").stdout
+    assert "over-compensated" not in run("notes-friction-full-ff").stdout
