@@ -11,7 +11,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Sequence
@@ -19,6 +18,7 @@ from typing import Sequence
 from . import runner
 from .check import Check, check as check_result, check_sweep
 from .errors import InputError
+from .files import json_safe, write_atomic
 from .metrics import METRICS
 from .scenario import Scenario, read_toml
 
@@ -33,19 +33,6 @@ class _Parser(argparse.ArgumentParser):
 
 
 # -- output helpers -----------------------------------------------------------------
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write a file so that a reader sees the old content or the new, never a part."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _fmt(value: float | None) -> str:
@@ -242,7 +229,7 @@ def cmd_modes(args: argparse.Namespace) -> int:
         as_json = lambda ms: [{"frequency": m.frequency, "damping": m.damping, "s": [m.s.real, m.s.imag], **({"z": [m.z.real, m.z.imag], "abs_z": abs(m.z)} if m.z is not None else {})} for m in ms]  # noqa: E731
         data = {"name": s.name, "plant_modes": as_json(pm), "closed_loop": as_json(cl), "max_abs_z": rho, "stable": stable,
                 "least_damped": None if least is None else {"frequency": least.frequency, "damping": least.damping}}
-        write_atomic(Path(args.json), json.dumps(runner._json_safe(data), indent=2) + "\n")
+        write_atomic(Path(args.json), json.dumps(json_safe(data), indent=2) + "\n")
     return 0
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -11,6 +10,7 @@ import numpy as np
 
 from . import feedforward, inverse, linear, loop, metrics, plant as plant_mod, scenario as scenario_mod, setpoint as setpoint_mod, shaper as shaper_mod
 from .errors import InputError
+from .files import json_safe
 from .scenario import Scenario
 from .trace import Trace
 
@@ -43,7 +43,7 @@ class Result:
 
     def to_json(self) -> dict[str, Any]:
         """The JSON layout of ``ffbench run --json``: non-finite numbers as "inf"/"-inf"/null."""
-        return _json_safe(
+        return json_safe(
             {
                 "name": self.name,
                 "scenario": self.scenario.to_dict(),
@@ -52,16 +52,6 @@ class Result:
                 "diverged_at": self.diverged_at,
             }
         )
-
-
-def _json_safe(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None if math.isnan(value) else ("inf" if value > 0 else "-inf")
-    return value
 
 
 def gains_of(s: Scenario) -> loop.Gains:

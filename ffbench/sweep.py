@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import io
 import itertools
 import json
 import math
@@ -40,6 +41,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from .errors import InputError
+from .files import json_safe, write_atomic
 from .metrics import METRIC_NAMES
 from .scenario import MODEL_PARAMETERS, Scenario, parse_override, schema_keys
 
@@ -308,13 +310,12 @@ def read_table(path: Path) -> list[dict[str, Any]]:
 
 
 def write_table(path: Path, header: Sequence[str], rows: Iterable[dict[str, Any]]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(header)
-        for r in rows:
-            w.writerow([_cell(r.get(k)) for k in header])
-    os.replace(tmp, path)
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(header)
+    for r in rows:
+        w.writerow([_cell(r.get(k)) for k in header])
+    write_atomic(path, buf.getvalue())
 
 
 # -- statistics ----------------------------------------------------------------------------
@@ -368,9 +369,7 @@ class Summary:
     grid: list[dict[str, Any]]
 
     def to_json(self) -> dict[str, Any]:
-        from .runner import _json_safe
-
-        return _json_safe({"samples": self.samples, "diverged": self.diverged, "metrics": self.metrics, "budget": self.budget, "grid": self.grid})
+        return json_safe({"samples": self.samples, "diverged": self.diverged, "metrics": self.metrics, "budget": self.budget, "grid": self.grid})
 
 
 def summarise(rows: Sequence[dict], grid: Sequence[tuple[str, list[Any]]], vary: Sequence[Variation]) -> Summary:
@@ -474,9 +473,7 @@ def write_outputs(out: Path, rows: Sequence[dict], summary: Summary, base: Scena
     """summary.json and the plots."""
     written = [out / "samples.csv"]
     path = out / "summary.json"
-    tmp = path.with_name(".summary.json.tmp")
-    tmp.write_text(json.dumps(summary.to_json(), indent=2) + "\n")
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(summary.to_json(), indent=2) + "\n")
     written.append(path)
     written += _plots(out, rows, summary, base, grid)
     return written

@@ -17,7 +17,7 @@ import pytest
 
 import ffbench
 from ffbench.recording import SERIES, Recorder
-from reference import ROOT, SCENARIOS
+from reference import SCENARIOS
 from rrd import blueprint_views, entities, scalars, static_text
 
 
