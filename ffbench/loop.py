@@ -125,15 +125,15 @@ def run(
     # array('d') stores plain doubles (8 bytes, no float objects) and numpy reads it without a copy.
     r_in = array("d", r.tobytes())
     c_in = array("d", open_loop.tobytes())
+    N = array("d", (noise if noise is not None else np.zeros(n)).tobytes())
     X = array("d", bytes(8 * n))
     XM = array("d", bytes(8 * n))
     V = array("d", bytes(8 * n))
-    N = array("d", (noise if noise is not None else np.zeros(n)).tobytes())
-    q, diff, rate = gains.resolution, gains.velocity_difference, gains.rate
-    previous = 0.0
     Y = array("d", bytes(8 * n))
     integral_out = array("d", bytes(8 * n))
     U = array("d", bytes(8 * (n + nd)))
+    q, diff, rate = gains.resolution, gains.velocity_difference, gains.rate
+    previous = 0.0  # the last reading, for velocity by difference
 
     iq, iv, io = (plant.qpos_b, plant.qvel_b, plant.qpos_a) if gains.measure_b else (plant.qpos_a, plant.qvel_a, plant.qpos_b)
     # Memoryviews of MuJoCo's own buffers: indexing them reads and writes plain floats.

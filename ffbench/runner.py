@@ -193,7 +193,7 @@ def run(s: Scenario, on_chunk: OnChunk | None = None, learned: np.ndarray | None
     chunk(data, diverged_at)
     trace = Trace(_columns(s, plant.two_mass, plan, data, 0, data.ticks), rate=c.rate, diverged_at=diverged_at)
     measured = metrics.compute(trace, settle_band=s.analysis.settle_band)
-    measured["shaper_duration"] = plan.shaper.duration if plan.shaper else (0.0 if s.shaper.kind == "none" else None)
+    measured["shaper_duration"] = plan.shaper.duration if plan.shaper else 0.0
     return Result(scenario=s.replace(plant=plant.params), trace=trace, metrics=measured)
 
 
