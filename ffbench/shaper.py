@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .setpoint import Samples, Setpoint
+from .setpoint import DERIVATIVES, Samples, Setpoint
 
 KINDS = ("zv", "zvd", "mzv", "ei", "2hump_ei")
 
@@ -115,5 +115,4 @@ class Shaped:
     def sample(self, t: np.ndarray) -> Samples:
         t = np.asarray(t, dtype=float)
         parts = [(a, self.base.sample(t - ti)) for a, ti in zip(self.impulses.amplitudes, self.impulses.times)]
-        fields = ("position", "velocity", "acceleration", "jerk", "snap")
-        return Samples(t=t, **{f: sum(a * np.asarray(getattr(x, f), dtype=float) for a, x in parts) for f in fields})
+        return Samples(t=t, **{f: sum(a * np.asarray(getattr(x, f), dtype=float) for a, x in parts) for f in DERIVATIVES})

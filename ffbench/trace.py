@@ -9,10 +9,8 @@ one computed ``delay`` ticks earlier, clipped).
 
 from __future__ import annotations
 
-import csv
 import io
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Iterator, Mapping
 
 import numpy as np
@@ -109,11 +107,3 @@ class Trace:
         data = np.column_stack([self.columns[n] for n in names])
         np.savetxt(buf, data, fmt="%.17g", delimiter=",", header=",".join(names), comments="")
         return buf.getvalue()
-
-    @classmethod
-    def read_csv(cls, path: str | Path, rate: float) -> "Trace":
-        """Read back a trace written by `to_csv`."""
-        with open(path, newline="") as fh:
-            rows = list(csv.reader(fh))
-        names, data = rows[0], np.array(rows[1:], dtype=float).reshape(-1, len(rows[0]))
-        return cls({n: data[:, i] for i, n in enumerate(names)}, rate=rate)
