@@ -56,7 +56,7 @@ def summary(result: runner.Result) -> str:
     status = f"DIVERGED at t = {result.diverged_at:.4g} s" if result.diverged else "ok"
     info = (
         f"   plant {s.plant.model}, {s.duration:g} s, control {s.controller.rate:g} Hz "
-        f"({s.steps_per_tick} physics steps of {s.physics.timestep:g} s), delay {s.delay_ticks} ticks: {status}"
+        f"({s.steps_per_tick} physics steps of {s.timestep:g} s, {s.physics.integrator}), delay {s.delay_ticks} ticks: {status}"
     )
     rows = []
     for name, value in result.metrics.items():

@@ -7,7 +7,8 @@ class InputError(Exception):
     """Bad input (scenario file, CLI flag, model).
 
     Its message is one line, ``<source>: <key>: <what is wrong>``; the CLI prints
-    it and exits with code 2.
+    it and exits with code 2. It pickles intact, so it crosses process-pool
+    and Ray boundaries as itself.
 
     Args:
         source: the file (or ``--set``, or the CLI flag) the bad value came from.
@@ -16,7 +17,11 @@ class InputError(Exception):
     """
 
     def __init__(self, source: str, key: str, message: str) -> None:
-        self.source = source
-        self.key = key
-        self.message = message
-        super().__init__(": ".join(part for part in (source, key, message) if part))
+        self.source = str(source)
+        self.key = str(key)
+        self.message = " ".join(str(message).split()) if "\n" in str(message) else str(message)
+        super().__init__(": ".join(part for part in (self.source, self.key, self.message) if part))
+
+    def __reduce__(self):
+        return (type(self), (self.source, self.key, self.message))
+

@@ -1,26 +1,105 @@
-"""Writing outputs: atomically (a reader sees the old file or the new, never a part), JSON-safe numbers."""
+"""Writing outputs: every file ffbench writes goes through here.
+
+- Atomic: a reader sees the old file or the new, never a part. The new
+  content goes to a temporary file with a unique name beside the target,
+  which replaces the target only when it is complete.
+- Clean: the temporary file is removed on every exit path (an error, Ctrl-C,
+  SIGTERM, which the CLI turns into an exception); `cleanup()` removes any
+  left by a path that could not unwind.
+- Honest: the file gets the mode the user's umask gives a new file (not
+  mkstemp's 0600), and a write error names the user's path, never the
+  temporary one.
+- JSON-safe numbers: `json_safe`.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import math
 import os
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
+
+#: Temporary files being written now (removed by `cleanup` if their writer could not unwind).
+_PENDING: set[Path] = set()
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """Write a text file so that a reader sees the old content or the new, never a part."""
+def _umask_mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def _user_error(exc: OSError, path: Path) -> OSError:
+    """The same error, naming the user's path."""
+    err = OSError(exc.errno, exc.strerror or str(exc), str(path))
+    return err
+
+
+def check_writable(path: Path, what: str = "") -> None:
+    """Raise an OSError naming `path` now if it cannot be written (a directory, no folder rights)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    if path.is_dir():
+        raise OSError(errno.EISDIR, "is a directory" + (f" ({what})" if what else ""), str(path))
+    parent = path.parent
+    probe = parent
+    while not probe.exists():  # the first existing ancestor must be a writable folder
+        probe = probe.parent
+    if not probe.is_dir():
+        raise OSError(errno.ENOTDIR, "not a directory", str(probe))
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise OSError(errno.EACCES, "permission denied", str(path))
+
+
+@contextlib.contextmanager
+def atomic_path(path: Path | str) -> Iterator[Path]:
+    """A unique temporary path beside `path` to write to; it replaces `path` if the block succeeds.
+
+    For writers that want a file name (matplotlib, rerun). The temporary file
+    keeps the target's suffix (so a writer that picks its format from it
+    still does).
+    """
+    path = Path(path)
     try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.is_dir():
+            raise OSError(errno.EISDIR, "is a directory", str(path))
+        fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
+        os.close(fd)
+    except OSError as exc:
+        raise _user_error(exc, path) from None
+    tmp = Path(name)
+    _PENDING.add(tmp)
+    try:
+        yield tmp
+        os.chmod(tmp, _umask_mode())
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    except OSError as exc:
+        raise _user_error(exc, path) from None
+    finally:
+        _PENDING.discard(tmp)
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+
+
+def write_atomic(path: Path | str, content: str | bytes) -> None:
+    """Write a text (or bytes) file so that a reader sees the old content or the new, never a part."""
+    with atomic_path(path) as tmp:
+        if isinstance(content, bytes):
+            tmp.write_bytes(content)
+        else:
+            with open(tmp, "w", encoding="utf-8", newline="") as fh:
+                fh.write(content)
+
+
+def cleanup() -> None:
+    """Remove every temporary file still pending (for exit paths that cannot unwind)."""
+    for tmp in list(_PENDING):
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        _PENDING.discard(tmp)
 
 
 def json_safe(value: Any) -> Any:

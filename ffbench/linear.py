@@ -49,7 +49,12 @@ def _mode(s: complex, z: complex | None = None) -> Mode:
 
 
 def step_matrices(plant: Plant) -> tuple[np.ndarray, np.ndarray]:
-    """A, B of one physics step about rest, friction removed: dx+ = A dx + B du, x = (q, v)."""
+    """A, B of one physics step about rest, friction removed: dx+ = A dx + B du, x = (q, v).
+
+    MuJoCo's `mjd_transitionFD` does the finite differences, except under RK4
+    (which it does not support): there the step map itself is differenced
+    centrally here, exact up to rounding for a linear plant.
+    """
     m = copy.copy(plant.model)
     m.dof_frictionloss[:] = 0.0
     m.opt.noslip_iterations = 0
@@ -58,7 +63,28 @@ def step_matrices(plant: Plant) -> tuple[np.ndarray, np.ndarray]:
     nx = 2 * m.nv + m.na
     A = np.zeros((nx, nx))
     B = np.zeros((nx, m.nu))
-    mujoco.mjd_transitionFD(m, d, 1e-6, True, A, B, None, None)
+    if m.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4:
+        mujoco.mjd_transitionFD(m, d, 1e-6, True, A, B, None, None)
+        return A, B
+    if m.nq != m.nv or m.na:
+        raise ValueError("linearising RK4 needs a model whose positions are its degrees of freedom (slide and hinge joints)")
+    eps = 1e-6
+
+    def step(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        mujoco.mj_resetData(m, d)
+        d.qpos[:], d.qvel[:], d.ctrl[:] = x[: m.nq], x[m.nq :], u
+        mujoco.mj_step(m, d)
+        return np.concatenate([d.qpos, d.qvel])
+
+    x0, u0 = np.zeros(nx), np.zeros(m.nu)
+    for i in range(nx):
+        dx = np.zeros(nx)
+        dx[i] = eps
+        A[:, i] = (step(x0 + dx, u0) - step(x0 - dx, u0)) / (2 * eps)
+    for j in range(m.nu):
+        du = np.zeros(m.nu)
+        du[j] = eps
+        B[:, j] = (step(x0, u0 + du) - step(x0, u0 - du)) / (2 * eps)
     return A, B
 
 

@@ -120,7 +120,7 @@ def build(scenario: Scenario) -> Plant:
     elif p.mass is not None:
         set_mass(body_a, p.mass)
 
-    spec.option.timestep = scenario.physics.timestep
+    spec.option.timestep = scenario.timestep
     spec.option.integrator = getattr(mujoco.mjtIntegrator, f"mjINT_{scenario.physics.integrator.upper()}")
     spec.option.noslip_iterations = scenario.physics.noslip_iterations
     # A blow-up must be reported, not silently reset to the initial state.

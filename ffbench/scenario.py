@@ -99,8 +99,8 @@ class Plant:
 class Physics:
     """How MuJoCo integrates the plant."""
 
-    timestep: float = param(1e-4, float, "s", "physics timestep", _positive_finite)
-    integrator: str = param("implicitfast", str, doc="MuJoCo integrator", check=_one_of("implicitfast", "implicit", "Euler", "RK4"))
+    timestep: float | None = param(None, float, "s", "physics timestep (default: the control period, split into whole steps of at most 1 ms)", _positive_finite, True)
+    integrator: str = param("RK4", str, doc="MuJoCo integrator (RK4 at the default step is converged on the shipped plants: see the README)", check=_one_of("implicitfast", "implicit", "Euler", "RK4"))
     noslip_iterations: int = param(3, int, doc="MuJoCo noslip passes; 3 makes Coulomb friction stick (0: MuJoCo's soft friction, which creeps)", check=_nonnegative)
     divergence_limit: float = param(1e3, float, "m", "a position beyond +-this counts as diverged", _positive_finite)
 
@@ -135,6 +135,9 @@ class Controller:
     force_limit: float = param(math.inf, float, "N", "actuator saturation, +-force_limit", _positive)
     measure: str = param("a", str, doc='two_mass: the mass whose position is fed back, "a" or "b"', check=_one_of("a", "b"))
 
+
+#: The longest physics step the default takes [s]: RK4 at 1 ms reproduces the exact sampled loop of the shipped plants.
+MAX_AUTO_TIMESTEP = 1e-3
 
 MODEL_PARAMETERS = ("mass", "viscous", "coulomb", "mass_a", "mass_b", "stiffness", "damping")
 
@@ -263,7 +266,16 @@ class Scenario:
     @property
     def steps_per_tick(self) -> int:
         """Physics steps per control period."""
+        if self.physics.timestep is None:
+            return max(1, math.ceil(1.0 / (self.controller.rate * MAX_AUTO_TIMESTEP) - 1e-9))
         return round(1.0 / (self.controller.rate * self.physics.timestep))
+
+    @property
+    def timestep(self) -> float:
+        """The physics timestep [s]: `physics.timestep`, or the control period split into whole steps of at most 1 ms."""
+        if self.physics.timestep is None:
+            return 1.0 / (self.controller.rate * self.steps_per_tick)
+        return self.physics.timestep
 
     @property
     def delay_ticks(self) -> int:
@@ -390,13 +402,13 @@ def _build_expect(source: str, raw: Any) -> dict[str, float]:
 def _check_consistency(s: Scenario) -> None:
     """Cross-key rules: whole physics steps per tick, whole delay ticks, a move that fits."""
     src = s.source
-    ratio = 1.0 / (s.controller.rate * s.physics.timestep)
+    ratio = 1.0 / (s.controller.rate * s.timestep)
     if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6 * ratio:
         raise InputError(
             src,
             "controller.rate",
             f"control period 1/{s.controller.rate:g} s is not a whole number of physics steps "
-            f"of {s.physics.timestep:g} s ({ratio:.6g} steps)",
+            f"of {s.timestep:g} s ({ratio:.6g} steps)",
         )
     ticks = s.controller.delay * s.controller.rate
     if abs(ticks - round(ticks)) > 1e-6 * max(1.0, ticks):

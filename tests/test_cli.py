@@ -47,7 +47,7 @@ BAD = [
     (GOOD.replace("kp = 40.0", 'kp = "high"'), [], ["controller.kp", "expected float", "'high'"]),
     (GOOD.replace("mass = 1.0", "mass = -1.0"), [], ["plant.mass", "must be > 0", "-1.0"]),
     (GOOD + "rate = 0.0\n", [], ["controller.rate", "must be > 0"]),
-    (GOOD + "rate = 3000.0\n", [], ["controller.rate", "not a whole number of physics steps"]),
+    (GOOD + "rate = 3000.0\n", ["--set", "physics.timestep=1e-4"], ["controller.rate", "not a whole number of physics steps"]),
     (GOOD + "delay = 0.0015\n", [], ["controller.delay", "not a whole number of control ticks"]),
     (GOOD.replace("mass = 1.0", 'model = "three_mass"'), [], ["plant.model", "unknown model 'three_mass'"]),
     (GOOD.replace("mass = 1.0", "mass_b = 1.0"), [], ["plant.mass_b", "does not apply to a sliding_mass"]),
