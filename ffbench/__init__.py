@@ -1,8 +1,36 @@
 """ffbench: a MuJoCo physics testbench for feedforward motion control."""
 
-from .errors import InputError
-from .runner import Result, from_dict, load, run
-from .scenario import Scenario
-from .trace import Trace
+from __future__ import annotations
 
-__all__ = ["InputError", "Result", "Scenario", "Trace", "from_dict", "load", "run"]
+from importlib import import_module
+from importlib.metadata import PackageNotFoundError, version as _version
+
+try:
+    __version__ = _version("ffbench")
+except PackageNotFoundError:  # a source tree that is not installed
+    __version__ = "0+unknown"
+
+#: Public name -> the module that defines it. Imported on first use (PEP 562), so that
+#: `import ffbench.cli` does not load MuJoCo before a command needs it.
+_PUBLIC = {
+    "InputError": "errors",
+    "Result": "runner",
+    "from_dict": "runner",
+    "load": "runner",
+    "run": "runner",
+    "Scenario": "scenario",
+    "Trace": "trace",
+}
+__all__ = sorted(_PUBLIC) + ["__version__"]
+
+
+def __getattr__(name: str):
+    if name in _PUBLIC:
+        value = getattr(import_module(f".{_PUBLIC[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'ffbench' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return __all__

@@ -7,6 +7,7 @@ when a bound fails.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -15,14 +16,34 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from . import runner
-from .check import Check, check as check_result, check_sweep
+from . import __version__, resources
 from .errors import InputError
-from .files import json_safe, write_atomic
+from .files import check_writable, json_safe, write_atomic
 from .metrics import METRICS
 from .scenario import Scenario, read_toml
 
-SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+
+def _lazy(name: str):
+    """The module `name`, imported on first use (the standard library's LazyLoader recipe).
+
+    The simulation's modules (MuJoCo, scipy) load only when a command needs
+    them, so that the CLI starts fast and a recorder process can start first.
+    """
+    import importlib.util
+
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.find_spec(name)
+    loader = importlib.util.LazyLoader(spec.loader)
+    spec.loader = loader
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    loader.exec_module(module)
+    return module
+
+
+runner = _lazy("ffbench.runner")
+SCENARIOS_DIR = resources.SCENARIOS_DIR
 
 
 class _Parser(argparse.ArgumentParser):
@@ -77,8 +98,12 @@ def summary(result: runner.Result) -> str:
 
 
 def _scenario_files(paths: Sequence[str]) -> list[Path]:
+    """Scenario files from paths, directories, or the names of shipped scenarios (`ffbench run notes-pd-order2`)."""
     files: list[Path] = []
-    for p in map(Path, paths):
+    for text in paths:
+        if not text or "\0" in text:
+            raise InputError(repr(text), "", "not a usable path")
+        p = Path(text)
         if p.is_dir():
             found = sorted(p.glob("*.toml"))
             if not found:
@@ -86,8 +111,10 @@ def _scenario_files(paths: Sequence[str]) -> list[Path]:
             files += found
         elif p.exists():
             files.append(p)
+        elif (shipped := resources.shipped_scenario(text)) is not None:
+            files.append(shipped)
         else:
-            raise InputError(str(p), "", "no such file or directory")
+            raise InputError(str(p), "", "no such file or directory, and no shipped scenario of that name (see ffbench list)")
     return files
 
 
@@ -123,6 +150,50 @@ def _wait_for_interrupt(url: str) -> None:
         pass
 
 
+def _check_outputs(args: argparse.Namespace, paths: dict[str, Sequence[Path]]) -> None:
+    """Every output path and network option, checked before anything runs: one line naming the flag."""
+    for flag, targets in paths.items():
+        for target in targets:
+            try:
+                check_writable(target)
+            except OSError as exc:
+                raise InputError(flag, str(exc.filename or target), f"cannot write there: {exc.strerror}") from None
+    for flag in ("grpc_port", "web_port"):
+        port = getattr(args, flag, None)
+        if port is not None and not 1 <= port <= 65535:
+            raise InputError("--" + flag.replace("_", "-"), str(port), "a TCP port is 1 to 65535")
+    if getattr(args, "connect", None):
+        from urllib.parse import urlparse
+
+        url = urlparse(args.connect)
+        try:
+            port = url.port
+        except ValueError:
+            port = -1
+        if url.scheme not in ("rerun+http", "rerun+https", "rerun", "http", "https") or not url.hostname or port == -1:
+            raise InputError("--connect", args.connect, "expected a viewer URL like rerun+http://127.0.0.1:9876/proxy")
+
+
+def _convergence(result, fine) -> dict[str, dict[str, float]]:
+    """Per metric: the value at a ten times finer physics step and the change (the run's numerical error)."""
+    out = {}
+    for name, value in result.metrics.items():
+        other = fine.metrics.get(name)
+        if value is None or other is None or not (math.isfinite(value) and math.isfinite(other)):
+            continue
+        change = abs(value - other)
+        out[name] = {"value": value, "fine": other, "change": change, "relative": change / abs(other) if other else (0.0 if not change else math.inf)}
+    return out
+
+
+def _convergence_table(conv: dict[str, dict[str, float]], s: Scenario) -> str:
+    rows = [[name, _fmt(c["value"]), _fmt(c["fine"]), _fmt(c["change"]), _fmt(c["relative"])] for name, c in conv.items()]
+    worst = max((c["relative"] for name, c in conv.items() if name.startswith("max_abs_error") and c["fine"]), default=0.0)
+    head = (f"   numerical error: the same run with a physics step of {s.timestep / 10:g} s (ten times finer); "
+            f"max_abs_error* change by at most {worst:.2g} relative")
+    return head + "\n" + _table(rows, ["metric", "value", "at step / 10", "change", "relative"])
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     scenarios = _load_all(_scenario_files(args.scenarios), args.set)
     trace_paths: dict[str, Path] = {}
@@ -137,6 +208,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     rrd = None if args.no_rrd else Path(args.rrd) if args.rrd else default_rrd(scenarios)
     if args.plot and Path(args.plot).suffix.lower() != ".png":
         raise InputError("--plot", args.plot, "the figure is written as PNG: give a path ending in .png")
+    if args.json and Path(args.json).suffix.lower() in (".png", ".csv", ".rrd", ".toml"):
+        raise InputError("--json", args.json, "the metrics are written as JSON: give a path that is not a .png, .csv, .rrd or .toml file")
+    _check_outputs(args, {"--trace": list(trace_paths.values()), "--json": [Path(args.json)] if args.json else [],
+                          "--plot": [Path(args.plot)] if args.plot else [], "--rrd": [rrd] if rrd is not None else []})
+    # Everything that can fail (models, setpoints, shapers, designs) fails here, before anything runs or is written.
+    prepared = [runner.prepare(s) for s in scenarios]
+    fine = []
+    if args.converge:
+        fine = [s.replace(physics=dataclasses.replace(s.physics, timestep=s.timestep / 10)) for s in scenarios]
 
     recorder = None
     if rrd is not None or args.spawn or args.connect or args.serve:
@@ -147,23 +227,46 @@ def cmd_run(args: argparse.Namespace) -> int:
         if recorder.web_url:
             print(f"web viewer: {recorder.web_url}", flush=True)
     results = []
+    convergence: dict[str, dict] = {}
+    notes: dict[str, tuple[str, ...]] = {}
+    interrupted = False
     try:
-        for s in scenarios:
-            result = runner.run(s, on_chunk=recorder.stream(s.name) if recorder else None)
+        for i, (s, ready) in enumerate(zip(scenarios, prepared)):
+            result = runner.run(ready, on_chunk=recorder.stream(s.name) if recorder else None)
+            prepared[i] = None  # its plan is no longer needed
             if recorder:
                 recorder.finish(result)
             results.append(result)
             print(summary(result), flush=True)
+            notes[s.name] = ready.notes
+            for note in ready.notes:
+                print(f"   note: {note}")
+            interrupted = result.trace.interrupted_at is not None
+            if interrupted:
+                print(f"   INTERRUPTED at t = {result.trace.interrupted_at:.4g} s: the outputs hold the run up to there", flush=True)
+            elif fine:
+                convergence[s.name] = _convergence(result, runner.run(fine[i]))
+                print(_convergence_table(convergence[s.name], s))
             print()
             if s.name in trace_paths:
                 write_atomic(trace_paths[s.name], result.trace.to_csv())
                 print(f"trace: {trace_paths[s.name]}")
+            if interrupted:
+                break
     except BaseException:
         if recorder:
             recorder.close(complete=False)
         raise
     if args.json:
-        payload = [r.to_json() for r in results]
+        payload = []
+        for r in results:
+            data = r.to_json()
+            data["diverged_reason"] = r.trace.divergence or None
+            data["interrupted_at"] = r.trace.interrupted_at
+            data["notes"] = list(notes.get(r.name, ()))
+            if args.converge:
+                data["convergence"] = json_safe(convergence.get(r.name))
+            payload.append(data)
         write_atomic(Path(args.json), json.dumps(payload[0] if len(payload) == 1 else payload, indent=2) + "\n")
         print(f"metrics: {args.json}")
     if args.plot:
@@ -178,10 +281,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.serve:
             _wait_for_interrupt(recorder.web_url)
             recorder.shutdown()
+    if interrupted:
+        return 143 if _TERMINATED else 130
     return 0
 
 
-def check_table(rows: Sequence[Check]) -> str:
+def check_table(rows: Sequence["Check"]) -> str:
     body = [
         [r.scenario, r.metric, _fmt(r.value), "" if r.bound is None else _fmt(r.bound), "pass" if r.passed else "FAIL"]
         for r in rows
@@ -190,10 +295,13 @@ def check_table(rows: Sequence[Check]) -> str:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
+    from .check import check as check_result, check_sweep
+
     scenarios = _load_all(_scenario_files(args.paths or [str(SCENARIOS_DIR)]), args.set)
-    rows: list[Check] = []
-    for s in scenarios:
-        result_rows = check_result(runner.run(s)) + check_sweep(s)
+    prepared = [runner.prepare(s) for s in scenarios]  # everything that can fail, before anything runs
+    rows: list["Check"] = []
+    for s, ready in zip(scenarios, prepared):
+        result_rows = check_result(runner.run(ready)) + check_sweep(s)
         if len(result_rows) == 1 and not args.quiet:
             print(f"note: {s.name} has no [expect] bounds", file=sys.stderr)
         rows += result_rows
@@ -376,22 +484,34 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
-    rows = []
-    for f in _scenario_files([args.dir or str(SCENARIOS_DIR)]):
+    import shutil
+    import textwrap
+
+    files = _scenario_files([args.dir or str(SCENARIOS_DIR)])
+    width = shutil.get_terminal_size((100, 24)).columns
+    name_w = max(len(f.stem) for f in files)
+    print(f"scenarios in {files[0].parent}" + ("" if args.dir else " (shipped: run them by name, e.g. ffbench run " + files[0].stem + ")"))
+    print()
+    for f in files:
         raw = read_toml(f)
-        rows.append([f.stem, str(raw.get("description", "")).strip().splitlines()[0] if raw.get("description") else ""])
-    print(_table(rows, ["scenario", "description"]))
+        text = " ".join(str(raw.get("description", "")).split())
+        body = textwrap.wrap(text, max(30, width - name_w - 2)) or [""]
+        print(f"{f.stem.ljust(name_w)}  {body[0]}")
+        for line in body[1:]:
+            print(" " * (name_w + 2) + line)
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="ffbench", description="A MuJoCo physics testbench for feedforward motion control.")
+    parser.add_argument("--version", action="version", version=f"ffbench {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     set_help = "override a scenario key, TOML value syntax (e.g. controller.kp=200); repeatable"
 
     p = sub.add_parser("run", help="run scenarios and print their metrics")
-    p.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario files (.toml) or directories")
+    p.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario files (.toml), directories, or names of shipped scenarios")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
+    p.add_argument("--converge", action="store_true", help="also run each scenario at a ten times finer physics step and report each metric's change (its numerical error)")
     p.add_argument("--json", metavar="PATH", help="write name, resolved scenario, metrics, divergence as JSON")
     p.add_argument("--trace", metavar="PATH", help="write the time series as CSV (a directory for several scenarios)")
     p.add_argument("--plot", metavar="PATH.png", help="write a figure: position, error with its bound, forces (several scenarios: overlaid)")
@@ -459,7 +579,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that every ``finally`` runs (temporary files removed, rows kept)."""
+
+
+_TERMINATED = False
+
+
+def _on_sigterm(signum, frame) -> None:
+    global _TERMINATED
+    _TERMINATED = True
+    raise Terminated()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    import signal
+
+    from . import files
+
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         args = build_parser().parse_args(argv)
         return args.func(args)
@@ -470,11 +608,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     except OSError as exc:
-        print(f"ffbench: error: {exc.filename or ''}: cannot write: {exc.strerror or exc}", file=sys.stderr)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"ffbench: error: {where}cannot write: {exc.strerror or exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("ffbench: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        print("ffbench: terminated" if isinstance(exc, Terminated) else "ffbench: interrupted", file=sys.stderr)
+        return 143 if isinstance(exc, Terminated) else 130
+    finally:
+        files.cleanup()
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

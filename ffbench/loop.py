@@ -30,8 +30,11 @@ import numpy as np
 
 from .plant import Plant
 
-_BAD = tuple(int(w) for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQPOS))
-_WARNING_MASK = 255  # MuJoCo's divergence warnings are checked every 256 ticks
+#: Every MuJoCo warning of a running simulation (state, control, constraint or contact overflow) ends the run as diverged.
+_BAD = tuple(range(int(mujoco.mjtWarning.mjNWARNING)))
+_WARNING_MASK = 255  # MuJoCo's warnings are checked every 256 ticks (the force and the state every tick)
+#: MuJoCo zeroes (and warns about) a control beyond this magnitude (mjMAXVAL): such a force is never applied.
+MAX_FORCE = 1e10
 
 
 @dataclass(frozen=True)
@@ -78,7 +81,10 @@ class LoopData:
         command: u_k computed at each tick [N].
         applied: the force applied over the period after each tick [N].
         ticks: how many ticks ran.
-        diverged: the state left the divergence limit, went non-finite, or MuJoCo flagged it.
+        diverged: the state left the divergence limit, went non-finite, the force to apply
+            was non-finite or beyond `MAX_FORCE`, or MuJoCo warned.
+        reason: why it diverged ("" if it did not).
+        interrupted: Ctrl-C (or SIGTERM) stopped the run after `ticks` ticks.
     """
 
     x: np.ndarray
@@ -90,6 +96,8 @@ class LoopData:
     applied: np.ndarray
     ticks: int
     diverged: bool
+    reason: str = ""
+    interrupted: bool = False
 
 
 Progress = Callable[[LoopData], None]
@@ -144,56 +152,71 @@ def run(
     kp, kv, kidt = gains.kp, gains.kv, gains.ki / gains.rate
     fl, lim = gains.force_limit, gains.divergence_limit
     integral = 0.0
-    ticks, diverged = n, False
+    ticks, diverged, reason, interrupted = n, False, "", False
     _data = _views(X, XM, V, Y, integral_out, U, nd, fl)
     next_progress = perf_counter() + progress_every
-
-    for k in range(n):
-        x = qpos[iq]
-        y = qpos[io]
-        # Comparisons with NaN are false, so a non-finite state lands here too
-        # (a non-finite velocity makes the position non-finite one step later).
-        if not (-lim < x < lim and -lim < y < lim):
-            ticks, diverged = k, True
-            break
-        xm = x + N[k]
-        if q:
-            xm = floor(xm / q + 0.5) * q
-        if diff:
-            v = (xm - previous) * rate if k else 0.0
-            previous = xm
-        else:
-            v = qvel[iv]
-        X[k] = x
-        XM[k] = xm
-        V[k] = v
-        Y[k] = y
-        integral += r_in[k] - xm
-        integral_out[k] = integral
-        U[k + nd] = c_in[k] - kp * xm - kv * v + kidt * integral
-        f = U[k]
-        if f > fl:
-            f = fl
-        elif f < -fl:
-            f = -fl
-        ctrl[act] = f
-        step(m, d, nstep)
-        if not k & _WARNING_MASK:
-            if any(w.number for w in warnings):
-                ticks, diverged = k + 1, True
+    messages: list[str] = []
+    k = 0
+    previous_handler = mujoco.get_mju_user_warning()
+    # MuJoCo's warnings come to us (they end the run), not to a MUJOCO_LOG.TXT in the user's folder.
+    mujoco.set_mju_user_warning(lambda text: messages.append(" ".join(str(text).split())))
+    try:
+        for k in range(n):
+            x = qpos[iq]
+            y = qpos[io]
+            # Comparisons with NaN are false, so a non-finite state lands here too
+            # (a non-finite velocity makes the position non-finite one step later).
+            if not (-lim < x < lim and -lim < y < lim):
+                ticks, diverged, reason = k, True, f"the position left +-{lim:g} m (physics.divergence_limit)"
                 break
-            if progress is not None and perf_counter() >= next_progress:
-                progress(_data(k + 1, False))
-                next_progress = perf_counter() + progress_every
-    if not diverged and any(w.number for w in warnings):
-        diverged = True
-    return _data(ticks, diverged)
+            xm = x + N[k]
+            if q:
+                xm = floor(xm / q + 0.5) * q
+            if diff:
+                v = (xm - previous) * rate if k else 0.0
+                previous = xm
+            else:
+                v = qvel[iv]
+            X[k] = x
+            XM[k] = xm
+            V[k] = v
+            Y[k] = y
+            integral += r_in[k] - xm
+            integral_out[k] = integral
+            U[k + nd] = c_in[k] - kp * xm - kv * v + kidt * integral
+            f = U[k]
+            if f > fl:
+                f = fl
+            elif f < -fl:
+                f = -fl
+            if not -MAX_FORCE < f < MAX_FORCE:
+                ticks, diverged, reason = k, True, f"the force to apply is {f:g} N: non-finite or beyond MuJoCo's limit of {MAX_FORCE:g} N"
+                break
+            ctrl[act] = f
+            step(m, d, nstep)
+            if not k & _WARNING_MASK:
+                if any(w.number for w in warnings):
+                    ticks, diverged = k + 1, True
+                    break
+                if progress is not None and perf_counter() >= next_progress:
+                    progress(_data(k + 1, False))
+                    next_progress = perf_counter() + progress_every
+        else:
+            if any(w.number for w in warnings):
+                diverged = True
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: stop here and keep what ran
+        ticks, interrupted = min(k, n), True
+    finally:
+        mujoco.set_mju_user_warning(previous_handler)
+    if diverged and not reason:
+        reason = "MuJoCo: " + (messages[0] if messages else "a warning about the state")
+    return _data(ticks, diverged, reason, interrupted)
 
 
 def _views(X, XM, V, Y, I, U, nd: int, fl: float):
     """A function making LoopData of the first `ticks` ticks from the loop's buffers."""
 
-    def data(ticks: int, diverged: bool) -> LoopData:
+    def data(ticks: int, diverged: bool, reason: str = "", interrupted: bool = False) -> LoopData:
         as_np = lambda a, lo, hi: np.frombuffer(a, dtype=float)[lo:hi]  # noqa: E731
         return LoopData(
             x=as_np(X, 0, ticks),
@@ -205,6 +228,8 @@ def _views(X, XM, V, Y, I, U, nd: int, fl: float):
             applied=np.clip(as_np(U, 0, ticks), -fl, fl),
             ticks=ticks,
             diverged=diverged,
+            reason=reason,
+            interrupted=interrupted,
         )
 
     return data

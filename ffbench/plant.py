@@ -17,7 +17,7 @@ import mujoco
 from .errors import InputError
 from .scenario import Plant as PlantParams, Scenario
 
-MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+from .resources import MODELS_DIR
 BUILTIN = ("sliding_mass", "two_mass")
 
 SLIDING_KEYS = ("mass", "viscous", "coulomb")
@@ -68,6 +68,31 @@ def _find(items, name: str):
         if item.name == name:
             return item
     return None
+
+
+def _check_actuator(model: mujoco.MjModel, i: int, path: Path, src: str) -> None:
+    """The one actuator must be a plain force (motor) whose force is the control: the trace's force is what MuJoCo applies.
+
+    Anything else would make the reported force not the applied one, so it is
+    refused with the reason (and what to use instead).
+    """
+    name = model.actuator(i).name or f"#{i}"
+    what = f"{path}: actuator {name!r}"
+    if model.nu != 1:
+        raise InputError(src, "plant.model", f"{path}: {model.nu} actuators; ffbench drives exactly one force actuator (on the joint 'slide' or 'slide_a')")
+    if model.actuator_trntype[i] != mujoco.mjtTrn.mjTRN_JOINT:
+        raise InputError(src, "plant.model", f"{what} does not act on a joint")
+    if model.actuator_gear[i, 0] != 1.0:
+        raise InputError(src, "plant.model", f"{what} has gear {model.actuator_gear[i, 0]:g}: the force would be gear times the command; use gear 1")
+    if (model.actuator_dyntype[i] != mujoco.mjtDyn.mjDYN_NONE or model.actuator_gaintype[i] != mujoco.mjtGain.mjGAIN_FIXED
+            or model.actuator_gainprm[i, 0] != 1.0 or model.actuator_biastype[i] != mujoco.mjtBias.mjBIAS_NONE):
+        raise InputError(src, "plant.model", f"{what} is not a plain force actuator (a position, velocity or filtered actuator "
+                         "adds feedback or dynamics of its own); use <motor> with gear 1")
+    if model.actuator_ctrllimited[i] or model.actuator_forcelimited[i]:
+        raise InputError(src, "plant.model", f"{what} limits its control or force (ctrlrange/forcerange clip it silently); "
+                         "remove the range and use controller.force_limit, which the trace reports")
+    if model.actuator_delay[i] > 0:
+        raise InputError(src, "plant.model", f"{what} has a delay of its own; remove it and use controller.delay")
 
 
 def build(scenario: Scenario) -> Plant:
@@ -135,6 +160,7 @@ def build(scenario: Scenario) -> Plant:
     actuators = [i for i in range(model.nu) if model.actuator_trnid[i, 0] == ja.id]
     if not actuators:
         raise InputError(src, "plant.model", f"{path}: no actuator on joint {joint_a.name!r}")
+    _check_actuator(model, actuators[0], path, src)
     body_ids = (model.jnt_bodyid[ja.id], model.jnt_bodyid[jb.id])
     if two:
         ten = model.tendon("spring").id

@@ -23,11 +23,13 @@ class Result:
         scenario: the resolved scenario (plant parameters as the model has them).
         trace: the time series.
         metrics: metric name -> value (None where it does not apply).
+        shaper: the shaper's impulses and the mode they were designed for (None without a shaper).
     """
 
     scenario: Scenario
     trace: Trace
     metrics: Mapping[str, float | None]
+    shaper: shaper_mod.Impulses | None = None
 
     @property
     def name(self) -> str:
@@ -50,6 +52,7 @@ class Result:
                 "metrics": dict(self.metrics),
                 "diverged": self.diverged,
                 "diverged_at": self.diverged_at,
+                "shaper": None if self.shaper is None else self.shaper.to_json(),
             }
         )
 
@@ -86,7 +89,13 @@ class _Plan:
 
 
 def shaped(s: Scenario, plant: plant_mod.Plant, sp: setpoint_mod.Setpoint) -> tuple[setpoint_mod.Setpoint, shaper_mod.Impulses | None]:
-    """The setpoint after the scenario's shaper; frequency and damping default to the closed loop's least damped mode."""
+    """The setpoint after the scenario's shaper; frequency and damping default to the closed loop's least damped mode.
+
+    Raises:
+        InputError: no mode to shape for; a frequency above the Nyquist frequency of
+            the control rate; a damping ratio beyond where the shaper's definition holds
+            (`shaper.MAX_DAMPING`); a damped ei with a tolerance beyond its curve fits.
+    """
     sh = s.shaper
     if sh.kind == "none":
         return sp, None
@@ -97,9 +106,20 @@ def shaped(s: Scenario, plant: plant_mod.Plant, sp: setpoint_mod.Setpoint) -> tu
             raise InputError(s.source, "shaper.frequency", "the closed loop has no oscillatory mode to shape for: give frequency and damping")
         frequency = mode.frequency if frequency is None else frequency
         damping = mode.damping if damping is None else damping
-    if not 0 <= damping < 1:
-        what = "the closed loop is unstable (negative damping): give frequency and damping" if damping < 0 else "must be < 1 for a shaper"
-        raise InputError(s.source, "shaper.damping", f"{what} (got {damping:g})")
+    nyquist = s.controller.rate / 2
+    if frequency > nyquist:
+        where = "" if sh.frequency is not None else " (the closed loop's least damped mode)"
+        raise InputError(s.source, "shaper.frequency", f"{frequency:g} Hz{where} is above the Nyquist frequency of the control rate, controller.rate / 2 = {nyquist:g} Hz")
+    where = "" if sh.damping is not None else " (the closed loop's least damped mode)"
+    if damping < 0:
+        raise InputError(s.source, "shaper.damping", f"the closed loop is unstable (negative damping {damping:g}): give frequency and damping")
+    limit = shaper_mod.MAX_DAMPING[sh.kind]
+    if not damping < 1 or damping > limit:
+        raise InputError(s.source, "shaper.damping", f"{damping:g}{where} is above {limit:g}, the damping up to which the {sh.kind} curve fits hold "
+                         "(zv, zvd and mzv are exact at any damping below 1)")
+    if sh.kind == "ei" and damping > 0 and sh.tolerance > shaper_mod.MAX_DAMPED_EI_TOLERANCE:
+        raise InputError(s.source, "shaper.tolerance", f"{sh.tolerance:g} with damping {damping:g}{where}: the damped ei curve fits hold up to "
+                         f"{shaper_mod.MAX_DAMPED_EI_TOLERANCE:g} (undamped, damping = 0, ei is exact for any tolerance below 1)")
     imp = shaper_mod.impulses(sh.kind, frequency, damping, sh.tolerance)
     return shaper_mod.Shaped(sp, imp), imp
 
@@ -162,20 +182,68 @@ def _columns(s: Scenario, two_mass: bool, plan: _Plan, data: loop.LoopData, k0: 
 OnChunk = Callable[[Trace], None]
 
 
-def run(s: Scenario, on_chunk: OnChunk | None = None, learned: np.ndarray | None = None) -> Result:
+@dataclass(frozen=True)
+class Prepared:
+    """A scenario ready to run: its plant compiled and everything open loop planned.
+
+    Building it does all that can fail before the simulation (the model, the
+    setpoint, the shaper, the feedforward design), so that several scenarios
+    can be checked before any runs.
+
+    Attributes:
+        scenario: the scenario.
+        plant: the compiled plant.
+        plan: the setpoint, reference and feedforward at every tick.
+        notes: warnings about the design (e.g. a load-side inverse on a setpoint without a finite snap).
+    """
+
+    scenario: Scenario
+    plant: plant_mod.Plant
+    plan: _Plan
+    notes: tuple[str, ...] = ()
+
+
+def _design_notes(s: Scenario, plant: plant_mod.Plant) -> tuple[str, ...]:
+    """Designs that cannot do what they are meant to, with the reason."""
+    ff, tr = s.feedforward, s.trajectory
+    notes = []
+    if plant.two_mass and ff.mode in ("model", "sampled") and ff.target == "b":
+        if tr.kind == "point_to_point" and tr.order < 4:
+            notes.append(f"the load-side inverse needs the setpoint's snap, and an order-{tr.order} setpoint has none that is finite "
+                         f"(its {('position', 'velocity', 'acceleration', 'jerk')[tr.order]} jumps): B cannot follow it exactly; use trajectory.order = 4")
+        elif tr.kind == "cosine":
+            notes.append("the cosine path jumps in acceleration at its start (infinite jerk and snap there): the load-side inverse cannot make B follow "
+                         "its first instants, so judge B after the start transient (rms_error_b)")
+    return tuple(notes)
+
+
+def prepare(s: Scenario, learned: np.ndarray | None = None) -> Prepared:
+    """Compile the plant and plan the run (see `Prepared`); raises `InputError` for what cannot run."""
+    if not isinstance(s, Scenario):
+        raise TypeError(f"expected an ffbench Scenario (ffbench.load(path) or ffbench.from_dict(data) makes one), got {type(s).__name__}")
+    if learned is not None:
+        learned = np.asarray(learned, dtype=float)
+        if learned.shape != (s.n_ticks,) or not np.all(np.isfinite(learned)):
+            raise InputError(s.source, "learned", f"expected {s.n_ticks} finite forces (one per control tick), got an array of shape {learned.shape}"
+                             + ("" if learned.shape != (s.n_ticks,) else " with non-finite values"))
+    plant = plant_mod.build(s)
+    return Prepared(s, plant, _plan(s, plant, learned), _design_notes(s, plant))
+
+
+def run(s: Scenario | Prepared, on_chunk: OnChunk | None = None, learned: np.ndarray | None = None) -> Result:
     """Simulate a validated scenario and measure it.
 
     Args:
-        s: the scenario.
+        s: the scenario (or one already prepared by `prepare`).
         on_chunk: if given, called during the run with consecutive pieces of
             the trace as they are simulated (about four times a second of wall
             time), and with the last piece at the end; the pieces together
             equal the result's trace, sample for sample.
         learned: an extra feedforward force at each tick [N] (iterative learning control).
     """
-    plant = plant_mod.build(s)
+    ready = s if isinstance(s, Prepared) and learned is None else prepare(s.scenario if isinstance(s, Prepared) else s, learned)
+    s, plant, plan = ready.scenario, ready.plant, ready.plan
     c = s.controller
-    plan = _plan(s, plant, learned)
     sent = 0
 
     def chunk(data: loop.LoopData, diverged_at: float | None = None) -> None:
@@ -189,9 +257,11 @@ def run(s: Scenario, on_chunk: OnChunk | None = None, learned: np.ndarray | None
     if s.sensor.noise:
         noise = np.random.default_rng(s.sensor.seed).normal(0.0, s.sensor.noise, s.n_ticks)
     data = loop.run(plant, gains_of(s), plan.reference, open_loop, progress=chunk if on_chunk else None, noise=noise)
-    diverged_at = float(plan.t[min(data.ticks, len(plan.t) - 1)]) if data.diverged else None
+    at = float(plan.t[min(data.ticks, len(plan.t) - 1)])
+    diverged_at = at if data.diverged else None
     chunk(data, diverged_at)
-    trace = Trace(_columns(s, plant.two_mass, plan, data, 0, data.ticks), rate=c.rate, diverged_at=diverged_at)
+    trace = Trace(_columns(s, plant.two_mass, plan, data, 0, data.ticks), rate=c.rate, diverged_at=diverged_at,
+                  divergence=data.reason, interrupted_at=at if data.interrupted else None)
     measured = metrics.compute(trace, settle_band=s.analysis.settle_band)
     measured["shaper_duration"] = plan.shaper.duration if plan.shaper else 0.0
     return Result(scenario=s.replace(plant=plant.params), trace=trace, metrics=measured)

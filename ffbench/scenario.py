@@ -13,6 +13,8 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import os
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -101,7 +103,7 @@ class Physics:
 
     timestep: float | None = param(None, float, "s", "physics timestep (default: the control period, split into whole steps of at most 1 ms)", _positive_finite, True)
     integrator: str = param("RK4", str, doc="MuJoCo integrator (RK4 at the default step is converged on the shipped plants: see the README)", check=_one_of("implicitfast", "implicit", "Euler", "RK4"))
-    noslip_iterations: int = param(3, int, doc="MuJoCo noslip passes; 3 makes Coulomb friction stick (0: MuJoCo's soft friction, which creeps)", check=_nonnegative)
+    noslip_iterations: int = param(3, int, doc="MuJoCo noslip passes; 3 makes Coulomb friction stick (0: MuJoCo's soft friction, which creeps)", check=lambda v: None if 0 <= v <= MAX_NOSLIP else f"must be in 0 .. {MAX_NOSLIP}")
     divergence_limit: float = param(1e3, float, "m", "a position beyond +-this counts as diverged", _positive_finite)
 
 
@@ -136,6 +138,15 @@ class Controller:
     measure: str = param("a", str, doc='two_mass: the mass whose position is fed back, "a" or "b"', check=_one_of("a", "b"))
 
 
+#: Limits on values that have no physical upper bound but beyond which a run makes no sense
+#: (or would not fit in memory, or in MuJoCo's integers): refused with the limit in the message.
+MAX_STEPS_PER_TICK = 10_000
+MAX_NOSLIP = 1000
+MAX_MODEL_ERROR = 100.0
+MAX_NAME = 100
+#: Bytes of memory a run needs per control tick (loop buffers, the open-loop plan, the trace), measured generously.
+BYTES_PER_TICK = 1000
+
 #: The longest physics step the default takes [s]: RK4 at 1 ms reproduces the exact sampled loop of the shipped plants.
 MAX_AUTO_TIMESTEP = 1e-3
 
@@ -147,10 +158,10 @@ def _model_error(value: Any) -> str | None:
         for key, v in value.items():
             if key not in MODEL_PARAMETERS:
                 return f"unknown plant parameter {key!r}{_suggest(key, MODEL_PARAMETERS)}; one of {', '.join(MODEL_PARAMETERS)}"
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not -1 < v < math.inf:
-                return f"{key}: expected a relative error > -1, got {v!r}"
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not -1 < v <= MAX_MODEL_ERROR:
+                return f"{key}: expected a relative error in (-1, {MAX_MODEL_ERROR:g}], got {v!r}"
         return None
-    return None if -1 < value < math.inf else "must be a relative error > -1 (0.05 for +5 %)"
+    return None if -1 < value <= MAX_MODEL_ERROR else f"must be a relative error in (-1, {MAX_MODEL_ERROR:g}] (0.05 for +5 %)"
 
 
 @dataclass(frozen=True)
@@ -174,10 +185,17 @@ class Feedforward:
 class Shaper:
     """Command shaping: the reference and its derivatives convolved with a shaper's impulses."""
 
-    kind: str = param("none", str, doc='"none", "zv", "zvd", "mzv", "ei" or "2hump_ei"', check=_one_of("none", "zv", "zvd", "mzv", "ei", "2hump_ei"))
-    frequency: float | None = param(None, float, "Hz", "natural frequency of the mode to cancel (default: the least damped oscillatory mode of the closed loop, as `ffbench modes` reports it)", _positive_finite, True)
-    damping: float | None = param(None, float, "", "damping ratio of that mode (default: the closed loop's, as with frequency)", _nonnegative_finite, True)
-    tolerance: float = param(0.05, float, "", "ei: the vibration allowed at the design frequency (0.05: 5 %)", _positive_finite)
+    kind: str = param("none", str, doc='"none", "zv", "zvd", "mzv", "ei", "2hump_ei" or "3hump_ei" (the definitions of Klipper and the literature: see the README)', check=_one_of("none", "zv", "zvd", "mzv", "ei", "2hump_ei", "3hump_ei"))
+    # A shaper stretches the move by up to two periods of its mode, and it lives on the control ticks: a mode slower than 1e-3 Hz
+    # (a period above 1000 s) or faster than the Nyquist frequency (checked at run time, against controller.rate) is no mode to shape for.
+    frequency: float | None = param(None, float, "Hz", "natural frequency of the mode to cancel, 0.001 Hz up to the Nyquist frequency controller.rate / 2 (default: the least damped oscillatory mode of the closed loop, as `ffbench modes` reports it)",
+                                    lambda v: _finite(v) or (None if v >= 1e-3 else "must be >= 0.001 Hz (a period over 1000 s is no mode a shaper can cancel)"), True)
+    damping: float | None = param(None, float, "", "damping ratio of that mode, in [0, 1) (default: the closed loop's, as with frequency); ei, 2hump_ei and 3hump_ei follow curve fits up to 0.4, 0.3 and 0.2",
+                                  lambda v: _nonnegative_finite(v) or (None if v < 1 else "must be < 1 (a mode with damping ratio >= 1 does not ring: there is nothing to shape)"), True)
+    # V is the fraction of the unshaped vibration that ei leaves at its design frequency: V -> 0 is zvd, V >= 1 leaves as much as no
+    # shaper (and makes the middle impulse (1 - V)/2 zero or negative), so only 0 < V < 1 is an ei shaper.
+    tolerance: float = param(0.05, float, "", "ei: the fraction of the vibration left at the design frequency, in (0, 1) (0.05: 5 %; at most 0.1 when damped, where the curve fits hold)",
+                             lambda v: None if 0 < v < 1 else "must be in (0, 1): the fraction of the unshaped vibration ei leaves at the design frequency (0 is zvd, 1 no reduction)")
 
 
 @dataclass(frozen=True)
@@ -296,7 +314,11 @@ class Scenario:
         out["expect"] = dict(self.expect)
         return out
 
+    def __post_init__(self) -> None:
+        _validate(self)
+
     def replace(self, **changes: Any) -> "Scenario":
+        """A copy with some fields changed, validated like a scenario file (an invalid one raises `InputError`)."""
         return dataclasses.replace(self, **changes)
 
 
@@ -326,18 +348,28 @@ def _coerce(source: str, key: str, value: Any, f: dataclasses.Field) -> Any:
         ok = isinstance(value, dict)
     elif kind is float:
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-        value = float(value) if ok else value
+        if ok:
+            try:
+                value = float(value)
+            except OverflowError:
+                raise InputError(source, key, f"{_show(value)} is too large for a floating-point number") from None
     elif kind is int:
         ok = isinstance(value, int) and not isinstance(value, bool)
     else:
         ok = isinstance(value, kind)
     if not ok:
-        raise InputError(source, key, f"expected {'a table' if kind is dict else kind.__name__}, got {type(value).__name__} {value!r}")
+        raise InputError(source, key, f"expected {'a table' if kind is dict else kind.__name__}, got {type(value).__name__} {_show(value)}")
     check = f.metadata["check"]
     problem = check(value) if check else None
     if problem:
-        raise InputError(source, key, f"{problem} (got {value!r})")
+        raise InputError(source, key, f"{problem} (got {_show(value)})")
     return value
+
+
+def _show(value: Any, limit: int = 60) -> str:
+    """A value for a one-line message: its repr, shortened."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 5] + "...'" if isinstance(value, str) else text[: limit - 3] + "..."
 
 
 def parse_override(text: str) -> tuple[str, Any]:
@@ -419,6 +451,23 @@ def _check_consistency(s: Scenario) -> None:
         )
     if s.duration * s.controller.rate < 1:
         raise InputError(src, "duration", f"{s.duration:g} s is shorter than one control period")
+    if s.steps_per_tick > MAX_STEPS_PER_TICK:
+        raise InputError(src, "physics.timestep" if s.physics.timestep is not None else "controller.rate",
+                         f"{s.steps_per_tick:.3g} physics steps of {s.timestep:.3g} s per control period of {1 / s.controller.rate:.3g} s: "
+                         f"more than {MAX_STEPS_PER_TICK:,} is not sensible (raise physics.timestep or the control rate)")
+    if s.controller.delay > s.duration:
+        raise InputError(src, "controller.delay", f"{s.controller.delay:g} s is longer than the run ({s.duration:g} s): no delayed force would ever act")
+    need = (s.duration * s.controller.rate + s.controller.delay * s.controller.rate) * BYTES_PER_TICK
+    available = _available_memory()
+    if need > 0.5 * available:
+        raise InputError(src, "duration", f"{s.duration:g} s at {s.controller.rate:g} Hz is {s.duration * s.controller.rate:.3g} control ticks, "
+                         f"about {need / 1e9:.3g} GB of memory: more than half of the {available / 1e9:.3g} GB available")
+    q = s.sensor.resolution
+    if q and q < s.physics.divergence_limit * 2.0**-50:
+        raise InputError(src, "sensor.resolution", f"{q:g} m is below what a double resolves over +-{s.physics.divergence_limit:g} m "
+                         f"(physics.divergence_limit): at least {s.physics.divergence_limit * 2.0**-50:.3g} m, or 0 for none")
+    if s.sensor.noise >= s.physics.divergence_limit:
+        raise InputError(src, "sensor.noise", f"{s.sensor.noise:g} m is not below physics.divergence_limit ({s.physics.divergence_limit:g} m)")
     ff = s.feedforward
     if ff.mode != "gains":
         for key in ("kfa", "kfv", "kfc", "kfj", "kfs"):
@@ -427,6 +476,68 @@ def _check_consistency(s: Scenario) -> None:
     if ff.mode == "sampled" and (ff.lookahead or ff.hold_compensation):
         raise InputError(src, "feedforward.lookahead" if ff.lookahead else "feedforward.hold_compensation",
                          "not used in mode = \"sampled\": its look-ahead is the delay plus what ZPETC needs, taken from the known setpoint")
+
+
+def _available_memory() -> float:
+    """Bytes of memory available now (MemAvailable), or the machine's total where that is not known."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return math.inf
+
+
+_NAME = re.compile(r"[\w+-][\w.+ -]*")
+
+
+def check_name(source: str, name: Any) -> str | None:
+    """What is wrong with a scenario name (it becomes file names and entity paths), or None."""
+    if not isinstance(name, str):
+        return f"expected a string, got {type(name).__name__}"
+    if len(name) > MAX_NAME:
+        return f"{len(name)} characters: at most {MAX_NAME} (it names files)"
+    if not _NAME.fullmatch(name) or name.endswith(" "):
+        return (f"{name!r} is not a usable name: it names files and recording entities, so letters, digits, "
+                "'_', '-', '+', '.' and inner spaces only, not starting with '.' (no '/', no control characters)")
+    return None
+
+
+def safe_name(text: str) -> str:
+    """A usable name made from any text (a file's stem): other characters become '_'."""
+    out = re.sub(r"[^\w.+ -]", "_", text).strip()[:MAX_NAME].rstrip()
+    out = out.lstrip(".") or "scenario"
+    return out if _NAME.fullmatch(out) else "scenario"
+
+
+def _validate(s: Scenario) -> None:
+    """Every field of a scenario, however it was built (from_dict, the constructor, replace)."""
+    src = s.source
+    problem = check_name(src, s.name)
+    if problem:
+        raise InputError(src, "name", problem)
+    if not isinstance(s.description, str):
+        raise InputError(src, "description", f"expected a string, got {type(s.description).__name__}")
+    d = s.duration
+    if isinstance(d, bool) or not isinstance(d, (int, float)) or not (0 < d < math.inf):
+        raise InputError(src, "duration", f"expected a finite number of seconds > 0, got {d!r}")
+    object.__setattr__(s, "duration", float(d))
+    for section, cls in SECTIONS.items():
+        value = getattr(s, section)
+        if not isinstance(value, cls):
+            raise InputError(src, section, f"expected an ffbench.scenario.{cls.__name__}, got {type(value).__name__}")
+        coerced = {f.name: _coerce(src, f"{section}.{f.name}", getattr(value, f.name), f)
+                   for f in dataclasses.fields(cls) if not (f.metadata["optional"] and getattr(value, f.name) is None)}
+        object.__setattr__(s, section, dataclasses.replace(value, **coerced))
+    if not isinstance(s.expect, Mapping):
+        raise InputError(src, "expect", f"expected a table of bounds, got {type(s.expect).__name__}")
+    object.__setattr__(s, "expect", _build_expect(src, dict(s.expect)))
+    _check_consistency(s)
 
 
 def from_dict(raw: Mapping[str, Any], source: str = "<dict>", default_name: str = "scenario") -> Scenario:
@@ -439,6 +550,8 @@ def from_dict(raw: Mapping[str, Any], source: str = "<dict>", default_name: str 
     for key in raw:
         if key not in allowed:
             raise InputError(source, key, "unknown key" + _suggest(key, allowed))
+    if not isinstance(raw, Mapping):
+        raise InputError(source, "", f"expected a table of scenario keys, got {type(raw).__name__}")
     if "duration" not in raw:
         raise InputError(source, "duration", "missing required key (simulated time in seconds)")
     duration = raw["duration"]
@@ -448,16 +561,14 @@ def from_dict(raw: Mapping[str, Any], source: str = "<dict>", default_name: str 
         if key in raw and not isinstance(raw[key], str):
             raise InputError(source, key, f"expected a string, got {type(raw[key]).__name__}")
     sections = {name: _build_section(source, name, cls, raw.get(name, {})) for name, cls in SECTIONS.items()}
-    scenario = Scenario(
-        name=raw.get("name", default_name),
+    return Scenario(
+        name=raw.get("name", safe_name(default_name)),
         description=raw.get("description", ""),
         duration=float(duration),
         expect=_build_expect(source, raw.get("expect", {})),
         source=source,
         **sections,
     )
-    _check_consistency(scenario)
-    return scenario
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
@@ -477,6 +588,12 @@ def read_toml(path: str | Path) -> dict[str, Any]:
 
 def load(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:
     """Load and validate a scenario file, with ``--set`` style overrides (``"controller.kp=200"``)."""
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"ffbench.load expects a path (str or pathlib.Path), got {type(path).__name__}")
+    if isinstance(overrides, (str, bytes)) or not all(isinstance(o, str) for o in overrides):
+        raise TypeError(f"overrides must be a list of 'KEY=VALUE' strings, e.g. ['controller.kp=200'], got {overrides!r:.80}")
+    if "\0" in str(path):
+        raise InputError(repr(str(path)), "", "not a usable path (NUL character)")
     path = Path(path)
     raw = apply_overrides(read_toml(path), overrides)
     return from_dict(raw, source=str(path), default_name=path.stem)

@@ -157,9 +157,17 @@ def _ruckig_segments(tr: Trajectory, source: str) -> tuple[list[float], list[lis
     inp.max_acceleration = [tr.max_acceleration]
     inp.max_jerk = [tr.max_jerk if tr.order == 3 else math.inf]
     traj = RuckigTrajectory(1)
-    result = Ruckig(1).calculate(inp, traj)
+    limits = (f"distance {tr.distance:g} m, max_velocity {tr.max_velocity:g} m/s, max_acceleration {tr.max_acceleration:g} m/s^2"
+              + (f", max_jerk {tr.max_jerk:g} m/s^3" if tr.order == 3 else ""))
+    try:
+        result = Ruckig(1).calculate(inp, traj)
+    except Exception as exc:  # RuckigError: its numerics fail on limits many orders of magnitude apart
+        detail = " ".join(str(exc).split()).split(" input:")[0]
+        raise InputError(source, "trajectory", f"ruckig cannot plan this move ({limits}): {detail}; bring the limits closer to the distance's scale") from None
     if result != Result.Working:
-        raise InputError(source, "trajectory", f"ruckig cannot plan this move ({result})")
+        raise InputError(source, "trajectory", f"ruckig cannot plan this move ({limits}): {result}")
+    if not all(math.isfinite(x) for k in range(7) for x in (traj.profiles[0][0].t[k], traj.profiles[0][0].p[k], traj.profiles[0][0].v[k], traj.profiles[0][0].a[k])):
+        raise InputError(source, "trajectory", f"ruckig planned a move with non-finite phases ({limits}): bring the limits closer to the distance's scale")
     prof = traj.profiles[0][0]
     times, states, t = [], [], 0.0
     for k in range(7):
@@ -223,18 +231,23 @@ def build(scenario: Scenario) -> Setpoint:
 def phases(sp: Samples) -> np.ndarray:
     """The motion phase of each sample, as an index into `ffbench.trace.PHASES`.
 
-    at rest (0): no velocity and no acceleration; accelerating (1): speed rising
-    (including starting from rest); constant velocity (2); decelerating (3):
-    speed falling. Thresholds are 1e-9 of the profile's peak velocity and
-    acceleration, so rounding inside a phase does not flip it.
+    at rest (0): no velocity, acceleration, jerk or snap; accelerating (1): speed
+    rising (including starting from rest, which a jerk- or snap-limited move does
+    with only its jerk or snap non-zero at the first tick); constant velocity (2);
+    decelerating (3): speed falling. Thresholds are 1e-9 of the profile's peak of
+    each derivative, so rounding inside a phase does not flip it.
     """
     v, a = sp.velocity, sp.acceleration
-    eps_v = 1e-9 * max(float(np.max(np.abs(v), initial=0.0)), 1e-12)
-    eps_a = 1e-9 * max(float(np.max(np.abs(a), initial=0.0)), 1e-12)
-    moving = np.abs(v) > eps_v
-    pushing = np.abs(a) > eps_a
+    j, s = np.broadcast_to(sp.jerk, v.shape), np.broadcast_to(sp.snap, v.shape)
+
+    def nonzero(x: np.ndarray) -> np.ndarray:
+        return np.abs(x) > 1e-9 * max(float(np.max(np.abs(x), initial=0.0)), 1e-12)
+
+    moving = nonzero(v)
+    pushing = nonzero(a)
+    starting = ~moving & ~pushing & (nonzero(j) | nonzero(s))
     out = np.zeros(len(v), dtype=np.int8)
-    out[pushing & ((a * v > 0) | ~moving)] = 1
+    out[(pushing & ((a * v > 0) | ~moving)) | starting] = 1
     out[moving & ~pushing] = 2
     out[moving & pushing & (a * v < 0)] = 3
     return out

@@ -62,11 +62,15 @@ class Trace:
         columns: name -> 1-D float array, all of one length, including ``t``.
         rate: the control rate, in Hz.
         diverged_at: time of divergence in seconds (the trace ends there), or None.
+        divergence: why it diverged ("" if it did not).
+        interrupted_at: time at which Ctrl-C or SIGTERM stopped the run (the trace ends there), or None.
     """
 
     columns: Mapping[str, np.ndarray]
     rate: float
     diverged_at: float | None = None
+    divergence: str = ""
+    interrupted_at: float | None = None
     _n: int = field(init=False, repr=False, default=0)
 
     def __post_init__(self) -> None:

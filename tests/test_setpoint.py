@@ -120,3 +120,19 @@ def test_phases_of_an_order2_move():
     got = np.array([name[int(i)] for i in ph])
     inner = np.all(np.abs(T[:, None] - np.array([1.0, 5.0, 6.0, 10.0])[None, :]) > 1e-6, axis=1)
     assert np.array_equal(got[inner], expect[inner])
+
+
+@pytest.mark.parametrize("order", [2, 3, 4])
+def test_move_time_is_ruckigs_duration(order):
+    """move_time counts the first tick of a jerk- or snap-limited move (only its jerk or snap is non-zero there).
+
+    Reference: ruckig's own duration of the order-2/3 profile; order 4 adds the
+    moving-average window max_jerk / max_snap.
+    """
+    import ffbench
+
+    tr = {"order": order, "distance": 1.0, "max_velocity": 0.2, "max_acceleration": 0.05, "max_jerk": 0.05, "max_snap": 0.1, "start": 0.5}
+    s = ffbench.from_dict({"duration": 15.0, "trajectory": tr, "controller": {"rate": 1000.0}})
+    expected = ruckig_profile(1.0, 0.2, 0.05, 0.05 if order >= 3 else math.inf).duration + (0.05 / 0.1 if order == 4 else 0.0)
+    got = ffbench.run(s).metrics["move_time"]
+    assert abs(got - expected) <= 0.5e-3 + 1e-12, f"move_time {got} vs ruckig {expected} (order {order})"
