@@ -39,18 +39,21 @@ def _user_error(exc: OSError, path: Path) -> OSError:
 
 
 def check_writable(path: Path, what: str = "") -> None:
-    """Raise an OSError naming `path` now if it cannot be written (a directory, no folder rights)."""
+    """Raise an OSError naming `path` now if it cannot be written (a directory, a folder that cannot be made or written).
+
+    It makes the folder (as writing would) and creates and removes a
+    temporary file in it: the one test that holds for root too.
+    """
     path = Path(path)
     if path.is_dir():
         raise OSError(errno.EISDIR, "is a directory" + (f" ({what})" if what else ""), str(path))
-    parent = path.parent
-    probe = parent
-    while not probe.exists():  # the first existing ancestor must be a writable folder
-        probe = probe.parent
-    if not probe.is_dir():
-        raise OSError(errno.ENOTDIR, "not a directory", str(probe))
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise OSError(errno.EACCES, "permission denied", str(path))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".probe")
+        os.close(fd)
+        os.unlink(name)
+    except OSError as exc:
+        raise _user_error(exc, path) from None
 
 
 @contextlib.contextmanager

@@ -58,6 +58,29 @@ BAD = [
     (GOOD, ["--set", "controller.kp=abc"], ["controller.kp", "expected float", "'abc'"]),
     (GOOD, ["--set", "nonsense"], ["--set", "expected KEY=VALUE"]),
     (GOOD, ["--bogus-flag"], ["unrecognized arguments: --bogus-flag"]),
+    # Values with no physical upper bound, refused before running with the limit in the message.
+    (GOOD.replace("duration = 2.0", "duration = 1e6"), [], ["duration", "GB of memory"]),
+    (GOOD + "delay = 1e9\n", [], ["controller.delay", "longer than the run"]),
+    (GOOD, ["--set", "physics.timestep=1e-300"], ["physics.timestep", "more than 10,000 is not sensible"]),
+    (GOOD, ["--set", "physics.timestep=1e-12"], ["physics.timestep", "more than 10,000 is not sensible"]),
+    (GOOD, ["--set", "physics.noslip_iterations=9223372036854775807"], ["physics.noslip_iterations", "0 .. 1000"]),
+    (GOOD, ["--set", "sensor.resolution=1e-320"], ["sensor.resolution", "below what a double resolves"]),
+    (GOOD, ["--set", "sensor.noise=1e300"], ["sensor.noise", "divergence_limit"]),
+    (GOOD, ["--set", "feedforward.model_error=1e308"], ["feedforward.model_error", "(-1, 100]"]),
+    (GOOD, ["--set", "controller.kp=1e400"], ["controller.kp", "must be finite"]),
+    (GOOD.replace("max_acceleration = 1.0", "max_acceleration = 1e-300"), [], ["trajectory", "ruckig cannot plan this move"]),
+    (GOOD.replace("distance = 0.1", "distance = 1e300"), [], ["trajectory", "ruckig cannot plan this move"]),
+    # A name is a name: it never chooses a folder.
+    ('name = "../../evil"\n' + GOOD, [], ["name", "not a usable name"]),
+    ('name = "/tmp/evil"\n' + GOOD, [], ["name", "not a usable name"]),
+    ('name = "two\\nlines"\n' + GOOD, [], ["name", "not a usable name"]),
+    ('name = ""\n' + GOOD, [], ["name", "not a usable name"]),
+    ('name = "' + "x" * 5000 + '"\n' + GOOD, [], ["name", "at most 100"]),
+    # Options out of range.
+    (GOOD, ["--serve", "--grpc-port", "70000"], ["--grpc-port", "1 to 65535"]),
+    (GOOD, ["--connect", "not a url"], ["--connect", "expected a viewer URL"]),
+    (GOOD, ["--connect", "rerun+http://127.0.0.1:99999/proxy"], ["--connect", "expected a viewer URL"]),
+    (GOOD, ["--rrd", "/proc/no/such/dir/x.rrd"], ["--rrd", "cannot write there"]),
 ]
 
 
@@ -73,7 +96,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, text, extra, needles):
     assert "Traceback" not in proc.stderr
     for needle in needles:
         assert needle in lines[0], f"{needle!r} not in {lines[0]!r}"
-    if "--bogus-flag" not in extra and "--set" not in extra:
+    if not extra:
         assert str(path) in lines[0] or "bad.toml" in lines[0], "the message names the file"
     assert out.read_text() == "precious", "an existing output was touched"
 
@@ -150,3 +173,98 @@ def test_list_shows_shipped_scenarios():
     assert proc.returncode == 0
     for f in SCENARIOS.glob("*.toml"):
         assert f.stem in proc.stdout
+
+
+def test_a_shipped_scenario_runs_by_name_from_any_folder():
+    proc = ffbench("run", "notes-pd-order2", "--no-rrd")
+    assert proc.returncode == 0, proc.stderr
+    assert "== notes-pd-order2" in proc.stdout
+    proc = ffbench("run", "no-such-scenario")
+    assert proc.returncode == 2 and "no shipped scenario of that name" in proc.stderr
+
+
+def test_a_stem_that_is_not_a_name_becomes_a_safe_one(tmp_path):
+    path = write(tmp_path, "my run (1).toml", GOOD)
+    proc = subprocess.run([sys.executable, "-m", "ffbench", "run", str(path)], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "runs" / "my run _1_.rrd").exists()
+    assert {p.parent for p in tmp_path.rglob("*.rrd")} == {tmp_path / "runs"}
+
+
+def test_several_scenarios_fail_at_plant_or_setpoint_time_before_any_runs(tmp_path):
+    good = write(tmp_path, "good.toml", GOOD)
+    bad_model = write(tmp_path, "bad_model.toml", GOOD.replace("mass = 1.0", 'model = "broken.xml"'))
+    (tmp_path / "broken.xml").write_text("<mujoco><worldbody><body><joint name='slide' type='slide'/><geom size='.1'/></body></worldbody></mujoco>")
+    bad_move = write(tmp_path, "bad_move.toml", GOOD.replace("max_acceleration = 1.0", "max_acceleration = 1e-300"))
+    for bad, needle in ((bad_model, "no actuator"), (bad_move, "ruckig cannot plan")):
+        out = tmp_path / "m.json"
+        proc = ffbench("run", good, bad, "--json", out)
+        assert proc.returncode == 2 and needle in proc.stderr, proc.stderr
+        assert "== good" not in proc.stdout, "nothing runs before every scenario can"
+        assert not out.exists()
+
+
+@pytest.mark.parametrize("change, needle", [
+    ('gear="2"', "gear 2"),
+    ('ctrllimited="true" ctrlrange="-1 1"', "ctrlrange/forcerange"),
+    ('forcelimited="true" forcerange="-1 1"', "ctrlrange/forcerange"),
+])
+def test_actuators_whose_force_is_not_the_command_are_refused(tmp_path, change, needle):
+    from reference import ROOT
+
+    xml = (ROOT / "models" / "sliding_mass" / "sliding_mass.xml").read_text()
+    tag = '<motor name="slide" class="sliding_mass" joint="slide"/>'
+    assert tag in xml
+    (tmp_path / "m.xml").write_text(xml.replace(tag, tag[:-2] + " " + change + "/>"))
+    path = write(tmp_path, "s.toml", GOOD.replace("mass = 1.0", 'model = "m.xml"'))
+    proc = ffbench("run", path, "--no-rrd")
+    assert proc.returncode == 2 and needle in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_position_actuator_and_two_actuators_are_refused(tmp_path):
+    from reference import ROOT
+
+    xml = (ROOT / "models" / "sliding_mass" / "sliding_mass.xml").read_text()
+    tag = '<motor name="slide" class="sliding_mass" joint="slide"/>'
+    for replacement, needle in (('<position name="slide" joint="slide" kp="10"/>', "not a plain force actuator"),
+                                (tag + '<motor name="extra" joint="slide"/>', "2 actuators")):
+        (tmp_path / "m.xml").write_text(xml.replace(tag, replacement))
+        path = write(tmp_path, "s.toml", GOOD.replace("mass = 1.0", 'model = "m.xml"'))
+        proc = ffbench("run", path, "--no-rrd")
+        assert proc.returncode == 2 and needle in proc.stderr, proc.stderr
+
+
+def test_a_force_mujoco_would_zero_is_a_divergence_not_a_result(tmp_path):
+    """MuJoCo zeroes a control beyond 1e10 and warns "simulation is unstable": that run must not pass."""
+    out = tmp_path / "m.json"
+    for override in ("feedforward.kfa=1e308", "controller.kp=1e11"):
+        proc = subprocess.run([sys.executable, "-m", "ffbench", "run", str(SCENARIOS / "notes-pd-order2.toml"), "--no-rrd", "--json", str(out),
+                               "--set", override], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        data = json.loads(out.read_text())
+        assert data["diverged"] is True and data["diverged_reason"], (override, data["diverged_reason"])
+        assert data["metrics"]["max_abs_force"] is None or data["metrics"]["max_abs_force"] < 1e10, "no force MuJoCo never applied"
+        assert not (tmp_path / "MUJOCO_LOG.TXT").exists(), "MuJoCo's warnings come to ffbench, not to a log file in the user's folder"
+        check = subprocess.run([sys.executable, "-m", "ffbench", "check", str(SCENARIOS / "notes-pd-order2.toml"), "--set", override],
+                               cwd=tmp_path, capture_output=True, text=True, timeout=300)
+        assert check.returncode == 1 and "diverged" in check.stdout
+
+
+def test_converge_reports_each_metrics_change_at_a_finer_step(tmp_path):
+    out = tmp_path / "m.json"
+    proc = ffbench("run", SCENARIOS / "notes-friction-full-ff.toml", "--no-rrd", "--converge", "--json", out)
+    assert proc.returncode == 0, proc.stderr
+    assert "numerical error" in proc.stdout
+    conv = json.loads(out.read_text())["convergence"]["max_abs_error"]
+    assert conv["change"] == pytest.approx(abs(conv["value"] - conv["fine"]))
+    # Independent check: the same scenario at a ten times finer step, run directly.
+    import ffbench as fb
+
+    fine = fb.run(fb.load(SCENARIOS / "notes-friction-full-ff.toml", ["physics.timestep=1e-4"])).metrics["max_abs_error"]
+    assert conv["fine"] == pytest.approx(fine, rel=1e-12)
+    assert conv["relative"] < 1e-3, "the default step is converged on the friction case"
+
+
+def test_version():
+    proc = ffbench("--version")
+    assert proc.returncode == 0 and proc.stdout.startswith("ffbench ")
