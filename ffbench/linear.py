@@ -24,9 +24,15 @@ from .scenario import Scenario
 class Mode:
     """One eigenvalue, as a continuous-time pole.
 
+    A discrete pole z of a map over T seconds is the pole s = log(z) / T. A
+    negative real z has no continuous counterpart below the Nyquist frequency:
+    it alternates in sign every period and decays by |z| per period, so it is
+    reported at the Nyquist frequency 1 / (2T), with s = (log|z| + i pi) / T.
+
     Attributes:
         s: the pole [1/s].
-        frequency: natural frequency |s| / (2 pi) [Hz].
+        frequency: natural frequency |s| / (2 pi) [Hz]; for a real pole the corner
+            frequency 1 / (2 pi time_constant); for a negative real z the Nyquist frequency.
         damping: damping ratio -Re(s) / |s| (1 for a real pole; 0 for a pole at 0).
         z: the discrete pole of the sampled loop (None for plant modes).
     """
@@ -40,12 +46,47 @@ class Mode:
     def oscillatory(self) -> bool:
         return abs(self.s.imag) > 1e-9 * max(1.0, abs(self.s))
 
+    @property
+    def real(self) -> bool:
+        """A real pole: it decays (or grows) without oscillating; a negative real z is not one (it alternates)."""
+        return not self.oscillatory
+
+    @property
+    def nyquist(self) -> bool:
+        """A negative real discrete pole: its sign alternates every period, at the Nyquist frequency."""
+        return self.z is not None and bool(abs(np.angle(self.z)) > math.pi - _NYQUIST_ANGLE)
+
+    @property
+    def time_constant(self) -> float:
+        """-1 / Re(s) [s]: the time in which the mode (its envelope, if it oscillates) decays by e.
+
+        Infinite for a pole at 0 or on the imaginary axis, 0 for z = 0, negative for a growing mode.
+        """
+        return -1.0 / self.s.real if self.s.real != 0 else math.inf
+
+
+#: How close to pi the angle of a discrete pole is taken as a negative real pole (a repeated one comes out of eig a little off the axis).
+_NYQUIST_ANGLE = 1e-6
+
 
 def _mode(s: complex, z: complex | None = None) -> Mode:
     if abs(s) < 1e-4:  # a rigid-body pole, which finite differences leave a rounding error off 0
         s = 0j
     mag = abs(s)
     return Mode(s=s, frequency=mag / (2 * math.pi), damping=(-s.real / mag) if mag > 1e-12 else 0.0, z=z)
+
+
+def _discrete_mode(z: complex, period: float, keep_z: bool = True) -> Mode:
+    """The mode of an eigenvalue z of a map over `period` seconds (see `Mode`)."""
+    zz = z if keep_z else None
+    if abs(z) < 1e-300:  # gone after one period
+        return Mode(s=complex(-math.inf), frequency=math.inf, damping=1.0, z=zz)
+    if abs(np.angle(z)) > math.pi - _NYQUIST_ANGLE:
+        s = complex(math.log(abs(z)), math.pi) / period
+        return Mode(s=s, frequency=0.5 / period, damping=-s.real / abs(s), z=zz)
+    if abs(z.imag) <= 1e-12 * abs(z):  # real and positive: a real pole, not a rounding error's pair
+        z = complex(z.real, 0.0)
+    return _mode(complex(np.log(z)) / period, zz)
 
 
 def step_matrices(plant: Plant) -> tuple[np.ndarray, np.ndarray]:
@@ -100,7 +141,7 @@ def plant_modes(plant: Plant) -> list[Mode]:
     """The plant's poles (friction removed), from MuJoCo's linearisation of one physics step."""
     A, _ = step_matrices(plant)
     dt = plant.model.opt.timestep
-    return sorted((_mode(complex(np.log(complex(z)) / dt)) for z in np.linalg.eigvals(A)), key=lambda md: md.frequency)
+    return sorted((_discrete_mode(complex(z), dt, keep_z=False) for z in np.linalg.eigvals(A)), key=lambda md: md.frequency)
 
 
 def closed_loop_matrix(plant: Plant, s: Scenario) -> np.ndarray:
@@ -145,17 +186,12 @@ def closed_loop_matrix(plant: Plant, s: Scenario) -> np.ndarray:
 
 def closed_loop_modes(plant: Plant, s: Scenario) -> list[Mode]:
     """Poles of the sampled closed loop, largest |z| first."""
-    rate = s.controller.rate
-    zs = np.linalg.eigvals(closed_loop_matrix(plant, s))
-    modes = []
-    for z in zs:
-        z = complex(z)
-        sc = complex(np.log(z) * rate) if abs(z) > 1e-300 else complex(-math.inf)
-        modes.append(_mode(sc, z) if math.isfinite(sc.real) else Mode(s=sc, frequency=math.inf, damping=1.0, z=z))
+    period = 1.0 / s.controller.rate
+    modes = [_discrete_mode(complex(z), period) for z in np.linalg.eigvals(closed_loop_matrix(plant, s))]
     return sorted(modes, key=lambda md: -abs(md.z))
 
 
 def least_damped_oscillatory(modes: list[Mode]) -> Mode | None:
     """The oscillatory mode with the smallest damping ratio (below the Nyquist frequency)."""
-    osc = [md for md in modes if md.oscillatory and math.isfinite(md.frequency) and (md.z is None or abs(np.angle(md.z)) < math.pi - 1e-6)]
+    osc = [md for md in modes if md.oscillatory and math.isfinite(md.frequency) and not md.nyquist]
     return min(osc, key=lambda md: md.damping) if osc else None

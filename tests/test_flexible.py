@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import subprocess
 import sys
@@ -114,34 +115,7 @@ def test_zpetc_is_zero_phase_with_the_closed_form_gain():
 # -- shapers ------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("kind", shaper.KINDS)
-@pytest.mark.parametrize("zeta", [0.0, 0.05, 0.2])
-def test_shaper_impulses_sum_to_one_and_cancel_the_mode(kind, zeta):
-    imp = shaper.impulses(kind, 0.9, zeta)
-    assert imp.amplitudes.sum() == pytest.approx(1.0, abs=1e-12)
-    assert np.all(imp.amplitudes > 0) and np.all(np.diff(imp.times) > 0) and imp.times[0] == 0
-    v = shaper.residual_vibration(imp, 0.9, zeta)
-    # ei leaves its tolerance (5 %) at the design frequency by design; the others cancel it.
-    expected, tol = (0.05, 0.002) if kind == "ei" else (0.0, 2e-3 if kind == "2hump_ei" and zeta else 1e-12)
-    assert abs(v - expected) <= tol, f"{kind} zeta={zeta}: vibration {v}"
-
-
-def test_shaper_closed_forms():
-    K = math.exp(-0.1 * math.pi / math.sqrt(1 - 0.01))
-    td = 1 / (2.0 * math.sqrt(1 - 0.01))
-    zv = shaper.impulses("zv", 2.0, 0.1)
-    np.testing.assert_allclose(zv.amplitudes, [1 / (1 + K), K / (1 + K)])
-    np.testing.assert_allclose(zv.times, [0, td / 2])
-    zvd = shaper.impulses("zvd", 2.0, 0.1)
-    np.testing.assert_allclose(zvd.amplitudes, np.array([1, 2 * K, K * K]) / (1 + K) ** 2)
-    V = 0.05
-    np.testing.assert_allclose(shaper.impulses("ei", 1.0, 0.0, V).amplitudes, [(1 + V) / 4, (1 - V) / 2, (1 + V) / 4])
-    X = (V * V * (math.sqrt(1 - V * V) + 1)) ** (1 / 3)
-    a1 = (3 * X * X + 2 * X + 3 * V * V) / (16 * X)
-    hump = shaper.impulses("2hump_ei", 1.0, 0.0)
-    np.testing.assert_allclose(hump.amplitudes, [a1, 0.5 - a1, 0.5 - a1, a1])
-    # The damped curve fits agree with the exact undamped solution as zeta -> 0.
-    np.testing.assert_allclose(shaper.impulses("2hump_ei", 1.0, 1e-9).amplitudes, hump.amplitudes, atol=0.002)
+# The shapers' definitions and defining properties: tests/test_shapers.py.
 
 
 def test_residual_vibration_formula_against_a_simulated_oscillator():
@@ -177,6 +151,17 @@ def test_shaping_the_two_mass_load():
             assert v < 0.5 * zv_off, f"{robust} {off}: {v:.3g} vs ZV {zv_off:.3g}"
     # Tuned to the free-free plant mode instead of the closed loop's, ZV loses most of its effect.
     assert metrics("shaping-zv-plant-mode")["residual_vibration"] > 0.15 * none
+    # On the MuJoCo plant, at the closed loop's mode: ei and 3hump_ei leave their 5 % by design (their hump is at the
+    # mode), the zero-vibration shapers far less. 3hump_ei keeps within about 5 % over +-48 % of frequency error, ei
+    # over +-20 %: tuned 20 % low (the mode 1.25 times the design), ei leaves more than 5.5 %, 3hump_ei less.
+    for kind in ("ei", "3hump-ei"):
+        assert 0.045 < metrics(f"shaping-{kind}")["residual_vibration"] / none < 0.055, kind
+    for kind in ("zv", "zvd", "mzv", "2hump-ei"):
+        assert metrics(f"shaping-{kind}")["residual_vibration"] < 0.002 * none, kind
+    for off in ("0.685889", "1.028834"):  # -20 %, +20 %
+        three = metrics("shaping-3hump-ei", f"shaper.frequency={off}", "shaper.damping=0.061041")["residual_vibration"]
+        assert three < 0.055 * none, f"3hump_ei at {off} Hz: {three:.3g} of {none:.3g}"
+    assert metrics("shaping-ei-off-20")["residual_vibration"] > 0.055 * none
 
 
 def test_shaped_setpoint_is_the_convolution():
@@ -236,6 +221,53 @@ def test_modes_cli():
     assert proc.returncode == 0 and "UNSTABLE: largest discrete pole magnitude 1.02" in proc.stdout
     proc = subprocess.run([sys.executable, "-m", "ffbench", "modes", SCENARIOS / "handbook-delay-k7.toml", "--set", "controller.kp=3"], capture_output=True, text=True)
     assert proc.returncode == 0 and "\nstable: largest discrete pole magnitude 0.99" in proc.stdout
+
+
+def test_a_real_plant_pole_is_reported_as_real_with_its_time_constant():
+    """A sliding mass with viscous friction: m x'' + b x' = F has poles 0 and -b/m, time constant m/b."""
+    m, b = 2.0, 0.5
+    s = ffbench.from_dict({"duration": 1.0, "plant": {"model": "sliding_mass", "mass": m, "viscous": b, "coulomb": 0.0}})
+    rigid, friction = linear.plant_modes(plant.build(s))
+    assert rigid.real and rigid.s == 0 and rigid.time_constant == math.inf
+    assert friction.real and not friction.oscillatory and not friction.nyquist
+    assert friction.s.real == pytest.approx(-b / m, rel=1e-6) and friction.time_constant == pytest.approx(m / b, rel=1e-6)
+
+
+def test_a_negative_real_pole_of_the_sampled_loop_is_at_the_nyquist_frequency():
+    """Mass 1 without friction, kp = 0, kv = 15 at 10 Hz.
+
+    The exact ZOH loop is [[1, T - kv T^2 / 2], [0, 1 - kv T]]: poles 1 and 1 - kv T = -0.5, which
+    alternates in sign every tick (5 Hz, the Nyquist frequency) and halves per tick: time constant
+    T / ln 2, damping ratio ln 2 / |ln 2 - i pi|.
+    """
+    rate, kv = 10.0, 15.0
+    s = ffbench.from_dict({"duration": 1.0, "plant": {"model": "sliding_mass", "mass": 1.0, "viscous": 0.0, "coulomb": 0.0},
+                           "controller": {"rate": rate, "kp": 0.0, "kv": kv}})
+    cl = linear.closed_loop_modes(plant.build(s), s)
+    (nyq,) = [md for md in cl if md.nyquist]
+    assert nyq.z.real == pytest.approx(1 - kv / rate, abs=1e-9)
+    assert nyq.frequency == rate / 2 and not nyq.real
+    assert nyq.time_constant == pytest.approx(1 / (rate * math.log(2)), rel=1e-9)
+    assert nyq.damping == pytest.approx(math.log(2) / math.hypot(math.log(2), math.pi), rel=1e-9)
+    (one,) = [md for md in cl if not md.nyquist]
+    assert one.real and one.z == pytest.approx(1.0, abs=1e-9) and one.time_constant == math.inf
+    assert linear.least_damped_oscillatory(cl) is None, "a Nyquist pole is no mode to shape for"
+
+
+def test_modes_cli_reports_real_and_nyquist_poles(tmp_path):
+    """handbook-delay-k7: plant mass 1, viscous 0.5 (time constant 2 s); at 10 Hz the loop has a pole z < 0."""
+    out = tmp_path / "modes.json"
+    proc = subprocess.run([sys.executable, "-m", "ffbench", "modes", SCENARIOS / "handbook-delay-k7.toml", "--json", out], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "real, time constant 2 s" in proc.stdout and "real, at s = 0" in proc.stdout and "damping 1" not in proc.stdout
+    (row,) = [line for line in proc.stdout.splitlines() if "Nyquist" in line]
+    assert row.split()[-2:] == ["5", f"{math.log(1 / 0.0322542) / math.hypot(math.log(0.0322542), math.pi):.4g}"], row
+    data = json.loads(out.read_text())
+    real = data["plant_modes"][1]
+    assert real["real"] is True and real["time_constant"] == pytest.approx(2.0, rel=1e-6) and real["s"][0] == pytest.approx(-0.5, rel=1e-6)
+    assert set(real) >= {"frequency", "damping", "s", "real", "time_constant"}
+    (nyq,) = [m for m in data["closed_loop"] if m["nyquist"]]
+    assert nyq["frequency"] == 5.0 and nyq["real"] is False and set(nyq) >= {"z", "abs_z", "damping", "s", "time_constant"}
 
 
 # -- vibration metrics on a hand-made trace ----------------------------------------------------
