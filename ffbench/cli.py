@@ -18,6 +18,7 @@ from typing import Sequence
 
 from . import __version__, resources
 from .errors import InputError
+from .usercode import UserCodeError
 from .files import check_writable, json_safe, write_atomic
 from .metrics import METRICS
 from .scenario import Scenario, read_toml
@@ -195,6 +196,11 @@ def _convergence_table(conv: dict[str, dict[str, float]], s: Scenario) -> str:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    writer = None
+    if not args.no_rrd or args.spawn or args.connect or args.serve:
+        from .recording import Writer  # first: its process imports rerun while this one loads and simulates
+
+        writer = Writer()
     scenarios = _load_all(_scenario_files(args.scenarios), args.set)
     trace_paths: dict[str, Path] = {}
     if args.trace:
@@ -220,19 +226,25 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     recorder = None
     if rrd is not None or args.spawn or args.connect or args.serve:
-        from .recording import Recorder  # rerun is imported only when recording
+        from .recording import Recorder  # rerun is imported only by the writer process
 
         recorder = Recorder(scenarios, path=rrd, spawn=args.spawn, connect=args.connect, serve=args.serve,
-                            grpc_port=args.grpc_port, web_port=args.web_port)
+                            grpc_port=args.grpc_port, web_port=args.web_port, writer=writer)
         if recorder.web_url:
             print(f"web viewer: {recorder.web_url}", flush=True)
     results = []
     convergence: dict[str, dict] = {}
     notes: dict[str, tuple[str, ...]] = {}
     interrupted = False
+    failed = None
     try:
         for i, (s, ready) in enumerate(zip(scenarios, prepared)):
-            result = runner.run(ready, on_chunk=recorder.stream(s.name) if recorder else None)
+            try:
+                result = runner.run(ready, on_chunk=recorder.stream(s.name) if recorder else None)
+            except UserCodeError as exc:  # the user's law failed: keep the run up to there, report it as theirs
+                if getattr(exc, "result", None) is None:
+                    raise
+                failed, result = exc, exc.result
             prepared[i] = None  # its plan is no longer needed
             if recorder:
                 recorder.finish(result)
@@ -241,8 +253,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             notes[s.name] = ready.notes
             for note in ready.notes:
                 print(f"   note: {note}")
-            interrupted = result.trace.interrupted_at is not None
-            if interrupted:
+            interrupted = result.trace.interrupted_at is not None or failed is not None
+            if failed is not None:
+                print(f"   FAILED at {failed.where}: the outputs hold the run up to there", flush=True)
+            elif interrupted:
                 print(f"   INTERRUPTED at t = {result.trace.interrupted_at:.4g} s: the outputs hold the run up to there", flush=True)
             elif fine:
                 convergence[s.name] = _convergence(result, runner.run(fine[i]))
@@ -263,6 +277,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             data = r.to_json()
             data["diverged_reason"] = r.trace.divergence or None
             data["interrupted_at"] = r.trace.interrupted_at
+            data["failure"] = str(failed) if failed is not None and r is results[-1] else None
             data["notes"] = list(notes.get(r.name, ()))
             if args.converge:
                 data["convergence"] = json_safe(convergence.get(r.name))
@@ -281,6 +296,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.serve:
             _wait_for_interrupt(recorder.web_url)
             recorder.shutdown()
+    if failed is not None:
+        raise failed
     if interrupted:
         return 143 if _TERMINATED else 130
     return 0
@@ -323,18 +340,32 @@ def cmd_modes(args: argparse.Namespace) -> int:
     rho = max(abs(m.z) for m in cl)
     stable = rho <= 1 + 1e-9
     least = linear.least_damped_oscillatory(cl)
+    def kind(m: linear.Mode) -> str:
+        tc = m.time_constant
+        if m.nyquist:
+            return f"z < 0 (alternates every tick: Nyquist), time constant {tc:.4g} s"
+        if not m.real:
+            return "oscillatory"
+        if tc == float("inf"):
+            return "real, at s = 0 (does not decay)"
+        return f"real, grows with time constant {-tc:.4g} s" if tc < 0 else f"real, time constant {tc:.4g} s"
+
+    def f_and_damping(m: linear.Mode) -> list[str]:
+        return ["-", "-"] if m.real else [f"{m.frequency:.4g}", f"{m.damping:.4g}"]
+
     print(f"== {s.name}: plant {s.plant.model}, friction removed (MuJoCo's linearisation of one physics step)")
-    rows = [[f"{m.frequency:.4g}", f"{m.damping:.4g}", f"{m.s.real:.4g} {m.s.imag:+.4g}j"] for m in pm]
-    print(_table(rows, ["f [Hz]", "damping", "pole s [1/s]"]))
+    rows = [[kind(m), *f_and_damping(m), f"{m.s.real:.4g} {m.s.imag:+.4g}j"] for m in pm]
+    print(_table(rows, ["mode", "f [Hz]", "damping", "pole s [1/s]"]))
     print(f"\nclosed loop, sampled at {c.rate:g} Hz, delay {s.delay_ticks} ticks, kp {c.kp:g}, kv {c.kv:g}, ki {c.ki:g}")
-    rows = [[f"{abs(m.z):.6g}", f"{m.frequency:.4g}", f"{m.damping:.4g}", "UNSTABLE" if abs(m.z) > 1 + 1e-9 else ""] for m in cl]
-    print(_table(rows, ["|z|", "f [Hz]", "damping", ""]))
+    rows = [[f"{abs(m.z):.6g}", kind(m), *f_and_damping(m), "UNSTABLE" if abs(m.z) > 1 + 1e-9 else ""] for m in cl]
+    print(_table(rows, ["|z|", "mode", "f [Hz]", "damping", ""]))
     verdict = "stable" if stable else "UNSTABLE"
     print(f"\n{verdict}: largest discrete pole magnitude {rho:.6g}")
     if least is not None:
         print(f"least damped oscillatory closed-loop mode (the shaper's default): {least.frequency:.6g} Hz, damping {least.damping:.6g}")
     if args.json:
-        as_json = lambda ms: [{"frequency": m.frequency, "damping": m.damping, "s": [m.s.real, m.s.imag], **({"z": [m.z.real, m.z.imag], "abs_z": abs(m.z)} if m.z is not None else {})} for m in ms]  # noqa: E731
+        as_json = lambda ms: [{"frequency": m.frequency, "damping": m.damping, "s": [m.s.real, m.s.imag], "real": m.real, "time_constant": m.time_constant,  # noqa: E731
+                               **({"z": [m.z.real, m.z.imag], "abs_z": abs(m.z), "nyquist": m.nyquist} if m.z is not None else {})} for m in ms]
         data = {"name": s.name, "plant_modes": as_json(pm), "closed_loop": as_json(cl), "max_abs_z": rho, "stable": stable,
                 "least_damped": None if least is None else {"frequency": least.frequency, "damping": least.damping}}
         write_atomic(Path(args.json), json.dumps(json_safe(data), indent=2) + "\n")
@@ -425,27 +456,41 @@ def cmd_learn(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
+    """Exit codes: 0 done, 1 an [expect] bound failed, 2 bad input, 3 a sample failed to run, 130/143 Ctrl-C/SIGTERM."""
     from . import sweep
 
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
     if args.workers is not None and args.workers < 1:
         raise InputError("--workers", str(args.workers), "must be at least 1")
+    if args.worst < 0:
+        raise InputError("--worst", str(args.worst), "must be >= 0")
     if args.resume and not args.out:
         raise InputError("--resume", "", "needs --out DIR, where the finished samples are")
-    p = sweep.plan(s, args.grid, args.vary, args.samples, args.seed)
+    p = sweep.plan(s, args.grid, args.vary, args.samples, args.seed)  # every sample validated before any runs
     if not p.grid and not p.vary:
         raise InputError(str(path), "sweep", "nothing to sweep: give --grid or --vary (or a [sweep] section)")
     out = Path(args.out) if args.out else None
     print(f"== sweep {s.name}: {len(p.samples)} samples ({', '.join(f'{k} over {len(v)} values' for k, v in p.grid) or 'no grid'}; "
           f"{', '.join(v.describe() for v in p.vary) or 'no Monte Carlo'}), "
           f"seed {p.seed}, executor {args.executor}", flush=True)
+
+    def kept() -> str:
+        table = out / sweep.TABLE if out else None
+        if table is None or not table.exists():
+            return ""
+        return f"; {len(sweep.read_table(table))} finished samples kept in {table} (continue with --resume)"
+
     try:
-        rows = sweep.run_sweep(p.samples, out, args.executor, args.workers, args.address, args.resume, progress=not args.no_progress)
-    except KeyboardInterrupt:
-        kept = len(sweep.read_table(out / "samples.csv")) if out and (out / "samples.csv").exists() else 0
-        print(f"\nffbench: interrupted; {kept} finished samples kept in {out}/samples.csv" + (" (continue with --resume)" if out else ""), file=sys.stderr)
-        return 130
+        rows = sweep.run_sweep(p.samples, out, args.executor, args.workers, args.address, args.resume,
+                               progress=not args.no_progress, plan=p)
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (main() raises Terminated for it)
+        term = isinstance(exc, Terminated)
+        print(f"ffbench: {'terminated' if term else 'interrupted'}{kept()}", file=sys.stderr)
+        return 143 if term else 130
+    except sweep.SampleError as exc:
+        print(f"ffbench: error: {exc}{kept()}", file=sys.stderr)
+        return 3
     summary = sweep.summarise(rows, p.grid, p.vary)
     shown = [m for m in ("max_abs_error", "max_abs_error_b", "rms_error", "residual_vibration", "max_abs_force") if m in summary.metrics]
     shown += [k.split("_", 1)[1] for k in sweep.bounds(s) if k.split("_", 1)[1] not in shown]
@@ -457,14 +502,18 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(_table([[k, _fmt(math.sqrt(v["variance"])), f"{100 * v['share']:.1f} %", str(v["rank"])] for k, v in sorted(b.items(), key=lambda kv: kv[1]["rank"])],
                      ["source", "std [m]", "share of variance", "rank"]))
     if summary.grid:
+        show = lambda v: f"{v:g}" if isinstance(v, float) else str(v)  # noqa: E731
         print("\ngrid:")
-        print(_table([[", ".join(f"{k}={v}" for k, v in g["point"].items()), *(_fmt(g["max_abs_error"][q]) if g["max_abs_error"] else "-" for q in ("p50", "p95", "pmax"))] for g in summary.grid],
+        print(_table([[", ".join(f"{k}={show(v)}" for k, v in g["point"].items()), *(_fmt(g["max_abs_error"][q]) if g["max_abs_error"] else "-" for q in ("p50", "p95", "pmax"))] for g in summary.grid],
                      ["point", "p50 max_abs_error", "p95", "max"]))
     if summary.diverged:
         print(f"\nDIVERGED: {len(summary.diverged)} samples: {', '.join(map(str, summary.diverged[:20]))}" + (" ..." if len(summary.diverged) > 20 else ""))
+    failed = []
     for key, bound in sweep.bounds(s).items():
         value = sweep.measured(summary, key)
-        print(f"[expect] {key} = {_fmt(bound)}: measured {_fmt(value)} {'pass' if value is not None and value <= bound else 'FAIL'}")
+        passed = value is not None and value <= bound
+        failed += [] if passed else [key]
+        print(f"[expect] {key} = {_fmt(bound)}: measured {_fmt(value)} {'pass' if passed else 'FAIL'}")
     if out:
         written = sweep.write_outputs(out, rows, summary, p.base, p.grid, p.vary)
         if args.worst:
@@ -473,14 +522,21 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
             combined = [r for r in rows if r["group"] == "combined"]
             worst = sorted(combined, key=lambda r: -(math.inf if r["diverged"] else (r["max_abs_error"] or 0)))[: args.worst]
-            scen = [from_dict(p.samples[r["index"]].scenario, source=f"sample {r['index']}", default_name=f"sample-{r['index']}") for r in worst]
-            rec = Recorder(scen, path=out / "worst.rrd")
-            for sc in scen:
-                rec.finish(runner.run(sc, on_chunk=rec.stream(sc.name)))
+            by_index = {smp.index: smp for smp in p.samples}
+            scen = [from_dict(by_index[r["index"]].scenario, source=by_index[r["index"]].label, default_name=f"sample-{r['index']}") for r in worst]
+            rec = Recorder(scen, path=out / "worst.rrd")  # written atomically (files.atomic_path)
+            try:
+                for sc in scen:
+                    rec.finish(runner.run(sc, on_chunk=rec.stream(sc.name)))
+            except BaseException:
+                rec.close(complete=False)
+                raise
             rec.close()
             written.append(out / "worst.rrd")
         print("\nwritten: " + ", ".join(str(w) for w in written))
-    return 0
+    if failed:
+        print(f"\n{len(failed)} [expect] bounds failed: {', '.join(failed)}")
+    return 1 if failed else 0
 
 
 def cmd_list(args: argparse.Namespace) -> int:
@@ -511,6 +567,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run scenarios and print their metrics")
     p.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario files (.toml), directories, or names of shipped scenarios")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
+    p.add_argument("--traceback", action="store_true", help="when your own controller or feedforward fails, print its traceback too")
     p.add_argument("--converge", action="store_true", help="also run each scenario at a ten times finer physics step and report each metric's change (its numerical error)")
     p.add_argument("--json", metavar="PATH", help="write name, resolved scenario, metrics, divergence as JSON")
     p.add_argument("--trace", metavar="PATH", help="write the time series as CSV (a directory for several scenarios)")
@@ -598,12 +655,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     from . import files
 
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    args = None
     try:
         args = build_parser().parse_args(argv)
         return args.func(args)
     except InputError as exc:
         print(f"ffbench: error: {exc}", file=sys.stderr)
         return 2
+    except UserCodeError as exc:  # the user's own code failed: one line, theirs; the traceback if asked for
+        if getattr(args, "traceback", False) and exc.original is not None:
+            print(exc.formatted_traceback(), file=sys.stderr, end="")
+        print(f"ffbench: error: {exc}", file=sys.stderr)
+        return 1
     except BrokenPipeError:  # output piped into e.g. `head`, which has what it wanted
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0

@@ -12,7 +12,7 @@ from .scenario import Feedforward
 from .setpoint import Samples
 
 #: The trace columns of the feedforward parts, in the order they are summed.
-PARTS = ("ff_acceleration", "ff_velocity", "ff_coulomb", "ff_jerk", "ff_snap", "ff_inverse", "ff_learned")
+PARTS = ("ff_acceleration", "ff_velocity", "ff_coulomb", "ff_jerk", "ff_snap", "ff_inverse", "ff_function", "ff_learned", "ff_disturbance")
 
 
 def static_terms(sp: Samples, ff: Feedforward) -> dict[str, np.ndarray]:

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from array import array
 from dataclasses import dataclass
-from math import floor
+from math import floor, sin
 from time import perf_counter
 from typing import Callable
 
@@ -29,6 +29,7 @@ import mujoco
 import numpy as np
 
 from .plant import Plant
+from .usercode import describe
 
 #: Every MuJoCo warning of a running simulation (state, control, constraint or contact overflow) ends the run as diverged.
 _BAD = tuple(range(int(mujoco.mjtWarning.mjNWARNING)))
@@ -69,6 +70,51 @@ class Gains:
 
 
 @dataclass(frozen=True)
+class Ripple:
+    """A position-dependent disturbance force, F sin(2 pi x / pitch + phase), evaluated at each tick and held.
+
+    Attributes:
+        force: amplitude [N].
+        wavenumber: 2 pi / pitch [rad/m].
+        phase: [rad].
+        on_b: acts on mass B (two_mass) instead of A.
+        measured: the feedforward subtracts it (from the sensor's reading of that mass).
+        start: when it starts acting [s].
+    """
+
+    force: float
+    wavenumber: float
+    phase: float
+    on_b: bool
+    measured: bool
+    start: float
+
+
+@dataclass(frozen=True)
+class Extras:
+    """What the loop does beyond the built-in law: a user's law, disturbance forces (None/empty: nothing).
+
+    Attributes:
+        law: the user's controller, called as law(k, reading) once per tick (replaces the PD(+I)).
+        reading: the `ffbench.protocols.Reading` object it is given, updated in place.
+        info: the `ffbench.protocols.RunInfo` (its tick counter is advanced for `record`).
+        setpoint: the setpoint at the ticks (position, velocity, acceleration, jerk, snap arrays), for the reading.
+        reference_velocity: the feedback reference's velocity at the ticks.
+        force_a, force_b: open-loop disturbance forces on A and B at each tick [N] (None: none).
+        ripples: position-dependent disturbances.
+    """
+
+    law: Callable[[int, object], float] | None = None
+    reading: object | None = None
+    info: object | None = None
+    setpoint: object | None = None
+    reference_velocity: np.ndarray | None = None
+    force_a: np.ndarray | None = None
+    force_b: np.ndarray | None = None
+    ripples: tuple[Ripple, ...] = ()
+
+
+@dataclass(frozen=True)
 class LoopData:
     """What the loop measured and commanded, tick by tick, up to ``ticks`` (fewer on divergence).
 
@@ -80,11 +126,15 @@ class LoopData:
         integral: I_k, the running sum of e / rate up to tick k [m s].
         command: u_k computed at each tick [N].
         applied: the force applied over the period after each tick [N].
+        feedback: the user's law's output at each tick [N] (None for the built-in law).
+        disturbance: the disturbance force applied over the period after each tick, all masses [N] (None: none).
+        compensation: the measured ripple the feedforward subtracted at each tick [N] (None: none).
         ticks: how many ticks ran.
         diverged: the state left the divergence limit, went non-finite, the force to apply
             was non-finite or beyond `MAX_FORCE`, or MuJoCo warned.
         reason: why it diverged ("" if it did not).
         interrupted: Ctrl-C (or SIGTERM) stopped the run after `ticks` ticks.
+        failure: the user's law failed at tick `ticks`: (what, the exception or None); None if it did not.
     """
 
     x: np.ndarray
@@ -98,6 +148,10 @@ class LoopData:
     diverged: bool
     reason: str = ""
     interrupted: bool = False
+    feedback: np.ndarray | None = None
+    disturbance: np.ndarray | None = None
+    compensation: np.ndarray | None = None
+    failure: tuple[str, BaseException | None] | None = None
 
 
 Progress = Callable[[LoopData], None]
@@ -111,6 +165,7 @@ def run(
     progress: Progress | None = None,
     progress_every: float = 0.25,
     noise: np.ndarray | None = None,
+    extras: Extras | None = None,
 ) -> LoopData:
     """Run the sampled loop for ``len(r)`` ticks.
 
@@ -119,12 +174,13 @@ def run(
         gains: feedback gains and loop timing.
         r: setpoint position at each tick [m] (for the integral).
         open_loop: ``kp r + kv r' + Fff`` at each tick [N]: the part of u_k
-            that does not depend on the measurement.
+            that does not depend on the measurement (``Fff`` alone with a user's law).
         progress: called with the data so far (views, valid until the loop
             ends) about every `progress_every` seconds of wall time, for
             streaming; not called for the final data, which is returned.
         progress_every: wall-clock seconds between progress calls.
         noise: position noise added to the reading at each tick [m] (None: none).
+        extras: a user's law and disturbances (None: the built-in law alone, the fast path).
     """
     m = plant.model
     d = mujoco.MjData(m)
@@ -152,8 +208,29 @@ def run(
     kp, kv, kidt = gains.kp, gains.kv, gains.ki / gains.rate
     fl, lim = gains.force_limit, gains.divergence_limit
     integral = 0.0
-    ticks, diverged, reason, interrupted = n, False, "", False
-    _data = _views(X, XM, V, Y, integral_out, U, nd, fl)
+    ticks, diverged, reason, interrupted, failure = n, False, "", False, None
+
+    ex = extras or Extras()
+    law = ex.law
+    extra = law is not None or ex.force_a is not None or ex.force_b is not None or bool(ex.ripples)
+    FB = array("d", bytes(8 * n)) if law is not None else None
+    FD = array("d", bytes(8 * n)) if extra and (ex.force_a is not None or ex.force_b is not None or ex.ripples) else None
+    FC = array("d", bytes(8 * n)) if any(rp.measured for rp in ex.ripples) else None
+    if extra:
+        qfrc = memoryview(d.qfrc_applied)
+        dof_a, dof_b = plant.qvel_a, plant.qvel_b
+        qa, qb, va_, vb_ = plant.qpos_a, plant.qpos_b, plant.qvel_a, plant.qvel_b
+        DA = array("d", (ex.force_a if ex.force_a is not None else np.zeros(n)).tobytes())
+        DB = array("d", (ex.force_b if ex.force_b is not None else np.zeros(n)).tobytes())
+        ripples = [(rp.force, rp.wavenumber, rp.phase, rp.on_b, rp.measured, rp.start) for rp in ex.ripples]
+        two = plant.qpos_a != plant.qpos_b
+        reading, info = ex.reading, ex.info
+        if law is not None:
+            sp = ex.setpoint
+            S_p, S_v, S_a, S_j, S_s = (array("d", np.ascontiguousarray(a, dtype=float).tobytes()) for a in
+                                       (sp.position, sp.velocity, sp.acceleration, sp.jerk, np.broadcast_to(sp.snap, (n,))))
+            RV = array("d", np.ascontiguousarray(ex.reference_velocity, dtype=float).tobytes())
+    _data = _views(X, XM, V, Y, integral_out, U, nd, fl, FB, FD, FC)
     next_progress = perf_counter() + progress_every
     messages: list[str] = []
     k = 0
@@ -183,7 +260,61 @@ def run(
             Y[k] = y
             integral += r_in[k] - xm
             integral_out[k] = integral
-            U[k + nd] = c_in[k] - kp * xm - kv * v + kidt * integral
+            if not extra:
+                U[k + nd] = c_in[k] - kp * xm - kv * v + kidt * integral
+            else:
+                t = k / rate
+                if law is None:
+                    u = c_in[k] - kp * xm - kv * v + kidt * integral
+                else:
+                    reading.k, reading.t = k, t
+                    reading.position, reading.velocity = xm, v
+                    reading.setpoint, reading.setpoint_velocity, reading.setpoint_acceleration = S_p[k], S_v[k], S_a[k]
+                    reading.setpoint_jerk, reading.setpoint_snap = S_j[k], S_s[k]
+                    reading.reference, reading.reference_velocity = r_in[k], RV[k]
+                    if two:
+                        if gains.measure_b:
+                            reading.position_a, reading.velocity_a, reading.position_b, reading.velocity_b = qpos[qa], qvel[va_], xm, v
+                        else:
+                            reading.position_a, reading.velocity_a, reading.position_b, reading.velocity_b = xm, v, qpos[qb], qvel[vb_]
+                    info._k = k
+                    try:
+                        fb = law(k, reading)
+                    except Exception as exc:  # the user's code: reported as theirs, with the tick
+                        ticks, failure = k, (describe(exc), exc)
+                        break
+                    if isinstance(fb, bool) or not isinstance(fb, (int, float)):
+                        try:
+                            fb = float(fb) if getattr(fb, "shape", None) == () else fb  # a numpy scalar
+                        except (TypeError, ValueError):
+                            pass
+                    if isinstance(fb, bool) or not isinstance(fb, (int, float)):
+                        ticks, failure = k, (f"returned {type(fb).__name__} {fb!r:.60}, not a number", None)
+                        break
+                    if not -MAX_FORCE < fb < MAX_FORCE:
+                        ticks, failure = k, (f"returned {fb!r}: not a finite force below {MAX_FORCE:g} N", None)
+                        break
+                    FB[k] = fb
+                    u = c_in[k] + fb
+                fa, fbd = DA[k], DB[k]
+                for amp, wn, ph, on_b, measured, start in ripples:
+                    if t >= start:
+                        f_r = amp * sin(wn * (qpos[qb] if on_b else qpos[qa]) + ph)
+                        if on_b:
+                            fbd += f_r
+                        else:
+                            fa += f_r
+                        if measured:  # the sensor's reading where it reads that mass, else the joint's
+                            seen = xm if (on_b == gains.measure_b) else (qpos[qb] if on_b else qpos[qa])
+                            comp = amp * sin(wn * seen + ph)
+                            FC[k] += comp
+                            u -= comp
+                U[k + nd] = u
+                if FD is not None:
+                    qfrc[dof_a] = fa
+                    if two:
+                        qfrc[dof_b] = fbd
+                    FD[k] = fa + fbd
             f = U[k]
             if f > fl:
                 f = fl
@@ -210,13 +341,13 @@ def run(
         mujoco.set_mju_user_warning(previous_handler)
     if diverged and not reason:
         reason = "MuJoCo: " + (messages[0] if messages else "a warning about the state")
-    return _data(ticks, diverged, reason, interrupted)
+    return _data(ticks, diverged, reason, interrupted, failure)
 
 
-def _views(X, XM, V, Y, I, U, nd: int, fl: float):
+def _views(X, XM, V, Y, I, U, nd: int, fl: float, FB=None, FD=None, FC=None):
     """A function making LoopData of the first `ticks` ticks from the loop's buffers."""
 
-    def data(ticks: int, diverged: bool, reason: str = "", interrupted: bool = False) -> LoopData:
+    def data(ticks: int, diverged: bool, reason: str = "", interrupted: bool = False, failure=None) -> LoopData:
         as_np = lambda a, lo, hi: np.frombuffer(a, dtype=float)[lo:hi]  # noqa: E731
         return LoopData(
             x=as_np(X, 0, ticks),
@@ -230,6 +361,10 @@ def _views(X, XM, V, Y, I, U, nd: int, fl: float):
             diverged=diverged,
             reason=reason,
             interrupted=interrupted,
+            feedback=None if FB is None else as_np(FB, 0, ticks),
+            disturbance=None if FD is None else as_np(FD, 0, ticks),
+            compensation=None if FC is None else as_np(FC, 0, ticks),
+            failure=failure,
         )
 
     return data

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -86,6 +87,7 @@ class _Plan:
     ff: np.ndarray
     phase: np.ndarray
     shaper: shaper_mod.Impulses | None
+    disturbance: Any = None  # disturbance.Forces
 
 
 def shaped(s: Scenario, plant: plant_mod.Plant, sp: setpoint_mod.Setpoint) -> tuple[setpoint_mod.Setpoint, shaper_mod.Impulses | None]:
@@ -124,13 +126,47 @@ def shaped(s: Scenario, plant: plant_mod.Plant, sp: setpoint_mod.Setpoint) -> tu
     return shaper_mod.Shaped(sp, imp), imp
 
 
-def _plan(s: Scenario, plant: plant_mod.Plant, learned: np.ndarray | None = None) -> _Plan:
-    sp, imp = shaped(s, plant, setpoint_mod.build(s))
+def _user_feedforward(s: Scenario, plant: plant_mod.Plant, fn: Callable, at: setpoint_mod.Samples) -> np.ndarray:
+    """The user's feedforward function, called once: one finite force per tick, or a clear error."""
+    from .protocols import Parameters
+    from .usercode import UserCodeError, describe
+
+    key = "feedforward.function"
+    params = dict(s.feedforward.params or {})
+    try:
+        out = fn(at, Parameters(_plant_parameters(plant)), **params)
+    except Exception as exc:
+        raise UserCodeError(s.source, key, "before the run", describe(exc), exc) from None
+    try:
+        forces = np.asarray(out, dtype=float)
+    except (TypeError, ValueError):
+        raise UserCodeError(s.source, key, "before the run", f"returned {type(out).__name__}, not an array of forces") from None
+    if forces.shape != (len(at.t),):
+        raise UserCodeError(s.source, key, "before the run", f"returned shape {forces.shape}: expected one force per tick, ({len(at.t)},)")
+    bad = np.flatnonzero(~np.isfinite(forces))
+    if len(bad):
+        raise UserCodeError(s.source, key, "before the run", f"returned {forces[bad[0]]!r} at tick {bad[0]} (t = {at.t[bad[0]]:g} s): forces must be finite")
+    return forces
+
+
+def _plant_parameters(plant: plant_mod.Plant) -> dict[str, float]:
+    keys = plant_mod.TWO_MASS_KEYS if plant.two_mass else plant_mod.SLIDING_KEYS
+    return {k: float(getattr(plant.params, k)) for k in keys}
+
+
+def _plan(s: Scenario, plant: plant_mod.Plant, learned: np.ndarray | None = None, feedforward_fn: Callable | None = None,
+          setpoint: setpoint_mod.Setpoint | None = None) -> _Plan:
+    from . import disturbance
+
+    sp, imp = shaped(s, plant, setpoint if setpoint is not None else setpoint_mod.build(s))
     t = np.arange(s.n_ticks) / s.controller.rate
     ref = sp.sample(t)
     ff = s.feedforward
     ahead = ff.lookahead + (0.5 / s.controller.rate if ff.hold_compensation else 0.0)
-    if ff.mode == "gains":
+    if feedforward_fn is not None:
+        at = sp.sample(t + ahead) if ahead else ref
+        design = inverse.Design({"ff_function": _user_feedforward(s, plant, feedforward_fn, at)}, ref.position, ref.velocity)
+    elif ff.mode == "gains":
         design = inverse.Design(feedforward.static_terms(sp.sample(t + ahead) if ahead else ref, ff), ref.position, ref.velocity)
     elif ff.mode == "model":
         design = inverse.continuous(s, plant.params, plant.two_mass, sp, t, ahead)
@@ -138,12 +174,19 @@ def _plan(s: Scenario, plant: plant_mod.Plant, learned: np.ndarray | None = None
         design, _ = inverse.sampled(s, plant.params, plant.two_mass, sp, t)
     if learned is not None:
         design.parts["ff_learned"] = np.asarray(learned, dtype=float)[: len(t)]
+    dist = disturbance.forces(s, t, plant.two_mass)
+    if s.disturbance:
+        design.parts["ff_disturbance"] = dist.compensation
+        if plant.two_mass and s.controller.measure == "a" and np.any(dist.measured_on_b):
+            k = inverse.model_parameters(plant.params, ff.model_error)["stiffness"]
+            design = dataclasses.replace(design, reference=design.reference - dist.measured_on_b / k)
     parts = feedforward.complete(design.parts, len(t))
     return _Plan(t, ref, design.reference, design.reference_velocity, parts, feedforward.total(parts),
-                 setpoint_mod.phases(ref).astype(float), imp)
+                 setpoint_mod.phases(ref).astype(float), imp, dist)
 
 
-def _columns(s: Scenario, two_mass: bool, plan: _Plan, data: loop.LoopData, k0: int, k1: int) -> dict[str, np.ndarray]:
+def _columns(s: Scenario, two_mass: bool, plan: _Plan, data: loop.LoopData, k0: int, k1: int,
+             signals: Mapping[str, np.ndarray] = {}) -> dict[str, np.ndarray]:
     """The trace columns of ticks k0 .. k1-1, elementwise from the loop's data (so any slice equals the whole's)."""
     c, ref, sl = s.controller, plan.ref, slice(k0, k1)
     x, xm, v = data.x[sl], data.xm[sl], data.v[sl]
@@ -162,13 +205,20 @@ def _columns(s: Scenario, two_mass: bool, plan: _Plan, data: loop.LoopData, k0: 
         "sensor_position": xm,
         "velocity": v,
         "error": r - x,
-        "force_p": c.kp * ex,
-        "force_i": c.ki / c.rate * data.integral[sl],
-        "force_d": c.kv * (plan.reference_velocity[sl] - v),
     }
-    cols["force_feedback"] = cols["force_p"] + cols["force_i"] + cols["force_d"]
+    if data.feedback is None:
+        cols["force_p"] = c.kp * ex
+        cols["force_i"] = c.ki / c.rate * data.integral[sl]
+        cols["force_d"] = c.kv * (plan.reference_velocity[sl] - v)
+        cols["force_feedback"] = cols["force_p"] + cols["force_i"] + cols["force_d"]
+    else:  # the user's law: its output is the feedback
+        cols["force_feedback"] = data.feedback[sl]
     cols.update({name: values[sl] for name, values in plan.ff_parts.items()})
-    cols["force_feedforward"] = plan.ff[sl]
+    cols["force_feedforward"] = plan.ff[sl] if data.compensation is None else plan.ff[sl] - data.compensation[sl]
+    if data.disturbance is not None:
+        cols["force_disturbance"] = data.disturbance[sl]
+    for name, values in signals.items():
+        cols[f"user_{name}"] = values[sl]
     cols["force_command"] = data.command[sl]
     cols["force"] = data.applied[sl]
     cols["phase"] = plan.phase[sl]
@@ -201,6 +251,7 @@ class Prepared:
     plant: plant_mod.Plant
     plan: _Plan
     notes: tuple[str, ...] = ()
+    law: Any = None
 
 
 def _design_notes(s: Scenario, plant: plant_mod.Plant) -> tuple[str, ...]:
@@ -217,8 +268,41 @@ def _design_notes(s: Scenario, plant: plant_mod.Plant) -> tuple[str, ...]:
     return tuple(notes)
 
 
-def prepare(s: Scenario, learned: np.ndarray | None = None) -> Prepared:
-    """Compile the plant and plan the run (see `Prepared`); raises `InputError` for what cannot run."""
+def _controller_of(s: Scenario, controller: Any) -> Any:
+    """The user's law: the object given, or the scenario's controller.law built with its params (None: the built-in PD)."""
+    from .usercode import UserCodeError, describe, load_object
+
+    if controller is None and s.controller.law is None:
+        return None
+    key = "controller.law"
+    if controller is None:
+        target = load_object(s.controller.law, s.source, key)
+        params = dict(s.controller.params or {})
+        if isinstance(target, type):
+            try:
+                controller = target(**params)
+            except TypeError as exc:
+                raise InputError(s.source, "controller.params", f"{s.controller.law} does not take these parameters: {describe(exc)}") from None
+            except Exception as exc:
+                raise UserCodeError(s.source, key, "constructing it", describe(exc), exc) from None
+        elif params:
+            raise InputError(s.source, "controller.params", f"{s.controller.law} is not a class: it takes no parameters")
+        else:
+            controller = target
+    if not callable(controller):
+        raise TypeError(f"a controller is called as law(k, reading) -> force: {type(controller).__name__} is not callable (see ffbench.protocols.Controller)")
+    return controller
+
+
+def prepare(s: Scenario, learned: np.ndarray | None = None, controller: Any = None, feedforward: Callable | None = None,
+            setpoint: Any = None) -> Prepared:
+    """Compile the plant and plan the run (see `Prepared`); raises `InputError` for what cannot run.
+
+    `controller`, `feedforward` and `setpoint` are the user's own (see
+    `ffbench.protocols`); each replaces the scenario's.
+    """
+    from .usercode import load_object
+
     if not isinstance(s, Scenario):
         raise TypeError(f"expected an ffbench Scenario (ffbench.load(path) or ffbench.from_dict(data) makes one), got {type(s).__name__}")
     if learned is not None:
@@ -226,11 +310,44 @@ def prepare(s: Scenario, learned: np.ndarray | None = None) -> Prepared:
         if learned.shape != (s.n_ticks,) or not np.all(np.isfinite(learned)):
             raise InputError(s.source, "learned", f"expected {s.n_ticks} finite forces (one per control tick), got an array of shape {learned.shape}"
                              + ("" if learned.shape != (s.n_ticks,) else " with non-finite values"))
+    if setpoint is not None and not (hasattr(setpoint, "sample") and hasattr(setpoint, "end")):
+        raise TypeError(f"a setpoint has .end [s] and .sample(t) -> Samples (see ffbench.setpoint.Setpoint), got {type(setpoint).__name__}")
+    if feedforward is not None and not callable(feedforward):
+        raise TypeError(f"a feedforward function is called as fn(setpoint, plant, **params): {type(feedforward).__name__} is not callable")
     plant = plant_mod.build(s)
-    return Prepared(s, plant, _plan(s, plant, learned), _design_notes(s, plant))
+    if feedforward is None and s.feedforward.mode == "function":
+        feedforward = load_object(s.feedforward.function, s.source, "feedforward.function")
+        if not callable(feedforward):
+            raise InputError(s.source, "feedforward.function", f"{s.feedforward.function} is not callable")
+    law = _controller_of(s, controller)
+    ready = Prepared(s, plant, _plan(s, plant, learned, feedforward, setpoint), _design_notes(s, plant))
+    return dataclasses.replace(ready, law=law) if law is not None else ready
 
 
-def run(s: Scenario | Prepared, on_chunk: OnChunk | None = None, learned: np.ndarray | None = None) -> Result:
+def _extras(ready: Prepared) -> tuple[loop.Extras | None, Any]:
+    """The loop's extras for a prepared run (a law, disturbances), and the law's RunInfo."""
+    from .protocols import Reading, RunInfo
+    from .usercode import UserCodeError, describe
+
+    s, plan, dist = ready.scenario, ready.plan, ready.plan.disturbance
+    if ready.law is None and not dist.any:
+        return None, None
+    info = None
+    if ready.law is not None:
+        info = RunInfo(rate=s.controller.rate, delay_ticks=s.delay_ticks, plant=_plant_parameters(ready.plant),
+                       kind=ready.plant.kind, measure=s.controller.measure, setpoint=plan.ref, n_ticks=s.n_ticks)
+        reset = getattr(ready.law, "reset", None)
+        if reset is not None:
+            try:
+                reset(info)
+            except Exception as exc:
+                raise UserCodeError(s.source, "controller.law", "in reset(info), before the run", describe(exc), exc) from None
+    return loop.Extras(law=ready.law, reading=Reading(), info=info, setpoint=plan.ref, reference_velocity=plan.reference_velocity,
+                       force_a=dist.on_a, force_b=dist.on_b, ripples=dist.ripples), info
+
+
+def run(s: Scenario | Prepared, on_chunk: OnChunk | None = None, learned: np.ndarray | None = None, *,
+        controller: Any = None, feedforward: Callable | None = None, setpoint: Any = None) -> Result:
     """Simulate a validated scenario and measure it.
 
     Args:
@@ -240,31 +357,55 @@ def run(s: Scenario | Prepared, on_chunk: OnChunk | None = None, learned: np.nda
             time), and with the last piece at the end; the pieces together
             equal the result's trace, sample for sample.
         learned: an extra feedforward force at each tick [N] (iterative learning control).
+        controller: your own feedback law (`ffbench.protocols.Controller`), instead of the PD(+I).
+        feedforward: your own feedforward function (`ffbench.protocols.FeedforwardFunction`).
+        setpoint: your own setpoint (`ffbench.setpoint.Setpoint`), instead of [trajectory].
+
+    Raises:
+        InputError: for a scenario that cannot run.
+        UserCodeError: the user's law or feedforward function failed; ``.result``
+            holds the run up to the tick where it did.
     """
-    ready = s if isinstance(s, Prepared) and learned is None else prepare(s.scenario if isinstance(s, Prepared) else s, learned)
+    from .usercode import UserCodeError
+
+    custom = learned is not None or controller is not None or feedforward is not None or setpoint is not None
+    if isinstance(s, Prepared) and not custom:
+        ready = s
+    else:
+        ready = prepare(s.scenario if isinstance(s, Prepared) else s, learned, controller, feedforward, setpoint)
     s, plant, plan = ready.scenario, ready.plant, ready.plan
     c = s.controller
+    extras, info = _extras(ready)
+    signals = info._signals if info is not None and info._signals is not None else {}
     sent = 0
 
     def chunk(data: loop.LoopData, diverged_at: float | None = None) -> None:
         nonlocal sent
         if on_chunk is not None and data.ticks > sent:
-            on_chunk(Trace(_columns(s, plant.two_mass, plan, data, sent, data.ticks), rate=c.rate, diverged_at=diverged_at))
+            sig = info._signals if info is not None and info._signals is not None else {}
+            on_chunk(Trace(_columns(s, plant.two_mass, plan, data, sent, data.ticks, sig), rate=c.rate, diverged_at=diverged_at))
             sent = data.ticks
 
-    open_loop = c.kp * plan.reference + c.kv * plan.reference_velocity + plan.ff
+    open_loop = plan.ff if ready.law is not None else c.kp * plan.reference + c.kv * plan.reference_velocity + plan.ff
     noise = None
     if s.sensor.noise:
         noise = np.random.default_rng(s.sensor.seed).normal(0.0, s.sensor.noise, s.n_ticks)
-    data = loop.run(plant, gains_of(s), plan.reference, open_loop, progress=chunk if on_chunk else None, noise=noise)
+    data = loop.run(plant, gains_of(s), plan.reference, open_loop, progress=chunk if on_chunk else None, noise=noise, extras=extras)
+    signals = info._signals if info is not None and info._signals is not None else {}
     at = float(plan.t[min(data.ticks, len(plan.t) - 1)])
     diverged_at = at if data.diverged else None
     chunk(data, diverged_at)
-    trace = Trace(_columns(s, plant.two_mass, plan, data, 0, data.ticks), rate=c.rate, diverged_at=diverged_at,
+    trace = Trace(_columns(s, plant.two_mass, plan, data, 0, data.ticks, signals), rate=c.rate, diverged_at=diverged_at,
                   divergence=data.reason, interrupted_at=at if data.interrupted else None)
     measured = metrics.compute(trace, settle_band=s.analysis.settle_band)
     measured["shaper_duration"] = plan.shaper.duration if plan.shaper else 0.0
-    return Result(scenario=s.replace(plant=plant.params), trace=trace, metrics=measured)
+    result = Result(scenario=s.replace(plant=plant.params), trace=trace, metrics=measured, shaper=plan.shaper)
+    if data.failure is not None:
+        problem, original = data.failure
+        err = UserCodeError(s.source, "controller.law", f"tick {data.ticks} (t = {at:.6g} s)", problem, original)
+        err.result = result
+        raise err
+    return result
 
 
 def load(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:

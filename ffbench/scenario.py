@@ -107,11 +107,28 @@ class Physics:
     divergence_limit: float = param(1e3, float, "m", "a position beyond +-this counts as diverged", _positive_finite)
 
 
+_MOVE_KEYS = ("distance", "order", "max_velocity", "max_acceleration", "max_jerk", "max_snap", "pause")
+
+
+def _moves(value: Any) -> str | None:
+    if not isinstance(value, list) or not value:
+        return "expected a non-empty list of moves, [[trajectory.moves]] tables"
+    for i, move in enumerate(value):
+        if not isinstance(move, dict):
+            return f"move {i + 1}: expected a table, got {type(move).__name__}"
+        if "distance" not in move:
+            return f"move {i + 1}: needs a distance"
+        for key in move:
+            if key not in _MOVE_KEYS:
+                return f"move {i + 1}: unknown key {key!r}{_suggest(key, _MOVE_KEYS)}; one of {', '.join(_MOVE_KEYS)}"
+    return None
+
+
 @dataclass(frozen=True)
 class Trajectory:
     """The setpoint: a point-to-point move of order 0-4, or a cosine path."""
 
-    kind: str = param("point_to_point", str, doc='"point_to_point" or "cosine"', check=_one_of("point_to_point", "cosine"))
+    kind: str = param("point_to_point", str, doc='"point_to_point", "cosine", "file" (samples from a CSV) or "sequence" (a program of moves)', check=_one_of("point_to_point", "cosine", "file", "sequence"))
     order: int = param(2, int, doc="0 step, 1 velocity-limited, 2 acceleration-limited, 3 jerk-limited, 4 snap-limited", check=_one_of(0, 1, 2, 3, 4))
     distance: float = param(1.0, float, "m", "signed length of the move", _finite)
     max_velocity: float = param(0.2, float, "m/s", "velocity limit (order >= 1)", _positive_finite)
@@ -120,9 +137,11 @@ class Trajectory:
     max_snap: float = param(0.05, float, "m/s^4", "snap limit (order 4)", _positive_finite)
     start: float = param(0.0, float, "s", "time at rest before the move (or before the cosine starts)", _nonnegative_finite)
     back_and_forth: bool = param(False, bool, doc="move, pause, then move back to the start")
-    pause: float = param(0.5, float, "s", "pause between the two moves of back_and_forth", _nonnegative_finite)
+    pause: float = param(0.5, float, "s", "pause between the two moves of back_and_forth, and after each move of a sequence", _nonnegative_finite)
     amplitude: float = param(1.0, float, "m", "cosine: r(t) = amplitude (1 - cos(2 pi frequency (t - start)))", _finite)
     frequency: float = param(0.2, float, "Hz", "cosine frequency", _positive_finite)
+    path: str | None = param(None, str, doc='file: a CSV with columns t and position, optionally velocity, acceleration, jerk (relative to the scenario)', optional=True)
+    moves: Any = param(None, list, doc="sequence: the moves, [[trajectory.moves]] each with distance and optionally its own order, limits and pause (after it)", check=lambda v: _moves(v), optional=True)
 
 
 @dataclass(frozen=True)
@@ -136,6 +155,8 @@ class Controller:
     delay: float = param(0.0, float, "s", "input delay; a force computed at tick k is applied from tick k + delay*rate", _nonnegative_finite)
     force_limit: float = param(math.inf, float, "N", "actuator saturation, +-force_limit", _positive)
     measure: str = param("a", str, doc='two_mass: the mass whose position is fed back, "a" or "b"', check=_one_of("a", "b"))
+    law: str | None = param(None, str, doc='your own feedback law instead of the PD(+I): "my_law.py:MyController" (relative to the scenario) or "module:Class" (see ffbench.protocols)', optional=True)
+    params: Any = param(None, dict, doc="keyword arguments for the law's constructor, a table", optional=True)
 
 
 #: Limits on values that have no physical upper bound but beyond which a run makes no sense
@@ -168,7 +189,7 @@ def _model_error(value: Any) -> str | None:
 class Feedforward:
     """Feedforward: hand-set gains (mode "gains"), the plant inverse ("model") or its sampled inverse ("sampled")."""
 
-    mode: str = param("gains", str, doc='"gains": kfa a + kfv v + kfc sign(v) + kfj jerk + kfs snap; "model": the continuous plant inverse from the plant parameters; "sampled": the exact inverse of the ZOH-sampled loop, ZPETC for zeros it cannot invert', check=_one_of("gains", "model", "sampled"))
+    mode: str = param("gains", str, doc='"gains": kfa a + kfv v + kfc sign(v) + kfj jerk + kfs snap; "model": the continuous plant inverse from the plant parameters; "sampled": the exact inverse of the ZOH-sampled loop, ZPETC for zeros it cannot invert; "function": your own function of the setpoint', check=_one_of("gains", "model", "sampled", "function"))
     kfa: float = param(0.0, float, "N s^2/m", "acceleration term (the mass)", _finite)
     kfv: float = param(0.0, float, "N s/m", "viscous term", _finite)
     kfc: float = param(0.0, float, "N", "Coulomb term, kfc sign(setpoint velocity)", _finite)
@@ -178,6 +199,8 @@ class Feedforward:
     hold_compensation: bool = param(False, bool, doc="add half a control period to the lookahead: the zero-order hold's average delay (gains, model)")
     target: str = param("b", str, doc='two_mass, model and sampled modes: the mass that must follow the setpoint, "a" or "b" (the load)', check=_one_of("a", "b"))
     model_error: Any = param(0.0, float, "", "model and sampled modes: design from plant parameters scaled by (1 + error); a number, or a table per parameter ({mass_b = 0.1})", _model_error)
+    function: str | None = param(None, str, doc='function mode: "my_ff.py:name" or "module:name", called once as name(setpoint, plant, **params), returning the force at every tick', optional=True)
+    params: Any = param(None, dict, doc="function mode: keyword arguments for the function, a table", optional=True)
     zpetc_margin: float = param(0.01, float, "", "sampled mode: a zero outside the unit circle, or on the left half-plane within this margin of it (its inverse would ring at the Nyquist rate for over 1/margin ticks), is not inverted but handled by ZPETC", _nonnegative_finite)
 
 
@@ -185,7 +208,7 @@ class Feedforward:
 class Shaper:
     """Command shaping: the reference and its derivatives convolved with a shaper's impulses."""
 
-    kind: str = param("none", str, doc='"none", "zv", "zvd", "mzv", "ei", "2hump_ei" or "3hump_ei" (the definitions of Klipper and the literature: see the README)', check=_one_of("none", "zv", "zvd", "mzv", "ei", "2hump_ei", "3hump_ei"))
+    kind: str = param("none", str, doc='"none", "zv", "zvd", "mzv", "ei", "2hump_ei" or "3hump_ei" (as Klipper and the literature define them: see Shapers)', check=_one_of("none", "zv", "zvd", "mzv", "ei", "2hump_ei", "3hump_ei"))
     # A shaper stretches the move by up to two periods of its mode, and it lives on the control ticks: a mode slower than 1e-3 Hz
     # (a period above 1000 s) or faster than the Nyquist frequency (checked at run time, against controller.rate) is no mode to shape for.
     frequency: float | None = param(None, float, "Hz", "natural frequency of the mode to cancel, 0.001 Hz up to the Nyquist frequency controller.rate / 2 (default: the least damped oscillatory mode of the closed loop, as `ffbench modes` reports it)",
@@ -233,6 +256,21 @@ class Sweep:
 
 
 @dataclass(frozen=True)
+class Disturbance:
+    """A force on one mass, not commanded by the controller: `[[disturbance]]` entries, any number."""
+
+    kind: str = param("step", str, doc='"step", "sine", "noise" (white, held per tick) or "ripple" (position dependent: cogging, motor force ripple)', check=_one_of("step", "sine", "noise", "ripple"))
+    force: float = param(0.0, float, "N", "the step's level; the sine's and the ripple's amplitude; the noise's standard deviation", _finite)
+    start: float = param(0.0, float, "s", "when it starts acting", _nonnegative_finite)
+    frequency: float = param(1.0, float, "Hz", "sine: its frequency", _positive_finite)
+    pitch: float = param(0.01, float, "m", "ripple: force sin(2 pi x / pitch + phase), x the position of the mass it acts on", _positive_finite)
+    phase: float = param(0.0, float, "rad", "sine and ripple: the phase", _finite)
+    seed: int = param(0, int, doc="noise: its seed", check=_nonnegative)
+    on: str = param("a", str, doc='the mass it acts on: "a" (the actuated one) or "b" (two_mass: the load)', check=_one_of("a", "b"))
+    measured: bool = param(False, bool, doc="measured: the feedforward subtracts it at the same tick (on B: its rigid-body share, the best a force on A can do without the spring's inverse)")
+
+
+@dataclass(frozen=True)
 class Analysis:
     """Settings of the metrics."""
 
@@ -251,6 +289,8 @@ SECTIONS: dict[str, type] = {
     "sweep": Sweep,
 }
 TOP_LEVEL = ("name", "description", "duration")
+#: Arrays of tables: key -> the dataclass of each entry.
+LISTS: dict[str, type] = {"disturbance": Disturbance}
 
 
 @dataclass(frozen=True)
@@ -277,6 +317,7 @@ class Scenario:
     sensor: Sensor = Sensor()
     analysis: Analysis = Analysis()
     sweep: Sweep = Sweep()
+    disturbance: tuple[Disturbance, ...] = ()
     expect: Mapping[str, float] = field(default_factory=dict)
     source: str = "<dict>"
 
@@ -311,6 +352,8 @@ class Scenario:
         for section in SECTIONS:
             values = {f.name: getattr(getattr(self, section), f.name) for f in dataclasses.fields(SECTIONS[section])}
             out[section] = {k: v for k, v in values.items() if v is not None}
+        if self.disturbance:
+            out["disturbance"] = [dataclasses.asdict(d) for d in self.disturbance]
         out["expect"] = dict(self.expect)
         return out
 
@@ -473,9 +516,37 @@ def _check_consistency(s: Scenario) -> None:
         for key in ("kfa", "kfv", "kfc", "kfj", "kfs"):
             if getattr(ff, key) != 0.0:
                 raise InputError(src, f"feedforward.{key}", f"set, but mode = {ff.mode!r} derives the feedforward from the plant; use mode = \"gains\" for hand-set gains")
+    if (ff.mode == "function") != (ff.function is not None):
+        raise InputError(src, "feedforward.function" if ff.function is None else "feedforward.mode",
+                         'mode = "function" needs feedforward.function = "file.py:name"' if ff.function is None else
+                         f'feedforward.function is set, so mode must be "function" (got {ff.mode!r})')
+    if ff.params is not None and ff.mode != "function":
+        raise InputError(src, "feedforward.params", 'only for mode = "function"')
+    if s.controller.params is not None and s.controller.law is None:
+        raise InputError(src, "controller.params", "only with controller.law")
+    tr = s.trajectory
+    if (tr.kind == "file") != (tr.path is not None):
+        raise InputError(src, "trajectory.path" if tr.path is None else "trajectory.kind",
+                         'kind = "file" needs trajectory.path = "profile.csv"' if tr.path is None else f'trajectory.path is set, so kind must be "file" (got {tr.kind!r})')
+    if tr.moves is not None:
+        move_trajectories(s)  # each move's keys checked like [trajectory]'s
+    if (tr.kind == "sequence") != (tr.moves is not None):
+        raise InputError(src, "trajectory.moves" if tr.moves is None else "trajectory.kind",
+                         'kind = "sequence" needs [[trajectory.moves]]' if tr.moves is None else f'trajectory.moves is set, so kind must be "sequence" (got {tr.kind!r})')
     if ff.mode == "sampled" and (ff.lookahead or ff.hold_compensation):
         raise InputError(src, "feedforward.lookahead" if ff.lookahead else "feedforward.hold_compensation",
                          "not used in mode = \"sampled\": its look-ahead is the delay plus what ZPETC needs, taken from the known setpoint")
+
+
+def move_trajectories(s: Scenario) -> list[Trajectory]:
+    """The moves of a sequence, each a point-to-point Trajectory: the scenario's limits, overridden by the move's own keys."""
+    base = dataclasses.replace(s.trajectory, kind="point_to_point", back_and_forth=False, start=0.0, path=None, moves=None)
+    out = []
+    for i, move in enumerate(s.trajectory.moves or ()):
+        fields = {f.name: f for f in dataclasses.fields(Trajectory)}
+        values = {key: _coerce(s.source, f"trajectory.moves[{i}].{key}", value, fields[key]) for key, value in move.items()}
+        out.append(dataclasses.replace(base, **values))
+    return out
 
 
 def _available_memory() -> float:
@@ -534,6 +605,11 @@ def _validate(s: Scenario) -> None:
         coerced = {f.name: _coerce(src, f"{section}.{f.name}", getattr(value, f.name), f)
                    for f in dataclasses.fields(cls) if not (f.metadata["optional"] and getattr(value, f.name) is None)}
         object.__setattr__(s, section, dataclasses.replace(value, **coerced))
+    if not isinstance(s.disturbance, (tuple, list)) or not all(isinstance(d, Disturbance) for d in s.disturbance):
+        raise InputError(src, "disturbance", "expected a tuple of ffbench.scenario.Disturbance")
+    object.__setattr__(s, "disturbance", tuple(
+        dataclasses.replace(d, **{f.name: _coerce(src, f"disturbance[{i}].{f.name}", getattr(d, f.name), f) for f in dataclasses.fields(Disturbance)})
+        for i, d in enumerate(s.disturbance)))
     if not isinstance(s.expect, Mapping):
         raise InputError(src, "expect", f"expected a table of bounds, got {type(s.expect).__name__}")
     object.__setattr__(s, "expect", _build_expect(src, dict(s.expect)))
@@ -546,7 +622,7 @@ def from_dict(raw: Mapping[str, Any], source: str = "<dict>", default_name: str 
     Raises:
         InputError: naming the source, the key and what is wrong.
     """
-    allowed = list(TOP_LEVEL) + list(SECTIONS) + ["expect"]
+    allowed = list(TOP_LEVEL) + list(SECTIONS) + list(LISTS) + ["expect"]
     for key in raw:
         if key not in allowed:
             raise InputError(source, key, "unknown key" + _suggest(key, allowed))
@@ -561,6 +637,13 @@ def from_dict(raw: Mapping[str, Any], source: str = "<dict>", default_name: str 
         if key in raw and not isinstance(raw[key], str):
             raise InputError(source, key, f"expected a string, got {type(raw[key]).__name__}")
     sections = {name: _build_section(source, name, cls, raw.get(name, {})) for name, cls in SECTIONS.items()}
+    for name, cls in LISTS.items():
+        entries = raw.get(name, [])
+        if isinstance(entries, dict):
+            entries = [entries]
+        if not isinstance(entries, list):
+            raise InputError(source, name, f"expected [[{name}]] tables, got {type(entries).__name__}")
+        sections[name] = tuple(_build_section(source, f"{name}[{i}]", cls, e) for i, e in enumerate(entries))
     return Scenario(
         name=raw.get("name", safe_name(default_name)),
         description=raw.get("description", ""),

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -220,11 +221,119 @@ def point_to_point(tr: Trajectory, source: str = "<dict>") -> Piecewise:
     return Piecewise(t0=np.array(t0), state=np.array(st, dtype=float), end=end)
 
 
+def sequence(moves: list[Trajectory], start: float, source: str = "<dict>") -> Piecewise:
+    """A program of moves, each planned from rest (ruckig), one after the other, each followed by its pause."""
+    t0, states = [min(0.0, start) - 1.0], [[0.0, 0, 0, 0, 0]]
+    t, x = start, 0.0
+    for move in moves:
+        one = point_to_point(move, source)
+        keep = one.t0 > one.t0[0]  # drop the rest state before the move
+        t0 += list(t + one.t0[keep])
+        st = one.state[keep].copy()
+        st[:, 0] += x
+        states += st.tolist()
+        t, x = t + one.end + move.pause, x + move.distance
+    return Piecewise(t0=np.array(t0), state=np.array(states, dtype=float), end=t0[-1])
+
+
+@dataclass(frozen=True)
+class Sampled:
+    """A setpoint from samples (a CSV): a quintic interpolant, or the given derivatives.
+
+    Between the samples: ``scipy.interpolate.make_interp_spline`` of degree 5
+    (not-a-knot), whose derivatives up to snap are continuous up to the 4th;
+    for a smooth profile sampled every h its error is O(h^6) in position and
+    O(h^(6-n)) in the n-th derivative. Given derivative columns (velocity,
+    acceleration, jerk) are used instead: ``BPoly.from_derivatives`` matches
+    position and every given derivative at every sample (a Hermite
+    interpolant), so samples of an exact profile are reproduced exactly at
+    the samples. Before the first sample the setpoint rests at the first
+    position; after the last it holds the last position, at rest.
+    """
+
+    t_samples: np.ndarray
+    interpolant: object
+    end: float
+
+    def sample(self, t: np.ndarray) -> Samples:
+        t = np.asarray(t, dtype=float)
+        lo, hi = self.t_samples[0], self.t_samples[-1]
+        inside = (t >= lo) & (t <= hi)
+        tc = np.clip(t, lo, hi)
+        f = self.interpolant
+        values = [np.asarray(f(tc, n), dtype=float) * (1.0 if n == 0 else inside) for n in range(5)]
+        return Samples(t, *values)
+
+
+def from_file(path: Path, source: str = "<dict>", key: str = "trajectory.path") -> Sampled:
+    """The setpoint of a CSV file: columns t and position, optionally velocity, acceleration, jerk."""
+    from scipy.interpolate import BPoly, make_interp_spline
+
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(source, key, f"cannot read {str(path)!r}: {exc.strerror if isinstance(exc, OSError) else exc}") from None
+    lines = [line for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#")]
+    if len(lines) < 2:
+        raise InputError(source, key, f"{path}: expected a header row and samples")
+    header = [h.strip() for h in lines[0].split(",")]
+    known = ("t", "position", "velocity", "acceleration", "jerk")
+    for name in header:
+        if name not in known:
+            raise InputError(source, key, f"{path}: unknown column {name!r}; columns are {', '.join(known)}")
+    for name in ("t", "position"):
+        if name not in header:
+            raise InputError(source, key, f"{path}: missing column {name!r} (t and position are required)")
+    if len(set(header)) != len(header):
+        raise InputError(source, key, f"{path}: a column appears twice")
+    rows = []
+    for i, line in enumerate(lines[1:], start=2):
+        cells = line.split(",")
+        if len(cells) != len(header):
+            raise InputError(source, key, f"{path}: line {i}: {len(cells)} values for {len(header)} columns")
+        try:
+            rows.append([float(c) for c in cells])
+        except ValueError:
+            raise InputError(source, key, f"{path}: line {i}: not a number in {line.strip()!r}") from None
+    data = np.array(rows, dtype=float)
+    if not np.all(np.isfinite(data)):
+        bad = int(np.flatnonzero(~np.all(np.isfinite(data), axis=1))[0]) + 2
+        raise InputError(source, key, f"{path}: line {bad}: NaN or infinite value")
+    col = {name: data[:, i] for i, name in enumerate(header)}
+    t = col["t"]
+    if len(t) < 2 or np.any(np.diff(t) <= 0):
+        raise InputError(source, key, f"{path}: t must increase strictly from sample to sample" + (" (it needs two samples)" if len(t) < 2 else
+                         f" (line {int(np.flatnonzero(np.diff(t) <= 0)[0]) + 3})"))
+    given = [name for name in ("velocity", "acceleration", "jerk") if name in header]
+    if given:
+        order = ("position", "velocity", "acceleration", "jerk")
+        n = max(order.index(g) for g in given)
+        missing = [order[i] for i in range(1, n + 1) if order[i] not in header]
+        if missing:
+            raise InputError(source, key, f"{path}: {given[-1]} given without {', '.join(missing)}: give the derivatives in order")
+        values = np.column_stack([col[order[i]] for i in range(n + 1)])
+        interpolant = BPoly.from_derivatives(t, values)
+    else:
+        if len(t) < 6:
+            raise InputError(source, key, f"{path}: a quintic interpolant needs at least 6 samples (or give the derivative columns)")
+        interpolant = make_interp_spline(t, col["position"], k=5)
+    return Sampled(t_samples=t, interpolant=interpolant, end=float(t[-1]))
+
+
 def build(scenario: Scenario) -> Setpoint:
     """The setpoint of a scenario."""
     tr = scenario.trajectory
     if tr.kind == "cosine":
         return Cosine(tr.amplitude, tr.frequency, tr.start)
+    if tr.kind == "sequence":
+        from .scenario import move_trajectories
+
+        return sequence(move_trajectories(scenario), tr.start, scenario.source)
+    if tr.kind == "file":
+        path = Path(tr.path)
+        if not path.is_absolute() and scenario.source not in ("<dict>", ""):
+            path = Path(scenario.source).parent / path
+        return from_file(path, scenario.source)
     return point_to_point(tr, scenario.source)
 
 

@@ -18,6 +18,9 @@ import numpy as np
 #: Motion phases of the setpoint, as stored in the ``phase`` column.
 PHASES = ("at_rest", "accelerating", "constant_velocity", "decelerating")
 
+#: Columns a user's controller records (`RunInfo.record`): user_<name>.
+USER_PREFIX = "user_"
+
 #: Every column: unit and meaning. Two-mass plants add the ``*_a``/``*_b`` ones.
 COLUMNS: dict[str, tuple[str, str]] = {
     "t": ("s", "time of the control tick"),
@@ -42,9 +45,12 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "ff_jerk": ("N", "feedforward, kfj jerk"),
     "ff_snap": ("N", "feedforward, kfs snap (model mode, two_mass target b: the spring's share, mA xA*'' - mA r'')"),
     "ff_inverse": ("N", "feedforward of the sampled inverse (mode sampled), without its Coulomb part"),
+    "ff_function": ("N", "feedforward of your own function (feedforward mode function)"),
     "ff_learned": ("N", "feedforward learned by iterative learning control (ffbench learn)"),
+    "ff_disturbance": ("N", "feedforward of measured disturbances: minus their force (open-loop kinds; a measured ripple is subtracted in the loop and shows in force_feedforward)"),
     "force_feedforward": ("N", "feedforward force (sum of the ff_* parts)"),
     "force_command": ("N", "feedback + feedforward computed at this tick"),
+    "force_disturbance": ("N", "[[disturbance]]: the disturbance force acting over the next period, all masses together"),
     "force": ("N", "force applied over the next period (delayed, clipped)"),
     "phase": ("", "setpoint motion phase: " + ", ".join(f"{i} {p}" for i, p in enumerate(PHASES))),
     "position_a": ("m", "two_mass: position of mass A"),
@@ -78,7 +84,7 @@ class Trace:
             raise ValueError("a trace needs a 't' column")
         n = len(self.columns["t"])
         for name, values in self.columns.items():
-            if name not in COLUMNS:
+            if name not in COLUMNS and not name.startswith(USER_PREFIX):
                 raise ValueError(f"unknown trace column {name!r}")
             if np.shape(values) != (n,):
                 raise ValueError(f"trace column {name!r} has shape {np.shape(values)}, expected ({n},)")
