@@ -14,12 +14,25 @@ except PackageNotFoundError:  # a source tree that is not installed
 #: `import ffbench.cli` does not load MuJoCo before a command needs it.
 _PUBLIC = {
     "InputError": "errors",
+    "UserCodeError": "usercode",
     "Result": "runner",
+    "Prepared": "runner",
     "from_dict": "runner",
     "load": "runner",
+    "prepare": "runner",
     "run": "runner",
+    "check": "api",
+    "modes": "api",
+    "tune": "api",
+    "learn": "api",
+    "sweep": "api",
+    "record": "api",
+    "plot": "api",
     "Scenario": "scenario",
     "Trace": "trace",
+    "Controller": "protocols",
+    "Reading": "protocols",
+    "RunInfo": "protocols",
 }
 __all__ = sorted(_PUBLIC) + ["__version__"]
 

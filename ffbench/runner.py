@@ -44,6 +44,12 @@ class Result:
     def diverged_at(self) -> float | None:
         return self.trace.diverged_at
 
+    def plot(self):
+        """A matplotlib figure of the run: position, error with its bounds, forces (as ``ffbench run --plot``)."""
+        from . import plots
+
+        return plots.figure([self])
+
     def to_json(self) -> dict[str, Any]:
         """The JSON layout of ``ffbench run --json``: non-finite numbers as "inf"/"-inf"/null."""
         return json_safe(
@@ -409,7 +415,11 @@ def run(s: Scenario | Prepared, on_chunk: OnChunk | None = None, learned: np.nda
 
 
 def load(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:
-    """Load a scenario file (see `ffbench.scenario.load`)."""
+    """Load a scenario file, or a shipped scenario by name (see `ffbench.scenario.load`)."""
+    from . import resources
+
+    if isinstance(path, str) and not Path(path).exists() and (shipped := resources.shipped_scenario(path)) is not None:
+        path = shipped
     return scenario_mod.load(path, overrides)
 
 

@@ -360,6 +360,47 @@ class Scenario:
     def __post_init__(self) -> None:
         _validate(self)
 
+    def with_overrides(self, overrides: Sequence[str] | Mapping[str, Any] = (), **sections: Any) -> "Scenario":
+        """A scenario derived from this one, validated like a file.
+
+        Args:
+            overrides: ``--set`` strings (``["controller.kp=80"]``) or a mapping of
+                dotted keys to values (``{"controller.kp": 80, "duration": 5}``).
+            sections: whole sections or top-level keys by name, as plain data
+                (``trajectory={"order": 3}`` changes only the keys given).
+
+        Raises:
+            InputError: naming the key, for a value the schema refuses.
+        """
+        data = self.to_dict()
+        for name, value in sections.items():
+            if isinstance(value, Mapping) and isinstance(data.get(name), dict):
+                data[name] = {**data[name], **value}
+            else:
+                data[name] = value
+        if isinstance(overrides, Mapping):
+            texts = []
+            for key, value in overrides.items():
+                if key in TOP_LEVEL or key.split(".", 1)[0] in SECTIONS or key.startswith("expect."):
+                    if "." in key:
+                        section, name = key.split(".", 1)
+                        if section not in SECTIONS and section != "expect":
+                            raise InputError("with_overrides", key, "unknown key" + _suggest(key, list(schema_keys())))
+                        if section == "expect" and name not in METRIC_NAMES + SWEEP_METRIC_NAMES:
+                            raise InputError("with_overrides", key, "unknown metric" + _suggest(name, METRIC_NAMES + SWEEP_METRIC_NAMES))
+                        if section != "expect" and key not in schema_keys():
+                            raise InputError("with_overrides", key, "unknown key" + _suggest(key, list(schema_keys())))
+                        data.setdefault(section, {})[name] = value
+                    else:
+                        data[key] = value
+                else:
+                    raise InputError("with_overrides", key, "unknown key" + _suggest(key, list(schema_keys()) + list(TOP_LEVEL)))
+        else:
+            if isinstance(overrides, (str, bytes)):
+                raise TypeError(f"overrides are a list of 'KEY=VALUE' strings or a mapping, got {overrides!r:.80}")
+            data = apply_overrides(data, list(overrides))
+        return from_dict(data, source=self.source, default_name=self.name)
+
     def replace(self, **changes: Any) -> "Scenario":
         """A copy with some fields changed, validated like a scenario file (an invalid one raises `InputError`)."""
         return dataclasses.replace(self, **changes)

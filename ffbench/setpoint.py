@@ -254,6 +254,7 @@ class Sampled:
     t_samples: np.ndarray
     interpolant: object
     end: float
+    given: np.ndarray | None = None  # the file's columns (position, then the derivatives it gives), one row per sample
 
     def sample(self, t: np.ndarray) -> Samples:
         t = np.asarray(t, dtype=float)
@@ -262,6 +263,11 @@ class Sampled:
         tc = np.clip(t, lo, hi)
         f = self.interpolant
         values = [np.asarray(f(tc, n), dtype=float) * (1.0 if n == 0 else inside) for n in range(5)]
+        if self.given is not None:  # at a sample's time, the sample itself (the interpolant's rounding aside)
+            i = np.clip(np.searchsorted(self.t_samples, t), 0, len(self.t_samples) - 1)
+            at = self.t_samples[i] == t
+            for n in range(self.given.shape[1]):
+                values[n] = np.where(at, self.given[i, n], values[n])
         return Samples(t, *values)
 
 
@@ -312,12 +318,10 @@ def from_file(path: Path, source: str = "<dict>", key: str = "trajectory.path") 
         if missing:
             raise InputError(source, key, f"{path}: {given[-1]} given without {', '.join(missing)}: give the derivatives in order")
         values = np.column_stack([col[order[i]] for i in range(n + 1)])
-        interpolant = BPoly.from_derivatives(t, values)
-    else:
-        if len(t) < 6:
-            raise InputError(source, key, f"{path}: a quintic interpolant needs at least 6 samples (or give the derivative columns)")
-        interpolant = make_interp_spline(t, col["position"], k=5)
-    return Sampled(t_samples=t, interpolant=interpolant, end=float(t[-1]))
+        return Sampled(t_samples=t, interpolant=BPoly.from_derivatives(t, values), end=float(t[-1]), given=values)
+    if len(t) < 6:
+        raise InputError(source, key, f"{path}: a quintic interpolant needs at least 6 samples (or give the derivative columns)")
+    return Sampled(t_samples=t, interpolant=make_interp_spline(t, col["position"], k=5), end=float(t[-1]), given=col["position"][:, None])
 
 
 def build(scenario: Scenario) -> Setpoint:

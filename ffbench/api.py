@@ -1,0 +1,175 @@
+"""The Python API: everything the command line does, as calls that return result objects.
+
+    import ffbench
+    s = ffbench.load("notes-friction-no-ff")          # a file, or a shipped scenario's name
+    result = ffbench.run(s)                          # a Result: .metrics, .trace, .plot()
+    rows = ffbench.check(result)                     # [expect] bounds: a list of Check
+    poles = ffbench.modes(s)                         # plant and closed-loop poles
+    tuning = ffbench.tune(s)                         # the notes' tuning experiment, scored
+    learning = ffbench.learn(s, trials=10)           # iterative learning control
+    study = ffbench.sweep(s, vary=["plant.mass=5%"], samples=50)
+    ffbench.record([result], "runs/mine.rrd")        # a rerun recording of results
+
+Nothing here prints; the CLI (`ffbench.cli`) is a layer that formats these.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from importlib import import_module
+from pathlib import Path
+from typing import Any, Sequence
+
+from .errors import InputError
+from .scenario import Scenario
+
+
+def _scenario(s: Any, what: str) -> Scenario:
+    if isinstance(s, Scenario):
+        return s
+    raise TypeError(f"ffbench.{what} expects a Scenario (ffbench.load(path) makes one), got {type(s).__name__}")
+
+
+def check(result_or_scenario: Any, sweeps: bool = True) -> list:
+    """Every `[expect]` bound of a run, plus "did not diverge": a list of `ffbench.check.Check`.
+
+    Args:
+        result_or_scenario: a `Result`, or a `Scenario` (then it is run first).
+        sweeps: also run the scenario's `[sweep]` for its percentile bounds (p95_... ).
+    """
+    from . import runner
+
+    check_mod = import_module("ffbench.check")
+
+    result = result_or_scenario
+    if isinstance(result, Scenario):
+        result = runner.run(result)
+    if not isinstance(result, runner.Result):
+        raise TypeError(f"ffbench.check expects a Result or a Scenario, got {type(result).__name__}")
+    rows = check_mod.check(result)
+    if sweeps:
+        rows += check_mod.check_sweep(result.scenario)
+    return rows
+
+
+@dataclass(frozen=True)
+class Modes:
+    """The poles of a scenario's plant and of its sampled closed loop (`ffbench modes`).
+
+    Attributes:
+        scenario: the scenario.
+        plant: the plant's poles (friction removed), `ffbench.linear.Mode`.
+        closed_loop: the sampled closed loop's poles, largest |z| first.
+        max_abs_z: the largest discrete pole magnitude.
+        stable: every closed-loop pole inside the unit circle.
+        least_damped: the least damped oscillatory closed-loop mode (the shaper's default), or None.
+    """
+
+    scenario: Scenario
+    plant: list
+    closed_loop: list
+    max_abs_z: float
+    stable: bool
+    least_damped: Any
+
+
+def modes(s: Scenario) -> Modes:
+    """The plant's natural frequencies and the closed loop's poles (MuJoCo's linearisation)."""
+    from . import linear, plant as plant_mod
+
+    s = _scenario(s, "modes")
+    p = plant_mod.build(s)
+    cl = linear.closed_loop_modes(p, s)
+    rho = max(abs(m.z) for m in cl)
+    return Modes(s, linear.plant_modes(p), cl, rho, rho <= 1 + 1e-9, linear.least_damped_oscillatory(cl))
+
+
+def tune(s: Scenario, max_runs: int = 10):
+    """The course notes' tuning experiment on the scenario's loop: `ffbench.tune.Tuning` (gains, scores, verdict)."""
+    return import_module("ffbench.tune").tune(_scenario(s, "tune"), max_runs=max_runs)
+
+
+def learn(s: Scenario, trials: int = 10, **options: Any):
+    """Iterative learning control on the scenario's move: `ffbench.learn.Learning` (options as `ffbench.learn.learn`)."""
+    return import_module("ffbench.learn").learn(_scenario(s, "learn"), trials=trials, **options)
+
+
+@dataclass(frozen=True)
+class Study:
+    """The outcome of a sweep (`ffbench sweep`).
+
+    Attributes:
+        plan: the sweep's definition and samples (`ffbench.sweep.Plan`).
+        rows: one row per sample (its settings and metrics), in index order.
+        summary: percentiles per metric, the error budget, the grid (`ffbench.sweep.Summary`).
+    """
+
+    plan: Any
+    rows: list = field(repr=False)
+    summary: Any
+
+    def percentile(self, key: str) -> float | None:
+        """A percentile of a metric, by the `[expect]` name: ``"p95_max_abs_error"``."""
+        return import_module("ffbench.sweep").measured(self.summary, key)
+
+
+def sweep(s: Scenario, grid: Sequence[str] = (), vary: Sequence[str] = (), samples: int | None = None, seed: int | None = None,
+          executor: str = "local", workers: int | None = None, address: str | None = None, out: str | Path | None = None) -> Study:
+    """Grids and Monte Carlo over tolerances and gains (the scenario's [sweep], then `grid`/`vary` on top).
+
+    Args:
+        grid: ``"controller.kp=20,40,80"`` strings, as ``--grid``.
+        vary: ``"plant.mass=5%"`` strings, as ``--vary``.
+        samples, seed: Monte Carlo draws per grid point, the sweep's seed.
+        executor: "local" (a process pool) or "ray".
+        out: a folder for samples.csv (None: in memory only).
+    """
+    sweep_mod = import_module("ffbench.sweep")
+    s = _scenario(s, "sweep")
+    for name, value in (("grid", grid), ("vary", vary)):
+        if isinstance(value, str) or not all(isinstance(v, str) for v in value):
+            raise TypeError(f"{name} is a list of 'KEY=...' strings, e.g. ['controller.kp=20,40'], got {value!r:.80}")
+    p = sweep_mod.plan(s, grid, vary, samples, seed)
+    if not p.grid and not p.vary:
+        raise InputError(s.source, "sweep", "nothing to sweep: give grid or vary (or a [sweep] section)")
+    rows = sweep_mod.run_sweep(p.samples, Path(out) if out is not None else None, executor, workers, address, progress=False)
+    return Study(p, rows, sweep_mod.summarise(rows, p.grid, p.vary))
+
+
+def record(results: Sequence[Any], path: str | Path) -> Path:
+    """Write a rerun recording of one or more results (as `ffbench run` records them) to `path`."""
+    from . import runner
+    from .recording import Recorder
+
+    if isinstance(results, runner.Result):
+        results = [results]
+    results = list(results)
+    if not results or not all(isinstance(r, runner.Result) for r in results):
+        raise TypeError("ffbench.record expects a Result or a list of them")
+    names = [r.name for r in results]
+    if len(set(names)) != len(names):
+        raise InputError("ffbench.record", "name", f"results must have different names to share a recording, got {names}")
+    path = Path(path)
+    rec = Recorder([r.scenario for r in results], path=path)
+    try:
+        for r in results:
+            rec.stream(r.name)(r.trace)
+            rec.finish(r)
+    except BaseException:
+        rec.close(complete=False)
+        raise
+    rec.close()
+    return path
+
+
+def plot(results: Sequence[Any], path: str | Path | None = None):
+    """A matplotlib figure of one result, or an overlay of several (and a PNG at `path` if given)."""
+    from . import plots, runner
+
+    if isinstance(results, runner.Result):
+        results = [results]
+    results = list(results)
+    if path is not None:
+        plots.save(results, Path(path))
+    return plots.figure(results)
+
