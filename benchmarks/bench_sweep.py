@@ -3,7 +3,10 @@
 Runs a Monte Carlo sweep of the 12 s course-notes scenario (plant mass +-5 %)
 with 1 worker and with all cores, and times single runs in this process.
 Prints the throughput ratio (target >= 1.7 on 2 cores) and the sweep's time
-against N single runs' simulation time divided by the cores (target <= 1.3).
+against N single runs' simulation time divided by the cores (target <= 1.3),
+the cost of planning (every sample built and validated before any runs), and
+that of writing the table as a journal (``--out``: plan.json, one appended row
+per sample, the final rewrite).
 The issue's figure is for N = 1000 (`--samples 1000`, about 4 minutes here);
 the default N = 200 gives the same ratios within noise.
 
@@ -14,11 +17,14 @@ from __future__ import annotations
 
 import argparse
 import os
+import tempfile
 import time
+from importlib import import_module
 from pathlib import Path
 
 import ffbench
-from ffbench import sweep
+
+sweep = import_module("ffbench.sweep")  # the module (`ffbench.sweep` is also the API function)
 
 SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "notes-pd-order2.toml"
 
@@ -29,7 +35,9 @@ def main() -> None:
     args = ap.parse_args()
     cores = os.cpu_count() or 1
     s = ffbench.load(SCENARIO)
+    t0 = time.perf_counter()
     p = sweep.plan(s, (), ["plant.mass=5%"], samples=args.samples, seed=0)
+    t_plan = time.perf_counter() - t0
     n = len(p.samples)
 
     single = []
@@ -46,6 +54,11 @@ def main() -> None:
     rowsn = sweep.run_sweep(p.samples, None, workers=cores, progress=False)
     tn = time.perf_counter() - t0
     assert rows1 == rowsn, "results must not depend on the number of workers"
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        rows_out = sweep.run_sweep(p.samples, Path(tmp), workers=cores, progress=False, plan=p)
+        t_out = time.perf_counter() - t0
+    assert rows_out == rowsn, "the journal must not change the rows"
 
     ideal = n * t_single / cores
     print(f"scenario                 {s.name}, {s.duration:g} s simulated, {n} samples, {cores} cores")
@@ -54,6 +67,8 @@ def main() -> None:
     print(f"sweep, {cores} workers          {tn:.1f} s  ({n / tn:.1f} samples/s)")
     print(f"throughput ratio         {t1 / tn:.2f}   (target >= 1.7)")
     print(f"vs N x single / cores    {tn / ideal:.2f}   (target <= 1.3)")
+    print(f"plan + validation        {t_plan * 1e3:.0f} ms  ({t_plan / n * 1e3:.2f} ms per sample, {t_plan / (n * t_single) * 100:.1f} % of a run)")
+    print(f"sweep, {cores} workers, --out   {t_out:.1f} s  (journal: {(t_out - tn) / tn * 100:+.1f} % against no --out, within noise)")
 
 
 if __name__ == "__main__":

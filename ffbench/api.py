@@ -132,7 +132,7 @@ def sweep(s: Scenario, grid: Sequence[str] = (), vary: Sequence[str] = (), sampl
     p = sweep_mod.plan(s, grid, vary, samples, seed)
     if not p.grid and not p.vary:
         raise InputError(s.source, "sweep", "nothing to sweep: give grid or vary (or a [sweep] section)")
-    rows = sweep_mod.run_sweep(p.samples, Path(out) if out is not None else None, executor, workers, address, progress=False)
+    rows = sweep_mod.run_sweep(p.samples, Path(out) if out is not None else None, executor, workers, address, progress=False, plan=p)
     return Study(p, rows, sweep_mod.summarise(rows, p.grid, p.vary))
 
 

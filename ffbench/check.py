@@ -27,8 +27,14 @@ class Check:
 
 
 def check_sweep(s, workers: int | None = None) -> list[Check]:
-    """The [expect] bounds on sweep percentiles (p95_max_abs_error, ...): runs the scenario's [sweep]."""
-    from . import sweep
+    """The [expect] bounds on sweep percentiles (p95_max_abs_error, ...): runs the scenario's [sweep].
+
+    Every sample is validated before any runs (`sweep.plan`); a sample's bad input is an `InputError`
+    naming it, any other failure a `sweep.SampleError` (one line).
+    """
+    from importlib import import_module
+
+    sweep = import_module("ffbench.sweep")  # the module: `ffbench.sweep` may be the public function
 
     wanted = sweep.bounds(s)
     if not wanted:

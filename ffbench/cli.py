@@ -457,7 +457,9 @@ def cmd_learn(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Exit codes: 0 done, 1 an [expect] bound failed, 2 bad input, 3 a sample failed to run, 130/143 Ctrl-C/SIGTERM."""
-    from . import sweep
+    from importlib import import_module
+
+    sweep = import_module("ffbench.sweep")  # the module: `ffbench.sweep` may be the public function
 
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
@@ -535,7 +537,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             written.append(out / "worst.rrd")
         print("\nwritten: " + ", ".join(str(w) for w in written))
     if failed:
-        print(f"\n{len(failed)} [expect] bounds failed: {', '.join(failed)}")
+        print(f"\n{len(failed)} [expect] bound{'s' if len(failed) > 1 else ''} failed: {', '.join(failed)}")
     return 1 if failed else 0
 
 
@@ -674,6 +676,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"ffbench: error: {where}cannot write: {exc.strerror or exc}", file=sys.stderr)
         return 2
+    except Exception as exc:  # last: a sweep's sample that could not run
+        if type(exc).__name__ != "SampleError" or type(exc).__module__ != "ffbench.sweep":
+            raise
+        print(f"ffbench: error: {exc}", file=sys.stderr)  # a sweep's sample could not run (not bad input)
+        return 3
     except KeyboardInterrupt as exc:
         print("ffbench: terminated" if isinstance(exc, Terminated) else "ffbench: interrupted", file=sys.stderr)
         return 143 if isinstance(exc, Terminated) else 130

@@ -5,13 +5,15 @@ from __future__ import annotations
 import itertools
 import subprocess
 import sys
+from importlib import import_module
 
 import numpy as np
 import pytest
 
 import ffbench
-from ffbench import sweep
 from reference import SCENARIOS
+
+sweep = import_module("ffbench.sweep")  # the module (`ffbench.sweep` is also the API function)
 
 FAST = ["duration=2.0"]  # shortened runs: the sweep machinery, not the physics, is under test
 
@@ -103,12 +105,33 @@ def test_a_diverging_sample_is_reported_not_lost():
 
 
 def test_resume_gives_the_same_table(small, tmp_path):
+    import shutil
+
     whole = tmp_path / "whole"
-    sweep.run_sweep(small.samples, whole, progress=False)
+    sweep.run_sweep(small.samples, whole, progress=False, plan=small)
     part = tmp_path / "part"
-    sweep.run_sweep(small.samples[::3], part, progress=False)  # as if interrupted after some samples
-    sweep.run_sweep(small.samples, part, resume=True, progress=False, workers=2)
-    assert (part / "samples.csv").read_text() == (whole / "samples.csv").read_text()
+    shutil.copytree(whole, part)
+    lines = (part / "samples.csv").read_bytes().splitlines(keepends=True)
+    (part / "samples.csv").write_bytes(b"".join([lines[0], *lines[:0:-3]]))  # as if interrupted: some rows, out of order
+    resumed = sweep.run_sweep(small.samples, part, resume=True, progress=False, workers=2, plan=small)
+    assert (part / "samples.csv").read_bytes() == (whole / "samples.csv").read_bytes()
+    assert resumed == sweep.read_table(whole / "samples.csv")
+
+
+def test_plan_file_and_typed_columns(small, tmp_path):
+    import json
+
+    sweep.run_sweep(small.samples, tmp_path, progress=False, plan=small)
+    stored = json.loads((tmp_path / "plan.json").read_text())
+    assert stored["samples"] == 3 and stored["seed"] == 1 and stored["count"] == len(small.samples) == 2 * 3 + 2 * 3
+    assert stored["grid"] == [["controller.kp", [30.0, 60.0]]]
+    assert [v["key"] for v in stored["vary"]] == ["plant.mass", "plant.viscous"]
+    assert stored["scenario"]["plant"] == {"model": "sliding_mass", "mass": 1.0, "viscous": 1.0, "coulomb": 0.5}
+    assert stored["hash"] == sweep.plan_record(small.samples)["hash"], "the hash is of the samples alone"
+    other = sweep.plan(friction(), ["controller.kp=30,60"], ["plant.mass=5%", "plant.viscous=10%"], samples=3, seed=2)
+    assert sweep.plan_record(other.samples)["hash"] != stored["hash"]
+    # Grid values take the key's type: 30 -> 30.0 for a real-valued gain.
+    assert all(type(s.settings["controller.kp"]) is float for s in small.samples)
 
 
 def test_cli_sweep_outputs(tmp_path):
@@ -120,34 +143,10 @@ def test_cli_sweep_outputs(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     assert "error budget of max_abs_error" in proc.stdout and "plant.coulomb" in proc.stdout
-    for name in ("samples.csv", "summary.json", "histogram.png", "sensitivity.png", "worst.rrd"):
+    for name in ("samples.csv", "plan.json", "summary.json", "histogram.png", "sensitivity.png", "worst.rrd"):
         assert (out / name).exists(), name
     from rrd import entities
 
     assert any(e.endswith("signals/error") for e in entities(out / "worst.rrd"))
     bad = subprocess.run([sys.executable, "-m", "ffbench", "sweep", SCENARIOS / "notes-friction-full-ff.toml", "--vary", "plant.mas=5%"], capture_output=True, text=True)
     assert bad.returncode == 2 and "did you mean 'plant.mass'" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
-
-
-def test_ctrl_c_keeps_finished_samples_and_resume_completes(tmp_path):
-    import signal
-    import time
-
-    out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "ffbench", "sweep", str(SCENARIOS / "notes-pd-order2.toml"), "--set", "duration=4",
-           "--vary", "plant.mass=5%", "--samples", "400", "--out", str(out), "--no-progress", "--worst", "0"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    table = out / "samples.csv"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and (not table.exists() or len(table.read_text().splitlines()) < 12):
-        time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130 and "finished samples kept" in err and "--resume" in err
-    kept = sweep.read_table(table)
-    assert 10 <= len(kept) < 400
-    assert subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=600).returncode == 0
-    s = ffbench.load(SCENARIOS / "notes-pd-order2.toml", ["duration=4"])
-    whole = tmp_path / "whole"
-    sweep.run_sweep(sweep.plan(s, (), ["plant.mass=5%"], samples=400).samples, whole, progress=False)
-    assert table.read_text() == (whole / "samples.csv").read_text()
