@@ -39,7 +39,8 @@ def test_pd_error_matches_exact_discretisation(kp, kv, rate, delay, kfa, kfv):
     e_ref = r - X[:, 0]
     peak = np.max(np.abs(e_ref))
     dev = np.max(np.abs(res.trace["error"] - e_ref))
-    assert dev < 0.01 * peak, f"max deviation {dev:.3e} vs 1 % of peak error {peak:.3e}"
+    # The default physics (RK4, steps of at most 1 ms) is converged: within 1e-5 of the peak error (measured: about 1e-11).
+    assert dev < 1e-5 * peak, f"max deviation {dev:.3e} vs 1e-5 of peak error {peak:.3e}"
 
 
 @pytest.mark.parametrize("measure", ["a", "b"])
@@ -64,7 +65,7 @@ def test_two_mass_matches_exact_discretisation(measure):
         e_ref = r - X[:, idx]
         peak = np.max(np.abs(e_ref))
         dev = np.max(np.abs(res.trace[col] - e_ref))
-        assert dev < 0.01 * peak, f"{col}: max deviation {dev:.3e} vs 1 % of peak {peak:.3e}"
+        assert dev < 1e-5 * peak, f"{col}: max deviation {dev:.3e} vs 1e-5 of peak {peak:.3e} (the default physics is converged)"
 
 
 @pytest.mark.parametrize("b", [0.0, 0.6])
@@ -241,3 +242,10 @@ def test_loop_equals_open_loop_rollout_of_its_applied_forces():
     at_ticks = states[0, s.steps_per_tick - 1 :: s.steps_per_tick, 1:3]  # qpos of A and B after each period
     np.testing.assert_array_equal(at_ticks[:-1, 0], res.trace["position_a"][1:])
     np.testing.assert_array_equal(at_ticks[:-1, 1], res.trace["position_b"][1:])
+
+
+def test_the_handbook_sampled_inverse_is_exact_under_the_default_physics():
+    """The sampled inverse fed to the converged loop: the 1.4e-4 m of "error" under implicitfast was integration error."""
+    for k in (1, 3, 7):
+        res = ffbench.run(ffbench.load(SCENARIOS / f"handbook-delay-k{k}-sampled.toml"))
+        assert res.metrics["max_abs_error"] < 1e-9, (k, res.metrics["max_abs_error"])

@@ -9,7 +9,7 @@
   <!-- noslip_iterations: MuJoCo's soft friction constraint lets a mass creep
        (about 2e-4 m/s) under a force below the friction level; the noslip
        pass makes stiction hold (creep below 1e-12 m/s, see models/README.md). -->
-  <option timestep="1e-4" integrator="implicitfast" noslip_iterations="3"/>
+  <option timestep="1e-3" integrator="RK4" noslip_iterations="3"/>
 
   <default>
     <default class="sliding_mass">

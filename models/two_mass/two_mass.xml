@@ -8,7 +8,7 @@
 <mujoco model="two_mass">
   <compiler angle="radian"/>
 
-  <option timestep="1e-4" integrator="implicitfast" noslip_iterations="3"/>
+  <option timestep="1e-3" integrator="RK4" noslip_iterations="3"/>
 
   <default>
     <default class="two_mass">
