@@ -19,12 +19,11 @@ import argparse
 import os
 import tempfile
 import time
-from importlib import import_module
 from pathlib import Path
 
 import ffbench
 
-sweep = import_module("ffbench.sweep")  # the module (`ffbench.sweep` is also the API function)
+from ffbench import sweeps as sweep  # noqa: E402
 
 SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "notes-pd-order2.toml"
 

@@ -31,15 +31,13 @@ def _scenario(s: Any, what: str) -> Scenario:
 
 
 def check(result_or_scenario: Any, sweeps: bool = True) -> list:
-    """Every `[expect]` bound of a run, plus "did not diverge": a list of `ffbench.check.Check`.
+    """Every `[expect]` bound of a run, plus "did not diverge": a list of `ffbench.checks.Check`.
 
     Args:
         result_or_scenario: a `Result`, or a `Scenario` (then it is run first).
         sweeps: also run the scenario's `[sweep]` for its percentile bounds (p95_... ).
     """
-    from . import runner
-
-    check_mod = import_module("ffbench.check")
+    from . import checks as check_mod, runner
 
     result = result_or_scenario
     if isinstance(result, Scenario):
@@ -99,9 +97,9 @@ class Study:
     """The outcome of a sweep (`ffbench sweep`).
 
     Attributes:
-        plan: the sweep's definition and samples (`ffbench.sweep.Plan`).
+        plan: the sweep's definition and samples (`ffbench.sweeps.Plan`).
         rows: one row per sample (its settings and metrics), in index order.
-        summary: percentiles per metric, the error budget, the grid (`ffbench.sweep.Summary`).
+        summary: percentiles per metric, the error budget, the grid (`ffbench.sweeps.Summary`).
     """
 
     plan: Any
@@ -110,7 +108,9 @@ class Study:
 
     def percentile(self, key: str) -> float | None:
         """A percentile of a metric, by the `[expect]` name: ``"p95_max_abs_error"``."""
-        return import_module("ffbench.sweep").measured(self.summary, key)
+        from . import sweeps
+
+        return sweeps.measured(self.summary, key)
 
 
 def sweep(s: Scenario, grid: Sequence[str] = (), vary: Sequence[str] = (), samples: int | None = None, seed: int | None = None,
@@ -124,7 +124,8 @@ def sweep(s: Scenario, grid: Sequence[str] = (), vary: Sequence[str] = (), sampl
         executor: "local" (a process pool) or "ray".
         out: a folder for samples.csv (None: in memory only).
     """
-    sweep_mod = import_module("ffbench.sweep")
+    from . import sweeps as sweep_mod
+
     s = _scenario(s, "sweep")
     for name, value in (("grid", grid), ("vary", vary)):
         if isinstance(value, str) or not all(isinstance(v, str) for v in value):

@@ -312,7 +312,7 @@ def check_table(rows: Sequence["Check"]) -> str:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from .check import check as check_result, check_sweep
+    from .checks import check as check_result, check_sweep
 
     scenarios = _load_all(_scenario_files(args.paths or [str(SCENARIOS_DIR)]), args.set)
     prepared = [runner.prepare(s) for s in scenarios]  # everything that can fail, before anything runs
@@ -372,50 +372,97 @@ def cmd_modes(args: argparse.Namespace) -> int:
     return 0
 
 
+def _tuning_section(gains: dict[str, float], undetermined: list[str], extra: dict[str, object]) -> str:
+    """The [feedforward] section to paste: the gains, 0 with a comment for those the move does not determine."""
+    lines = ["[feedforward]"]
+    for k, v in gains.items():
+        lines.append(f"{k} = {round(v, 6)!r}" + ("   # not determined by the tuning move (its term is under 1 % of the force): 0" if k in undetermined else ""))
+    for k, v in extra.items():
+        lines.append(f"{k} = {str(v).lower() if isinstance(v, bool) else repr(v)}   # as in the tuning experiment")
+    return "\n".join(lines)
+
+
 def cmd_tune(args: argparse.Namespace) -> int:
+    """Exit codes: 0 reliable gains, 1 no reliable gains (nothing to paste, nothing written), 2 bad input."""
+    import importlib
+
     import tomli_w
 
-    from . import tune as tune_mod
-
+    tune_mod = importlib.import_module("ffbench.tune")
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
+    if args.runs < 1:
+        raise InputError("--runs", str(args.runs), "must be at least 1")
     if args.write and Path(args.write).suffix != ".toml":
         raise InputError("--write", args.write, "the tuned scenario is TOML: give a path ending in .toml")
     t = tune_mod.tune(s, max_runs=args.runs)
-    exp = t.experiment.trajectory
+    exp, e_ff = t.experiment.trajectory, t.experiment.feedforward
+    how = "the scenario's own tuning move" if t.own_move else "built from the scenario's limits"
     print(f"== tuning {s.name}: forward and back {exp.distance:g} m, order {exp.order}, v {exp.max_velocity:.3g} m/s, "
-          f"a {exp.max_acceleration:.3g} m/s^2, PD kp {s.controller.kp:g} kv {s.controller.kv:g}, "
+          f"a {exp.max_acceleration:.3g} m/s^2 ({how}), PD kp {s.controller.kp:g} kv {s.controller.kv:g}, "
           f"{'ideal sensor' if s.sensor.ideal else f'sensor noise {s.sensor.noise:g} m, resolution {s.sensor.resolution:g} m'}")
+    if t.timing is not None:
+        print(f"   closed loop: slowest time constant {t.timing.time_constant:.3g} s; shortest stretch of constant acceleration "
+              f"{t.shortest_stretch:.3g} s; feedforward looks ahead {e_ff.lookahead:g} s (the input delay) plus half a period (hold)")
+    names = list(t.truth)
     rows = []
-    for name in t.least_squares.gains:
+    for name in names:
         true = t.truth.get(name)
         row = [name]
-        for m in (t.least_squares, t.phase):
-            g = m.gains.get(name)
+        for m in t.methods:
+            g = (m.gains or {}).get(name)
             row += [f"{g:.5g}" if g is not None else "-",
                     f"{100 * (g - true) / true:+.2f} %" if g is not None and true else "-"]
         row.append(f"{true:.5g}" if true is not None else "-")
         rows.append(row)
     print(_table(rows, ["gain", "least squares", "error", "phase procedure", "error", "true plant"]))
     print()
-    print(f"max tracking error (sensor): PD alone {t.error_before:.3g} m"
-          + (" (over-compensated)" if t.overcompensated_before else ""))
-    for m in (t.least_squares, t.phase):
-        err = t.error_after[m.name]
-        flag = " (OVER-COMPENSATED: the error opposes the acceleration)" if t.overcompensated_after[m.name] else ""
-        print(f"  {m.name:16s} {err:.3g} m, {t.error_before / err:.0f}x lower, after {m.runs} runs{flag}")
-    gains = t.least_squares.gains
-    section = tomli_w.dumps({"feedforward": {k: round(v, 6) for k, v in gains.items()}})
+    print(f"max tracking error (sensor): PD alone {t.error_before:.3g} m" + (" (over-compensated)" if t.overcompensated_before else ""))
+    for m in t.methods:
+        if m.failed:
+            print(f"  {m.name:16s} failed: {m.failed}")
+            continue
+        err = m.error_after
+        flag = " (OVER-COMPENSATED: the error opposes the acceleration)" if m.overcompensated_after else ""
+        ratio = f"{t.error_before / err:.0f}x lower" if err else "no error left"
+        print(f"  {m.name:16s} {err:.3g} m, {ratio}, after {m.runs} runs{flag}")
+    print("\nverdict:")
+    for m in t.methods:
+        if m.reliable:
+            print(f"  {m.name:16s} reliable")
+            continue
+        reasons = ([f"failed: {m.failed}"] if m.failed else []) + [p for p in m.problems if p != m.failed]
+        print(f"  {m.name:16s} unreliable: {reasons[0]}")
+        for r in reasons[1:]:
+            print(f"  {'':16s} and: {r}")
+        for a in m.advice:
+            print(f"  {'':16s} change: {a}")
+    chosen = t.chosen
+    if chosen is None:
+        first = next(m for m in t.methods)
+        reason = ([first.failed] if first.failed else []) + first.problems
+        change = first.advice[0] if first.advice else "see the verdicts above"
+        print(f"\nunreliable: {reason[0] if reason else 'no method gives gains to trust'}; {change}")
+        if args.write:
+            print(f"nothing written to {args.write}: there are no gains to trust")
+        return 1
+    gains = chosen.result
+    extra = {k: getattr(e_ff, k) for k in ("lookahead", "hold_compensation") if getattr(e_ff, k) != getattr(s.feedforward, k)}
+    print(f"\nreliable: the {chosen.name} gains" + (f" ({', '.join(chosen.undetermined)} not determined by this move: 0)" if chosen.undetermined else ""))
     if args.write:
         data = s.to_dict()
-        data["feedforward"] = {**data["feedforward"], "mode": "gains", **{k: round(v, 6) for k, v in gains.items()}}
+        data["feedforward"] = {**data["feedforward"], "mode": "gains", **{k: round(v, 6) for k, v in gains.items()}, **extra}
         data["name"] = Path(args.write).stem
-        data["description"] = f"{s.description} Feedforward tuned by ffbench tune (least squares).".strip()
-        data["expect"] = {}
+        after = runner.run(runner.from_dict(data, name=data["name"])).metrics.get("max_abs_error")
+        own = f"; on this scenario's move the max error is {after:.3g} m" if after is not None else ""
+        data["description"] = (f"Tuned from {s.name} by ffbench tune ({chosen.name}, {chosen.runs} runs): on the tuning move the max error fell "
+                               f"from {t.error_before:.3g} to {chosen.error_after:.3g} m ({t.error_before / chosen.error_after:.0f}x){own}."
+                               + (f" Not determined by the move (set to 0): {', '.join(chosen.undetermined)}." if chosen.undetermined else ""))
+        data.pop("expect", None)  # the source's bounds are for its own feedforward; bounds for this one are measured, not assumed
         write_atomic(Path(args.write), tomli_w.dumps(data))
-        print(f"\ntuned scenario: {args.write}")
+        print(f"tuned scenario: {args.write}")
     else:
-        print("\nthe least-squares gains, to paste into the scenario:\n" + section)
+        print(f"the {chosen.name} gains, to paste into the scenario:\n" + _tuning_section(gains, chosen.undetermined, extra))
     return 0
 
 
@@ -457,9 +504,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Exit codes: 0 done, 1 an [expect] bound failed, 2 bad input, 3 a sample failed to run, 130/143 Ctrl-C/SIGTERM."""
-    from importlib import import_module
-
-    sweep = import_module("ffbench.sweep")  # the module: `ffbench.sweep` may be the public function
+    from . import sweeps as sweep
 
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
@@ -677,7 +722,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"ffbench: error: {where}cannot write: {exc.strerror or exc}", file=sys.stderr)
         return 2
     except Exception as exc:  # last: a sweep's sample that could not run
-        if type(exc).__name__ != "SampleError" or type(exc).__module__ != "ffbench.sweep":
+        if type(exc).__name__ != "SampleError" or type(exc).__module__ != "ffbench.sweeps":
             raise
         print(f"ffbench: error: {exc}", file=sys.stderr)  # a sweep's sample could not run (not bad input)
         return 3

@@ -5,7 +5,6 @@ from __future__ import annotations
 import itertools
 import subprocess
 import sys
-from importlib import import_module
 
 import numpy as np
 import pytest
@@ -13,7 +12,7 @@ import pytest
 import ffbench
 from reference import SCENARIOS
 
-sweep = import_module("ffbench.sweep")  # the module (`ffbench.sweep` is also the API function)
+from ffbench import sweeps as sweep  # noqa: E402
 
 FAST = ["duration=2.0"]  # shortened runs: the sweep machinery, not the physics, is under test
 

@@ -18,7 +18,6 @@ import signal
 import subprocess
 import sys
 import time
-from importlib import import_module
 from typing import Iterator
 
 import numpy as np
@@ -29,7 +28,7 @@ import ffbench
 from ffbench.errors import InputError
 from reference import SCENARIOS
 
-sweep = import_module("ffbench.sweep")  # the module (`ffbench.sweep` is also the API function)
+from ffbench import sweeps as sweep  # noqa: E402
 
 PD = SCENARIOS / "notes-pd-order2.toml"
 FAST = ["--set", "duration=2", "--worst", "0", "--no-progress"]

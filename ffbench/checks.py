@@ -32,9 +32,7 @@ def check_sweep(s, workers: int | None = None) -> list[Check]:
     Every sample is validated before any runs (`sweep.plan`); a sample's bad input is an `InputError`
     naming it, any other failure a `sweep.SampleError` (one line).
     """
-    from importlib import import_module
-
-    sweep = import_module("ffbench.sweep")  # the module: `ffbench.sweep` may be the public function
+    from . import sweeps as sweep
 
     wanted = sweep.bounds(s)
     if not wanted:
