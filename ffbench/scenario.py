@@ -187,7 +187,7 @@ def _model_error(value: Any) -> str | None:
 
 @dataclass(frozen=True)
 class Feedforward:
-    """Feedforward: hand-set gains (mode "gains"), the plant inverse ("model") or its sampled inverse ("sampled")."""
+    """Feedforward: hand-set gains (mode "gains"), the plant inverse ("model"), its sampled inverse ("sampled") or your function ("function")."""
 
     mode: str = param("gains", str, doc='"gains": kfa a + kfv v + kfc sign(v) + kfj jerk + kfs snap; "model": the continuous plant inverse from the plant parameters; "sampled": the exact inverse of the ZOH-sampled loop, ZPETC for zeros it cannot invert; "function": your own function of the setpoint', check=_one_of("gains", "model", "sampled", "function"))
     kfa: float = param(0.0, float, "N s^2/m", "acceleration term (the mass)", _finite)
@@ -267,7 +267,7 @@ class Disturbance:
     phase: float = param(0.0, float, "rad", "sine and ripple: the phase", _finite)
     seed: int = param(0, int, doc="noise: its seed", check=_nonnegative)
     on: str = param("a", str, doc='the mass it acts on: "a" (the actuated one) or "b" (two_mass: the load)', check=_one_of("a", "b"))
-    measured: bool = param(False, bool, doc="measured: the feedforward subtracts it at the same tick (on B: its rigid-body share, the best a force on A can do without the spring's inverse)")
+    measured: bool = param(False, bool, doc="measured: the feedforward subtracts it at the same tick (on B it cancels the net force, and with feedback on A the spring's static deflection; B's transient remains)")
 
 
 @dataclass(frozen=True)
