@@ -272,6 +272,8 @@ def run(
                     reading.setpoint, reading.setpoint_velocity, reading.setpoint_acceleration = S_p[k], S_v[k], S_a[k]
                     reading.setpoint_jerk, reading.setpoint_snap = S_j[k], S_s[k]
                     reading.reference, reading.reference_velocity = r_in[k], RV[k]
+                    reading.force_feedforward = c_in[k]
+                    reading.force_applied = ctrl[act] if k else 0.0
                     if two:
                         if gains.measure_b:
                             reading.position_a, reading.velocity_a, reading.position_b, reading.velocity_b = qpos[qa], qvel[va_], xm, v

@@ -42,10 +42,15 @@ class Reading:
             (the setpoint, or for a load-side design the motor-side trajectory) [m, m/s].
         position_a, velocity_a, position_b, velocity_b: two_mass: the readings of both masses
             (the fed-back one through the sensor, the other as the joint has it); NaN for a sliding mass.
+        force_feedforward: the feedforward force that will be added to this tick's output [N]
+            (the scenario's `[feedforward]`, including measured disturbances).
+        force_applied: the force the actuator applied over the period that just ended [N]
+            (after the delay line and the force limit; 0 at tick 0): what an observer needs.
     """
 
     __slots__ = ("k", "t", "position", "velocity", "setpoint", "setpoint_velocity", "setpoint_acceleration", "setpoint_jerk",
-                 "setpoint_snap", "reference", "reference_velocity", "position_a", "velocity_a", "position_b", "velocity_b")
+                 "setpoint_snap", "reference", "reference_velocity", "position_a", "velocity_a", "position_b", "velocity_b",
+                 "force_feedforward", "force_applied")
 
     def __init__(self) -> None:
         for name in self.__slots__:

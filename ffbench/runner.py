@@ -108,6 +108,8 @@ def shaped(s: Scenario, plant: plant_mod.Plant, sp: setpoint_mod.Setpoint) -> tu
     if sh.kind == "none":
         return sp, None
     frequency, damping = sh.frequency, sh.damping
+    if (frequency is None or damping is None) and s.controller.law is not None:
+        raise InputError(s.source, "shaper.frequency", "with your own controller.law the closed loop's modes are not known to ffbench: give frequency and damping")
     if frequency is None or damping is None:
         mode = linear.least_damped_oscillatory(linear.closed_loop_modes(plant, s))
         if mode is None:

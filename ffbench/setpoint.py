@@ -240,10 +240,14 @@ def sequence(moves: list[Trajectory], start: float, source: str = "<dict>") -> P
 class Sampled:
     """A setpoint from samples (a CSV): a quintic interpolant, or the given derivatives.
 
-    Between the samples: ``scipy.interpolate.make_interp_spline`` of degree 5
-    (not-a-knot), whose derivatives up to snap are continuous up to the 4th;
-    for a smooth profile sampled every h its error is O(h^6) in position and
-    O(h^(6-n)) in the n-th derivative. Given derivative columns (velocity,
+    Between the samples: ``scipy.interpolate.make_interp_spline`` of degree 5,
+    whose derivatives up to snap are continuous up to the 4th; for a smooth
+    profile sampled every h its error is O(h^6) in position and O(h^(6-n))
+    in the n-th derivative. Where consecutive samples repeat a position (a
+    dwell) the setpoint rests exactly there, and each move between dwells
+    (or the file's ends, where the setpoint rests too) is its own spline,
+    clamped to start and stop at rest (zero velocity and acceleration), so a
+    dwell has no ringing of the interpolant. Given derivative columns (velocity,
     acceleration, jerk) are used instead: ``BPoly.from_derivatives`` matches
     position and every given derivative at every sample (a Hermite
     interpolant), so samples of an exact profile are reproduced exactly at
@@ -271,9 +275,45 @@ class Sampled:
         return Samples(t, *values)
 
 
+@dataclass(frozen=True)
+class _Moves:
+    """Quintic splines of the moves between dwells; the dwells themselves exactly at rest."""
+
+    t: np.ndarray
+    x: np.ndarray
+    splines: tuple  # (t_start, t_end, spline) of each move
+
+    def __call__(self, tc: np.ndarray, nu: int) -> np.ndarray:
+        i = np.clip(np.searchsorted(self.t, tc, side="right") - 1, 0, len(self.t) - 1)
+        out = self.x[i] if nu == 0 else np.zeros_like(tc)
+        for lo, hi, spline in self.splines:
+            inside = (tc >= lo) & (tc <= hi)
+            if np.any(inside):
+                out = np.where(inside, spline(np.where(inside, tc, lo), nu), out)
+        return out
+
+
+def _quintic_moves(t: np.ndarray, x: np.ndarray, source: str, key: str, path: Path) -> _Moves:
+    from scipy.interpolate import make_interp_spline
+
+    resting = x[1:] == x[:-1]  # interval i, between samples i and i + 1
+    splines, i, n = [], 0, len(t)
+    rest = [(1, 0.0), (2, 0.0)]
+    while i < n - 1:
+        if resting[i]:
+            i += 1
+            continue
+        j = i
+        while j < n - 1 and not resting[j]:
+            j += 1
+        splines.append((t[i], t[j], make_interp_spline(t[i : j + 1], x[i : j + 1], k=5, bc_type=(rest, rest))))
+        i = j
+    return _Moves(t, x, tuple(splines))
+
+
 def from_file(path: Path, source: str = "<dict>", key: str = "trajectory.path") -> Sampled:
     """The setpoint of a CSV file: columns t and position, optionally velocity, acceleration, jerk."""
-    from scipy.interpolate import BPoly, make_interp_spline
+    from scipy.interpolate import BPoly
 
     try:
         text = path.read_text(encoding="utf-8")
@@ -319,9 +359,7 @@ def from_file(path: Path, source: str = "<dict>", key: str = "trajectory.path") 
             raise InputError(source, key, f"{path}: {given[-1]} given without {', '.join(missing)}: give the derivatives in order")
         values = np.column_stack([col[order[i]] for i in range(n + 1)])
         return Sampled(t_samples=t, interpolant=BPoly.from_derivatives(t, values), end=float(t[-1]), given=values)
-    if len(t) < 6:
-        raise InputError(source, key, f"{path}: a quintic interpolant needs at least 6 samples (or give the derivative columns)")
-    return Sampled(t_samples=t, interpolant=make_interp_spline(t, col["position"], k=5), end=float(t[-1]), given=col["position"][:, None])
+    return Sampled(t_samples=t, interpolant=_quintic_moves(t, col["position"], source, key, path), end=float(t[-1]), given=col["position"][:, None])
 
 
 def build(scenario: Scenario) -> Setpoint:
