@@ -77,9 +77,13 @@ def modes(s: Scenario) -> Modes:
 
     s = _scenario(s, "modes")
     p = plant_mod.build(s)
-    cl = linear.closed_loop_modes(p, s)
+    try:
+        cl = linear.closed_loop_modes(p, s)
+        plant_poles = linear.plant_modes(p)
+    except linear.NotLinearisable as exc:
+        raise InputError(s.source, "plant", str(exc)) from None
     rho = max(abs(m.z) for m in cl)
-    return Modes(s, linear.plant_modes(p), cl, rho, rho <= 1 + 1e-9, linear.least_damped_oscillatory(cl))
+    return Modes(s, plant_poles, cl, rho, rho <= 1 + 1e-9, linear.least_damped_oscillatory(cl))
 
 
 def tune(s: Scenario, max_runs: int = 10):

@@ -17,9 +17,8 @@ class InputError(Exception):
     """
 
     def __init__(self, source: str, key: str, message: str) -> None:
-        self.source = str(source)
-        self.key = str(key)
-        self.message = " ".join(str(message).split()) if "\n" in str(message) else str(message)
+        # One line, whatever the parts hold: every line break and control whitespace becomes a space.
+        self.source, self.key, self.message = (" ".join(str(part).split()) for part in (source, key, message))
         super().__init__(": ".join(part for part in (self.source, self.key, self.message) if part))
 
     def __reduce__(self):

@@ -97,6 +97,77 @@ def write_atomic(path: Path | str, content: str | bytes) -> None:
                 fh.write(content)
 
 
+class Outputs:
+    """The outputs of one command, replaced together or not at all.
+
+    Each is written to a unique temporary file beside its target as soon as it
+    is ready (`write`, or `stage` for writers that want a file name);
+    `commit` renames them all into place at the end. Until then every existing
+    output is untouched, so a command that fails halfway (a full disk, a bad
+    path, Ctrl-C before the end) leaves all of them as they were. Used as a
+    context manager, it discards what it staged if the block raises.
+    """
+
+    def __init__(self) -> None:
+        self._staged: list[tuple[Path, Path]] = []
+
+    def stage(self, path: Path | str) -> Path:
+        """A temporary file beside `path` (keeping its suffix) that becomes `path` at `commit`."""
+        path = Path(path)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            if path.is_dir():
+                raise OSError(errno.EISDIR, "is a directory", str(path))
+            fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
+            os.close(fd)
+        except OSError as exc:
+            raise _user_error(exc, path) from None
+        tmp = Path(name)
+        _PENDING.add(tmp)
+        self._staged.append((tmp, path))
+        return tmp
+
+    def write(self, path: Path | str, content: str | bytes) -> None:
+        """Stage a text (or bytes) file."""
+        tmp = self.stage(path)
+        try:
+            if isinstance(content, bytes):
+                tmp.write_bytes(content)
+            else:
+                with open(tmp, "w", encoding="utf-8", newline="") as fh:
+                    fh.write(content)
+        except OSError as exc:
+            raise _user_error(exc, Path(path)) from None
+
+    def commit(self) -> None:
+        """Rename every staged file into place (same folder: no copy, no space needed)."""
+        mode = _umask_mode()
+        try:
+            for tmp, path in self._staged:
+                os.chmod(tmp, mode)
+            for tmp, path in self._staged:
+                os.replace(tmp, path)
+                _PENDING.discard(tmp)
+        except OSError as exc:
+            raise _user_error(exc, path) from None
+        finally:
+            self.discard()
+
+    def discard(self) -> None:
+        """Remove what was staged and not committed."""
+        for tmp, _ in self._staged:
+            _PENDING.discard(tmp)
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+        self._staged.clear()
+
+    def __enter__(self) -> "Outputs":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.discard()
+
+
 def cleanup() -> None:
     """Remove every temporary file still pending (for exit paths that cannot unwind)."""
     for tmp in list(_PENDING):

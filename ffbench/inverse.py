@@ -33,11 +33,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Mapping
 
 import numpy as np
 
 from .scenario import MODEL_PARAMETERS, Plant as PlantParams, Scenario
 from .setpoint import Samples, Setpoint
+
+
+class DesignError(ValueError):
+    """A model-based design that cannot be computed for the model's parameters (the message says why)."""
 
 
 @dataclass(frozen=True)
@@ -62,7 +67,7 @@ def model_parameters(true: PlantParams, error) -> dict[str, float]:
         value = getattr(true, name)
         if value is None:
             continue
-        e = error.get(name, 0.0) if isinstance(error, dict) else error
+        e = error.get(name, 0.0) if isinstance(error, Mapping) else error
         out[name] = value * (1.0 + e)
     return out
 
@@ -80,6 +85,10 @@ def _filter(num, den, t: np.ndarray, u: np.ndarray) -> np.ndarray:
     poles = np.roots(den) if len(den) > 1 else np.array([])
     fastest = max([abs(p) for p in poles] + [1e-9])
     h = min(t[1] - t[0] if len(t) > 1 else 1.0, 0.05 / fastest, 1e-3)
+    points = (t[-1] - t[0]) / h
+    if not points < 2e7:
+        raise DesignError(f"the continuous inverse filters on steps of {h:.3g} s for the model's fastest pole ({fastest:.3g} rad/s): "
+                          f"{points:.3g} points; use mode = \"sampled\" for a plant this stiff")
     fine = np.arange(t[0], t[-1] + h, h)
     _, y, _ = signal.lsim((num, den), np.interp(fine, t, u), fine)
     return np.interp(t, fine, y)

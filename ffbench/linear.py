@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from .plant import Plant
+from .plant import Plant, mujoco_warnings
 from .scenario import Scenario
 
 
@@ -96,6 +96,18 @@ def step_matrices(plant: Plant) -> tuple[np.ndarray, np.ndarray]:
     (which it does not support): there the step map itself is differenced
     centrally here, exact up to rounding for a linear plant.
     """
+    with mujoco_warnings() as messages:
+        A, B = _step_matrices(plant)
+    if messages or not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+        raise NotLinearisable("MuJoCo cannot linearise this plant (its step is not finite" + (f": {messages[0]})" if messages else ")"))
+    return A, B
+
+
+class NotLinearisable(ValueError):
+    """The plant's step map is not finite at rest (parameters far beyond what MuJoCo integrates)."""
+
+
+def _step_matrices(plant: Plant) -> tuple[np.ndarray, np.ndarray]:
     m = copy.copy(plant.model)
     m.dof_frictionloss[:] = 0.0
     m.opt.noslip_iterations = 0

@@ -28,7 +28,7 @@ from typing import Callable
 import mujoco
 import numpy as np
 
-from .plant import Plant
+from .plant import Plant, mujoco_warnings
 from .usercode import describe
 
 #: Every MuJoCo warning of a running simulation (state, control, constraint or contact overflow) ends the run as diverged.
@@ -210,6 +210,8 @@ def run(
     integral = 0.0
     ticks, diverged, reason, interrupted, failure = n, False, "", False, None
 
+    # MuJoCo's warnings (and streaming) are looked at every 256 ticks, or about every 2,560 physics steps if fewer.
+    mask = min(_WARNING_MASK, (1 << max(0, (2560 // nstep).bit_length() - 1)) - 1)
     ex = extras or Extras()
     law = ex.law
     extra = law is not None or ex.force_a is not None or ex.force_b is not None or bool(ex.ripples)
@@ -232,115 +234,111 @@ def run(
             RV = array("d", np.ascontiguousarray(ex.reference_velocity, dtype=float).tobytes())
     _data = _views(X, XM, V, Y, integral_out, U, nd, fl, FB, FD, FC)
     next_progress = perf_counter() + progress_every
-    messages: list[str] = []
     k = 0
-    previous_handler = mujoco.get_mju_user_warning()
     # MuJoCo's warnings come to us (they end the run), not to a MUJOCO_LOG.TXT in the user's folder.
-    mujoco.set_mju_user_warning(lambda text: messages.append(" ".join(str(text).split())))
-    try:
-        for k in range(n):
-            x = qpos[iq]
-            y = qpos[io]
-            # Comparisons with NaN are false, so a non-finite state lands here too
-            # (a non-finite velocity makes the position non-finite one step later).
-            if not (-lim < x < lim and -lim < y < lim):
-                ticks, diverged, reason = k, True, f"the position left +-{lim:g} m (physics.divergence_limit)"
-                break
-            xm = x + N[k]
-            if q:
-                xm = floor(xm / q + 0.5) * q
-            if diff:
-                v = (xm - previous) * rate if k else 0.0
-                previous = xm
-            else:
-                v = qvel[iv]
-            X[k] = x
-            XM[k] = xm
-            V[k] = v
-            Y[k] = y
-            integral += r_in[k] - xm
-            integral_out[k] = integral
-            if not extra:
-                U[k + nd] = c_in[k] - kp * xm - kv * v + kidt * integral
-            else:
-                t = k / rate
-                if law is None:
-                    u = c_in[k] - kp * xm - kv * v + kidt * integral
-                else:
-                    reading.k, reading.t = k, t
-                    reading.position, reading.velocity = xm, v
-                    reading.setpoint, reading.setpoint_velocity, reading.setpoint_acceleration = S_p[k], S_v[k], S_a[k]
-                    reading.setpoint_jerk, reading.setpoint_snap = S_j[k], S_s[k]
-                    reading.reference, reading.reference_velocity = r_in[k], RV[k]
-                    reading.force_feedforward = c_in[k]
-                    reading.force_applied = ctrl[act] if k else 0.0
-                    if two:
-                        if gains.measure_b:
-                            reading.position_a, reading.velocity_a, reading.position_b, reading.velocity_b = qpos[qa], qvel[va_], xm, v
-                        else:
-                            reading.position_a, reading.velocity_a, reading.position_b, reading.velocity_b = xm, v, qpos[qb], qvel[vb_]
-                    info._k = k
-                    try:
-                        fb = law(k, reading)
-                    except Exception as exc:  # the user's code: reported as theirs, with the tick
-                        ticks, failure = k, (describe(exc), exc)
-                        break
-                    if isinstance(fb, bool) or not isinstance(fb, (int, float)):
-                        try:
-                            fb = float(fb) if getattr(fb, "shape", None) == () else fb  # a numpy scalar
-                        except (TypeError, ValueError):
-                            pass
-                    if isinstance(fb, bool) or not isinstance(fb, (int, float)):
-                        ticks, failure = k, (f"returned {type(fb).__name__} {fb!r:.60}, not a number", None)
-                        break
-                    if not -MAX_FORCE < fb < MAX_FORCE:
-                        ticks, failure = k, (f"returned {fb!r}: not a finite force below {MAX_FORCE:g} N", None)
-                        break
-                    FB[k] = fb
-                    u = c_in[k] + fb
-                fa, fbd = DA[k], DB[k]
-                for amp, wn, ph, on_b, measured, start in ripples:
-                    if t >= start:
-                        f_r = amp * sin(wn * (qpos[qb] if on_b else qpos[qa]) + ph)
-                        if on_b:
-                            fbd += f_r
-                        else:
-                            fa += f_r
-                        if measured:  # the sensor's reading where it reads that mass, else the joint's
-                            seen = xm if (on_b == gains.measure_b) else (qpos[qb] if on_b else qpos[qa])
-                            comp = amp * sin(wn * seen + ph)
-                            FC[k] += comp
-                            u -= comp
-                U[k + nd] = u
-                if FD is not None:
-                    qfrc[dof_a] = fa
-                    if two:
-                        qfrc[dof_b] = fbd
-                    FD[k] = fa + fbd
-            f = U[k]
-            if f > fl:
-                f = fl
-            elif f < -fl:
-                f = -fl
-            if not -MAX_FORCE < f < MAX_FORCE:
-                ticks, diverged, reason = k, True, f"the force to apply is {f:g} N: non-finite or beyond MuJoCo's limit of {MAX_FORCE:g} N"
-                break
-            ctrl[act] = f
-            step(m, d, nstep)
-            if not k & _WARNING_MASK:
-                if any(w.number for w in warnings):
-                    ticks, diverged = k + 1, True
+    with mujoco_warnings() as messages:
+        try:
+            for k in range(n):
+                x = qpos[iq]
+                y = qpos[io]
+                # Comparisons with NaN are false, so a non-finite state lands here too
+                # (a non-finite velocity makes the position non-finite one step later).
+                if not (-lim < x < lim and -lim < y < lim):
+                    ticks, diverged, reason = k, True, f"the position left +-{lim:g} m (physics.divergence_limit)"
                     break
-                if progress is not None and perf_counter() >= next_progress:
-                    progress(_data(k + 1, False))
-                    next_progress = perf_counter() + progress_every
-        else:
-            if any(w.number for w in warnings):
-                diverged = True
-    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: stop here and keep what ran
-        ticks, interrupted = min(k, n), True
-    finally:
-        mujoco.set_mju_user_warning(previous_handler)
+                xm = x + N[k]
+                if q:
+                    xm = floor(xm / q + 0.5) * q
+                if diff:
+                    v = (xm - previous) * rate if k else 0.0
+                    previous = xm
+                else:
+                    v = qvel[iv]
+                X[k] = x
+                XM[k] = xm
+                V[k] = v
+                Y[k] = y
+                integral += r_in[k] - xm
+                integral_out[k] = integral
+                if not extra:
+                    U[k + nd] = c_in[k] - kp * xm - kv * v + kidt * integral
+                else:
+                    t = k / rate
+                    if law is None:
+                        u = c_in[k] - kp * xm - kv * v + kidt * integral
+                    else:
+                        reading.k, reading.t = k, t
+                        reading.position, reading.velocity = xm, v
+                        reading.setpoint, reading.setpoint_velocity, reading.setpoint_acceleration = S_p[k], S_v[k], S_a[k]
+                        reading.setpoint_jerk, reading.setpoint_snap = S_j[k], S_s[k]
+                        reading.reference, reading.reference_velocity = r_in[k], RV[k]
+                        reading.force_feedforward = c_in[k]
+                        reading.force_applied = ctrl[act] if k else 0.0
+                        if two:
+                            if gains.measure_b:
+                                reading.position_a, reading.velocity_a, reading.position_b, reading.velocity_b = qpos[qa], qvel[va_], xm, v
+                            else:
+                                reading.position_a, reading.velocity_a, reading.position_b, reading.velocity_b = xm, v, qpos[qb], qvel[vb_]
+                        info._k = k
+                        try:
+                            fb = law(k, reading)
+                        except Exception as exc:  # the user's code: reported as theirs, with the tick
+                            ticks, failure = k, (describe(exc), exc)
+                            break
+                        if isinstance(fb, bool) or not isinstance(fb, (int, float)):
+                            try:
+                                fb = float(fb) if getattr(fb, "shape", None) == () else fb  # a numpy scalar
+                            except (TypeError, ValueError):
+                                pass
+                        if isinstance(fb, bool) or not isinstance(fb, (int, float)):
+                            ticks, failure = k, (f"returned {type(fb).__name__} {fb!r:.60}, not a number", None)
+                            break
+                        if not -MAX_FORCE < fb < MAX_FORCE:
+                            ticks, failure = k, (f"returned {fb!r}: not a finite force below {MAX_FORCE:g} N", None)
+                            break
+                        FB[k] = fb
+                        u = c_in[k] + fb
+                    fa, fbd = DA[k], DB[k]
+                    for amp, wn, ph, on_b, measured, start in ripples:
+                        if t >= start:
+                            f_r = amp * sin(wn * (qpos[qb] if on_b else qpos[qa]) + ph)
+                            if on_b:
+                                fbd += f_r
+                            else:
+                                fa += f_r
+                            if measured:  # the sensor's reading where it reads that mass, else the joint's
+                                seen = xm if (on_b == gains.measure_b) else (qpos[qb] if on_b else qpos[qa])
+                                comp = amp * sin(wn * seen + ph)
+                                FC[k] += comp
+                                u -= comp
+                    U[k + nd] = u
+                    if FD is not None:
+                        qfrc[dof_a] = fa
+                        if two:
+                            qfrc[dof_b] = fbd
+                        FD[k] = fa + fbd
+                f = U[k]
+                if f > fl:
+                    f = fl
+                elif f < -fl:
+                    f = -fl
+                if not -MAX_FORCE < f < MAX_FORCE:
+                    ticks, diverged, reason = k, True, f"the force to apply is {f:g} N: non-finite or beyond MuJoCo's limit of {MAX_FORCE:g} N"
+                    break
+                ctrl[act] = f
+                step(m, d, nstep)
+                if not k & mask:
+                    if any(w.number for w in warnings):
+                        ticks, diverged = k + 1, True
+                        break
+                    if progress is not None and perf_counter() >= next_progress:
+                        progress(_data(k + 1, False))
+                        next_progress = perf_counter() + progress_every
+            else:
+                if any(w.number for w in warnings):
+                    diverged = True
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM: stop here and keep what ran
+            ticks, interrupted = min(k, n), True
     if diverged and not reason:
         reason = "MuJoCo: " + (messages[0] if messages else "a warning about the state")
     return _data(ticks, diverged, reason, interrupted, failure)

@@ -8,6 +8,7 @@ A model is recognised by its element names (see models/README.md):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,6 +69,18 @@ def _find(items, name: str):
         if item.name == name:
             return item
     return None
+
+
+@contextlib.contextmanager
+def mujoco_warnings():
+    """MuJoCo's warnings, collected (a list of one-line texts) instead of printed and written to MUJOCO_LOG.TXT."""
+    messages: list[str] = []
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda text: messages.append(" ".join(str(text).split())))
+    try:
+        yield messages
+    finally:
+        mujoco.set_mju_user_warning(previous)
 
 
 def _check_actuator(model: mujoco.MjModel, i: int, path: Path, src: str) -> None:

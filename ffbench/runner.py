@@ -298,12 +298,12 @@ def _controller_of(s: Scenario, controller: Any) -> Any:
         else:
             controller = target
     if not callable(controller):
-        raise TypeError(f"a controller is called as law(k, reading) -> force: {type(controller).__name__} is not callable (see ffbench.protocols.Controller)")
+        raise TypeError(f"controller: expected a callable law(k, reading) -> force (see ffbench.protocols.Controller), got {type(controller).__name__}")
     return controller
 
 
 def prepare(s: Scenario, learned: np.ndarray | None = None, controller: Any = None, feedforward: Callable | None = None,
-            setpoint: Any = None) -> Prepared:
+            setpoint: Any = None, on_chunk: Any = None) -> Prepared:
     """Compile the plant and plan the run (see `Prepared`); raises `InputError` for what cannot run.
 
     `controller`, `feedforward` and `setpoint` are the user's own (see
@@ -314,22 +314,55 @@ def prepare(s: Scenario, learned: np.ndarray | None = None, controller: Any = No
     if not isinstance(s, Scenario):
         raise TypeError(f"expected an ffbench Scenario (ffbench.load(path) or ffbench.from_dict(data) makes one), got {type(s).__name__}")
     if learned is not None:
-        learned = np.asarray(learned, dtype=float)
+        raw = np.asarray(learned) if not isinstance(learned, str) else np.asarray([learned])
+        if raw.dtype.kind not in "iuf":
+            raise InputError(s.source, "learned", f"expected {s.n_ticks} forces as numbers, got an array of {raw.dtype}")
+        with np.errstate(over="ignore"):
+            try:
+                learned = raw.astype(float)
+            except OverflowError:
+                learned = np.full(raw.shape, np.inf)
         if learned.shape != (s.n_ticks,) or not np.all(np.isfinite(learned)):
             raise InputError(s.source, "learned", f"expected {s.n_ticks} finite forces (one per control tick), got an array of shape {learned.shape}"
                              + ("" if learned.shape != (s.n_ticks,) else " with non-finite values"))
     if setpoint is not None and not (hasattr(setpoint, "sample") and hasattr(setpoint, "end")):
-        raise TypeError(f"a setpoint has .end [s] and .sample(t) -> Samples (see ffbench.setpoint.Setpoint), got {type(setpoint).__name__}")
+        raise TypeError(f"setpoint: expected an object with .end [s] and .sample(t) -> Samples (see ffbench.setpoint.Setpoint), got {type(setpoint).__name__}")
     if feedforward is not None and not callable(feedforward):
-        raise TypeError(f"a feedforward function is called as fn(setpoint, plant, **params): {type(feedforward).__name__} is not callable")
+        raise TypeError(f"feedforward: expected a callable fn(setpoint, plant, **params) -> forces, got {type(feedforward).__name__}")
     plant = plant_mod.build(s)
+    if on_chunk is not None and not callable(on_chunk):
+        raise TypeError(f"on_chunk: expected a callable, called with each new stretch of the trace, got {type(on_chunk).__name__}")
     if feedforward is None and s.feedforward.mode == "function":
         feedforward = load_object(s.feedforward.function, s.source, "feedforward.function")
         if not callable(feedforward):
             raise InputError(s.source, "feedforward.function", f"{s.feedforward.function} is not callable")
     law = _controller_of(s, controller)
-    ready = Prepared(s, plant, _plan(s, plant, learned, feedforward, setpoint), _design_notes(s, plant))
+    ready = Prepared(s, plant, _safe_plan(s, plant, learned, feedforward, setpoint), _design_notes(s, plant))
     return dataclasses.replace(ready, law=law) if law is not None else ready
+
+
+def _safe_plan(s: Scenario, plant: plant_mod.Plant, *args) -> _Plan:
+    """The plan, or one line saying what could not be computed: non-finite setpoints or designs are bad input, not runs."""
+    from .usercode import UserCodeError
+
+    try:
+        with np.errstate(all="ignore"):
+            plan = _plan(s, plant, *args)
+    except linear.NotLinearisable as exc:
+        raise InputError(s.source, "plant", f"{exc}: the shaper's default mode and model-based designs need it") from None
+    except inverse.DesignError as exc:
+        raise InputError(s.source, "feedforward.mode", str(exc)) from None
+    except (np.linalg.LinAlgError, OverflowError, ZeroDivisionError) as exc:
+        raise InputError(s.source, "feedforward" if s.feedforward.mode != "gains" else "plant",
+                         f"the design cannot be computed for these parameters ({type(exc).__name__}: {' '.join(str(exc).split())})") from None
+    except UserCodeError:
+        raise
+    for key, values in (("trajectory", plan.ref.position), ("trajectory", plan.ref.velocity), ("trajectory", plan.ref.acceleration),
+                        ("feedforward", plan.ff), ("feedforward", plan.reference)):
+        bad = np.flatnonzero(~np.isfinite(values))
+        if len(bad):
+            raise InputError(s.source, key, f"not finite at t = {plan.t[bad[0]]:g} s: the values are beyond what a double holds")
+    return plan
 
 
 def _extras(ready: Prepared) -> tuple[loop.Extras | None, Any]:
@@ -377,10 +410,12 @@ def run(s: Scenario | Prepared, on_chunk: OnChunk | None = None, learned: np.nda
     from .usercode import UserCodeError
 
     custom = learned is not None or controller is not None or feedforward is not None or setpoint is not None
+    if on_chunk is not None and not callable(on_chunk):
+        raise TypeError(f"on_chunk: expected a callable, called with each new stretch of the trace, got {type(on_chunk).__name__}")
     if isinstance(s, Prepared) and not custom:
         ready = s
     else:
-        ready = prepare(s.scenario if isinstance(s, Prepared) else s, learned, controller, feedforward, setpoint)
+        ready = prepare(s.scenario if isinstance(s, Prepared) else s, learned, controller, feedforward, setpoint, on_chunk)
     s, plant, plan = ready.scenario, ready.plant, ready.plan
     c = s.controller
     extras, info = _extras(ready)
@@ -394,7 +429,8 @@ def run(s: Scenario | Prepared, on_chunk: OnChunk | None = None, learned: np.nda
             on_chunk(Trace(_columns(s, plant.two_mass, plan, data, sent, data.ticks, sig), rate=c.rate, diverged_at=diverged_at))
             sent = data.ticks
 
-    open_loop = plan.ff if ready.law is not None else c.kp * plan.reference + c.kv * plan.reference_velocity + plan.ff
+    with np.errstate(over="ignore", invalid="ignore"):  # a force that overflows is a divergence the loop reports
+        open_loop = plan.ff if ready.law is not None else c.kp * plan.reference + c.kv * plan.reference_velocity + plan.ff
     noise = None
     if s.sensor.noise:
         noise = np.random.default_rng(s.sensor.seed).normal(0.0, s.sensor.noise, s.n_ticks)

@@ -18,6 +18,7 @@ import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any, Callable, Mapping, Sequence
 
 from .errors import InputError
@@ -111,10 +112,10 @@ _MOVE_KEYS = ("distance", "order", "max_velocity", "max_acceleration", "max_jerk
 
 
 def _moves(value: Any) -> str | None:
-    if not isinstance(value, list) or not value:
+    if not isinstance(value, (list, tuple)) or not value:
         return "expected a non-empty list of moves, [[trajectory.moves]] tables"
     for i, move in enumerate(value):
-        if not isinstance(move, dict):
+        if not isinstance(move, Mapping):
             return f"move {i + 1}: expected a table, got {type(move).__name__}"
         if "distance" not in move:
             return f"move {i + 1}: needs a distance"
@@ -175,7 +176,7 @@ MODEL_PARAMETERS = ("mass", "viscous", "coulomb", "mass_a", "mass_b", "stiffness
 
 
 def _model_error(value: Any) -> str | None:
-    if isinstance(value, dict):
+    if isinstance(value, Mapping):
         for key, v in value.items():
             if key not in MODEL_PARAMETERS:
                 return f"unknown plant parameter {key!r}{_suggest(key, MODEL_PARAMETERS)}; one of {', '.join(MODEL_PARAMETERS)}"
@@ -236,7 +237,7 @@ class Sensor:
 
 
 def _sweep_table(value: Any) -> str | None:
-    if not isinstance(value, dict):
+    if not isinstance(value, Mapping):
         return "expected a table"
     known = [k for k in schema_keys() if not k.startswith("sweep.")]
     for key in value:
@@ -325,9 +326,12 @@ class Scenario:
     @property
     def steps_per_tick(self) -> int:
         """Physics steps per control period."""
+        ratio = 1.0 / (self.controller.rate * (MAX_AUTO_TIMESTEP if self.physics.timestep is None else self.physics.timestep))
+        if not ratio <= 1e15:  # absurd (or infinite): the consistency check refuses it with the limit
+            return 10**15
         if self.physics.timestep is None:
-            return max(1, math.ceil(1.0 / (self.controller.rate * MAX_AUTO_TIMESTEP) - 1e-9))
-        return round(1.0 / (self.controller.rate * self.physics.timestep))
+            return max(1, math.ceil(ratio - 1e-9))
+        return round(ratio)
 
     @property
     def timestep(self) -> float:
@@ -350,7 +354,7 @@ class Scenario:
         """The resolved scenario as plain data (the TOML layout); unset optional keys are left out."""
         out: dict[str, Any] = {"name": self.name, "description": self.description, "duration": self.duration}
         for section in SECTIONS:
-            values = {f.name: getattr(getattr(self, section), f.name) for f in dataclasses.fields(SECTIONS[section])}
+            values = {f.name: thaw(getattr(getattr(self, section), f.name)) for f in dataclasses.fields(SECTIONS[section])}
             out[section] = {k: v for k, v in values.items() if v is not None}
         if self.disturbance:
             out["disturbance"] = [dataclasses.asdict(d) for d in self.disturbance]
@@ -425,11 +429,16 @@ def _suggest(name: str, candidates: Sequence[str]) -> str:
 
 def _coerce(source: str, key: str, value: Any, f: dataclasses.Field) -> Any:
     kind = f.metadata["kind"]
-    if f.name == "model_error" and isinstance(value, dict):
+    if f.name == "model_error" and isinstance(value, Mapping):
         ok = True
-        value = {k: float(v) if isinstance(v, int) and not isinstance(v, bool) else v for k, v in value.items()}
+        try:
+            value = {k: float(v) if isinstance(v, int) and not isinstance(v, bool) else v for k, v in value.items()}
+        except OverflowError:
+            raise InputError(source, key, "a value too large for a floating-point number") from None
     elif kind is dict:
-        ok = isinstance(value, dict)
+        ok = isinstance(value, Mapping)
+    elif kind is list:
+        ok = isinstance(value, (list, tuple))
     elif kind is float:
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
         if ok:
@@ -463,10 +472,14 @@ def parse_override(text: str) -> tuple[str, Any]:
     if not sep or not key:
         raise InputError("--set", text, "expected KEY=VALUE, e.g. controller.kp=200")
     try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        doc = tomllib.loads(f"v = {raw.strip()}")
     except tomllib.TOMLDecodeError:
-        value = raw.strip()
-    return key, value
+        return key, raw.strip()
+    except ValueError as exc:  # e.g. an integer of more digits than Python converts
+        raise InputError("--set", key, f"cannot read the value: {exc}") from None
+    if list(doc) != ["v"]:
+        raise InputError("--set", key, f"expected one TOML value, got {raw.strip()!r:.60}")
+    return key, doc["v"]
 
 
 def apply_overrides(raw: dict[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
@@ -510,14 +523,23 @@ def _build_expect(source: str, raw: Any) -> dict[str, float]:
         if key not in METRIC_NAMES and key not in SWEEP_METRIC_NAMES:
             raise InputError(source, f"expect.{key}", "unknown metric" + _suggest(key, METRIC_NAMES + SWEEP_METRIC_NAMES))
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
-            raise InputError(source, f"expect.{key}", f"expected a bound >= 0, got {value!r}")
-        out[key] = float(value)
+            raise InputError(source, f"expect.{key}", f"expected a bound >= 0, got {_show(value)}")
+        try:
+            out[key] = float(value)
+        except OverflowError:
+            raise InputError(source, f"expect.{key}", f"{_show(value)} is too large for a floating-point number") from None
     return out
 
 
 def _check_consistency(s: Scenario) -> None:
     """Cross-key rules: whole physics steps per tick, whole delay ticks, a move that fits."""
     src = s.source
+    if s.steps_per_tick > MAX_STEPS_PER_TICK:
+        raise InputError(src, "physics.timestep" if s.physics.timestep is not None else "controller.rate",
+                         f"{s.steps_per_tick:.3g} physics steps of {s.timestep:.3g} s per control period of {1 / s.controller.rate:.3g} s: "
+                         f"more than {MAX_STEPS_PER_TICK:,} is not sensible (raise physics.timestep or the control rate)")
+    if s.controller.delay > s.duration:
+        raise InputError(src, "controller.delay", f"{s.controller.delay:g} s is longer than the run ({s.duration:g} s): no delayed force would ever act")
     ratio = 1.0 / (s.controller.rate * s.timestep)
     if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6 * ratio:
         raise InputError(
@@ -535,12 +557,6 @@ def _check_consistency(s: Scenario) -> None:
         )
     if s.duration * s.controller.rate < 1:
         raise InputError(src, "duration", f"{s.duration:g} s is shorter than one control period")
-    if s.steps_per_tick > MAX_STEPS_PER_TICK:
-        raise InputError(src, "physics.timestep" if s.physics.timestep is not None else "controller.rate",
-                         f"{s.steps_per_tick:.3g} physics steps of {s.timestep:.3g} s per control period of {1 / s.controller.rate:.3g} s: "
-                         f"more than {MAX_STEPS_PER_TICK:,} is not sensible (raise physics.timestep or the control rate)")
-    if s.controller.delay > s.duration:
-        raise InputError(src, "controller.delay", f"{s.controller.delay:g} s is longer than the run ({s.duration:g} s): no delayed force would ever act")
     need = (s.duration * s.controller.rate + s.controller.delay * s.controller.rate) * BYTES_PER_TICK
     available = _available_memory()
     if need > 0.5 * available:
@@ -590,6 +606,24 @@ def move_trajectories(s: Scenario) -> list[Trajectory]:
     return out
 
 
+def _freeze(value: Any) -> Any:
+    """Tables and lists inside a validated scenario, made read-only (a frozen scenario stays valid)."""
+    if isinstance(value, Mapping):
+        return MappingProxyType({k: _freeze(v) for k, v in value.items()})
+    if isinstance(value, (list, tuple)):
+        return tuple(_freeze(v) for v in value)
+    return value
+
+
+def thaw(value: Any) -> Any:
+    """Plain data (dicts and lists) from a scenario's read-only tables."""
+    if isinstance(value, Mapping):
+        return {k: thaw(v) for k, v in value.items()}
+    if isinstance(value, tuple):
+        return [thaw(v) for v in value]
+    return value
+
+
 def _available_memory() -> float:
     """Bytes of memory available now (MemAvailable), or the machine's total where that is not known."""
     try:
@@ -637,13 +671,16 @@ def _validate(s: Scenario) -> None:
         raise InputError(src, "description", f"expected a string, got {type(s.description).__name__}")
     d = s.duration
     if isinstance(d, bool) or not isinstance(d, (int, float)) or not (0 < d < math.inf):
-        raise InputError(src, "duration", f"expected a finite number of seconds > 0, got {d!r}")
-    object.__setattr__(s, "duration", float(d))
+        raise InputError(src, "duration", f"expected a finite number of seconds > 0, got {_show(d)}")
+    try:
+        object.__setattr__(s, "duration", float(d))
+    except OverflowError:
+        raise InputError(src, "duration", f"{_show(d)} is too large for a floating-point number") from None
     for section, cls in SECTIONS.items():
         value = getattr(s, section)
         if not isinstance(value, cls):
             raise InputError(src, section, f"expected an ffbench.scenario.{cls.__name__}, got {type(value).__name__}")
-        coerced = {f.name: _coerce(src, f"{section}.{f.name}", getattr(value, f.name), f)
+        coerced = {f.name: _freeze(_coerce(src, f"{section}.{f.name}", getattr(value, f.name), f))
                    for f in dataclasses.fields(cls) if not (f.metadata["optional"] and getattr(value, f.name) is None)}
         object.__setattr__(s, section, dataclasses.replace(value, **coerced))
     if not isinstance(s.disturbance, (tuple, list)) or not all(isinstance(d, Disturbance) for d in s.disturbance):
@@ -653,7 +690,7 @@ def _validate(s: Scenario) -> None:
         for i, d in enumerate(s.disturbance)))
     if not isinstance(s.expect, Mapping):
         raise InputError(src, "expect", f"expected a table of bounds, got {type(s.expect).__name__}")
-    object.__setattr__(s, "expect", _build_expect(src, dict(s.expect)))
+    object.__setattr__(s, "expect", _freeze(_build_expect(src, dict(s.expect))))
     _check_consistency(s)
 
 
@@ -663,6 +700,8 @@ def from_dict(raw: Mapping[str, Any], source: str = "<dict>", default_name: str 
     Raises:
         InputError: naming the source, the key and what is wrong.
     """
+    if not isinstance(raw, Mapping):
+        raise InputError(source, "", f"expected a table of scenario keys, got {type(raw).__name__}")
     allowed = list(TOP_LEVEL) + list(SECTIONS) + list(LISTS) + ["expect"]
     for key in raw:
         if key not in allowed:
@@ -673,7 +712,11 @@ def from_dict(raw: Mapping[str, Any], source: str = "<dict>", default_name: str 
         raise InputError(source, "duration", "missing required key (simulated time in seconds)")
     duration = raw["duration"]
     if isinstance(duration, bool) or not isinstance(duration, (int, float)) or not (0 < duration < math.inf):
-        raise InputError(source, "duration", f"expected a finite number of seconds > 0, got {duration!r}")
+        raise InputError(source, "duration", f"expected a finite number of seconds > 0, got {_show(duration)}")
+    try:
+        duration = float(duration)
+    except OverflowError:
+        raise InputError(source, "duration", f"{_show(duration)} is too large for a floating-point number") from None
     for key in ("name", "description"):
         if key in raw and not isinstance(raw[key], str):
             raise InputError(source, key, f"expected a string, got {type(raw[key]).__name__}")
@@ -708,6 +751,8 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(str(path), "", f"invalid TOML: {exc}") from None
+    except ValueError as exc:  # e.g. an integer of more digits than Python converts
+        raise InputError(str(path), "", f"cannot read: {exc}") from None
 
 
 def load(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:

@@ -263,7 +263,7 @@ def test_a_setpoint_object_from_python():
     A, B = sliding_mass(1.0, 0.0)
     X = sampled_loop(A, B, 1000.0, ramp.position, ramp.velocity, np.zeros(len(t)), 40.0, 8.0)
     np.testing.assert_allclose(res.trace["position"], X[:, 0], atol=1e-12, err_msg="the user's setpoint drives the loop")
-    with pytest.raises(TypeError, match="a setpoint has .end"):
+    with pytest.raises(TypeError, match="setpoint: expected an object with .end"):
         ffbench.run(ffbench.from_dict({"duration": 1.0}), setpoint=object())
 
 
