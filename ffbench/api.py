@@ -16,7 +16,6 @@ Nothing here prints; the CLI (`ffbench.cli`) is a layer that formats these.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from importlib import import_module
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -87,13 +86,17 @@ def modes(s: Scenario) -> Modes:
 
 
 def tune(s: Scenario, max_runs: int = 10):
-    """The course notes' tuning experiment on the scenario's loop: `ffbench.tune.Tuning` (gains, scores, verdict)."""
-    return import_module("ffbench.tune").tune(_scenario(s, "tune"), max_runs=max_runs)
+    """The course notes' tuning experiment on the scenario's loop: `ffbench.tuning.Tuning` (gains, scores, verdict)."""
+    from . import tuning
+
+    return tuning.tune(_scenario(s, "tune"), max_runs=max_runs)
 
 
 def learn(s: Scenario, trials: int = 10, **options: Any):
-    """Iterative learning control on the scenario's move: `ffbench.learn.Learning` (options as `ffbench.learn.learn`)."""
-    return import_module("ffbench.learn").learn(_scenario(s, "learn"), trials=trials, **options)
+    """Iterative learning control on the scenario's move: `ffbench.learning.Learning` (options as `ffbench.learning.learn`)."""
+    from . import learning
+
+    return learning.learn(_scenario(s, "learn"), trials=trials, **options)
 
 
 @dataclass(frozen=True)

@@ -14,11 +14,14 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
-from . import __version__, resources
+from . import __version__, files, resources
 from .errors import InputError
 from .usercode import UserCodeError
+
+if TYPE_CHECKING:
+    from .checks import Check
 from .files import check_writable, json_safe, write_atomic
 from .metrics import METRICS
 from .scenario import Scenario, read_toml
@@ -88,10 +91,13 @@ def summary(result: runner.Result) -> str:
         verdict = "" if bound is None else ("pass" if value <= bound else "FAIL")
         rows.append([name, _fmt(value), METRICS[name][0], _fmt(bound) if bound is not None else "", verdict])
     lines = [head, info, _table(rows, ["metric", "value", "unit", "bound", ""])]
-    from .tune import overcompensated
+    if result.metrics.get("max_abs_force_feedforward") and len(result.trace):
+        from .tuning import overcompensation
 
-    if result.metrics.get("max_abs_force_feedforward") and len(result.trace) and overcompensated(result.trace):
-        lines.append("   note: over-compensated feedforward: while accelerating, the error has the opposite sign to the acceleration")
+        oc = overcompensation(result.trace, s)
+        if oc.flagged:
+            lines.append("   note: over-compensated feedforward: while accelerating, the settled error opposes the acceleration "
+                         f"({oc.excess:.0%} of m a / kp: the feedforward exceeds what the mass needs)")
     return "\n".join(lines)
 
 
@@ -224,11 +230,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.converge:
         fine = [s.replace(physics=dataclasses.replace(s.physics, timestep=s.timestep / 10)) for s in scenarios]
 
+    # Every output is staged beside its target and all are renamed into place together at the end:
+    # a run that fails halfway (a full disk, Ctrl-C before the end) leaves every existing output as it was.
+    outputs = files.Outputs()
     recorder = None
     if rrd is not None or args.spawn or args.connect or args.serve:
         from .recording import Recorder  # rerun is imported only by the writer process
 
-        recorder = Recorder(scenarios, path=rrd, spawn=args.spawn, connect=args.connect, serve=args.serve,
+        recorder = Recorder(scenarios, path=outputs.stage(rrd) if rrd is not None else None, spawn=args.spawn, connect=args.connect, serve=args.serve,
                             grpc_port=args.grpc_port, web_port=args.web_port, writer=writer)
         if recorder.web_url:
             print(f"web viewer: {recorder.web_url}", flush=True)
@@ -263,14 +272,46 @@ def cmd_run(args: argparse.Namespace) -> int:
                 print(_convergence_table(convergence[s.name], s))
             print()
             if s.name in trace_paths:
-                write_atomic(trace_paths[s.name], result.trace.to_csv())
-                print(f"trace: {trace_paths[s.name]}")
+                outputs.write(trace_paths[s.name], result.trace.to_csv())
             if interrupted:
                 break
     except BaseException:
         if recorder:
             recorder.close(complete=False)
+        outputs.discard()
         raise
+    try:
+        _stage_run_outputs(args, outputs, results, failed, notes, convergence)
+        if recorder:
+            recorder.close()
+        outputs.commit()
+    except BaseException:
+        if recorder:
+            recorder.close(complete=False)
+        outputs.discard()
+        raise
+    for name in trace_paths:
+        if any(r.name == name for r in results):
+            print(f"trace: {trace_paths[name]}")
+    if args.json:
+        print(f"metrics: {args.json}")
+    if args.plot:
+        print(f"plot: {args.plot}")
+    if recorder:
+        if rrd is not None:
+            print(f"recording: {rrd}   (open it with: rerun {rrd})")
+        if args.serve:
+            _wait_for_interrupt(recorder.web_url)
+            recorder.shutdown()
+    if failed is not None:
+        raise failed
+    if interrupted:
+        return 143 if _TERMINATED else 130
+    return 0
+
+
+def _stage_run_outputs(args, outputs, results, failed, notes, convergence) -> None:
+    """The metrics JSON and the figure of `run`, staged (renamed into place with the others)."""
     if args.json:
         payload = []
         for r in results:
@@ -282,25 +323,11 @@ def cmd_run(args: argparse.Namespace) -> int:
             if args.converge:
                 data["convergence"] = json_safe(convergence.get(r.name))
             payload.append(data)
-        write_atomic(Path(args.json), json.dumps(payload[0] if len(payload) == 1 else payload, indent=2) + "\n")
-        print(f"metrics: {args.json}")
+        outputs.write(Path(args.json), json.dumps(payload[0] if len(payload) == 1 else payload, indent=2) + "\n")
     if args.plot:
         from . import plots
 
-        plots.save(results, Path(args.plot))
-        print(f"plot: {args.plot}")
-    if recorder:
-        recorder.close()
-        if rrd is not None:
-            print(f"recording: {rrd}   (open it with: rerun {rrd})")
-        if args.serve:
-            _wait_for_interrupt(recorder.web_url)
-            recorder.shutdown()
-    if failed is not None:
-        raise failed
-    if interrupted:
-        return 143 if _TERMINATED else 130
-    return 0
+        plots.save(results, outputs.stage(Path(args.plot)))
 
 
 def check_table(rows: Sequence["Check"]) -> str:
@@ -335,8 +362,11 @@ def cmd_modes(args: argparse.Namespace) -> int:
     s = runner.load(path, args.set)
     plant = plant_mod.build(s)
     c = s.controller
-    pm = linear.plant_modes(plant)
-    cl = linear.closed_loop_modes(plant, s)
+    try:
+        pm = linear.plant_modes(plant)
+        cl = linear.closed_loop_modes(plant, s)
+    except linear.NotLinearisable as exc:
+        raise InputError(s.source, "plant", str(exc)) from None
     rho = max(abs(m.z) for m in cl)
     stable = rho <= 1 + 1e-9
     least = linear.least_damped_oscillatory(cl)
@@ -353,6 +383,9 @@ def cmd_modes(args: argparse.Namespace) -> int:
     def f_and_damping(m: linear.Mode) -> list[str]:
         return ["-", "-"] if m.real else [f"{m.frequency:.4g}", f"{m.damping:.4g}"]
 
+    if s.controller.law is not None:
+        print(f"note: controller.law ({s.controller.law}) is your own law: the closed loop below is the built-in "
+              f"[controller] gains' (kp {s.controller.kp:g}, kv {s.controller.kv:g}, ki {s.controller.ki:g}), not your law's", file=sys.stderr)
     print(f"== {s.name}: plant {s.plant.model}, friction removed (MuJoCo's linearisation of one physics step)")
     rows = [[kind(m), *f_and_damping(m), f"{m.s.real:.4g} {m.s.imag:+.4g}j"] for m in pm]
     print(_table(rows, ["mode", "f [Hz]", "damping", "pole s [1/s]"]))
@@ -384,11 +417,9 @@ def _tuning_section(gains: dict[str, float], undetermined: list[str], extra: dic
 
 def cmd_tune(args: argparse.Namespace) -> int:
     """Exit codes: 0 reliable gains, 1 no reliable gains (nothing to paste, nothing written), 2 bad input."""
-    import importlib
-
     import tomli_w
 
-    tune_mod = importlib.import_module("ffbench.tune")
+    from . import tuning as tune_mod
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
     if args.runs < 1:
@@ -417,7 +448,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
         rows.append(row)
     print(_table(rows, ["gain", "least squares", "error", "phase procedure", "error", "true plant"]))
     print()
-    print(f"max tracking error (sensor): PD alone {t.error_before:.3g} m" + (" (over-compensated)" if t.overcompensated_before else ""))
+    print(f"max tracking error (sensor): PD alone {t.error_before:.3g} m" + (" (over-compensated)" if t.overcompensated_before else "")
+          if math.isfinite(t.error_before) else "max tracking error (sensor): not run")
     for m in t.methods:
         if m.failed:
             print(f"  {m.name:16s} failed: {m.failed}")
@@ -453,7 +485,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
         data = s.to_dict()
         data["feedforward"] = {**data["feedforward"], "mode": "gains", **{k: round(v, 6) for k, v in gains.items()}, **extra}
         data["name"] = Path(args.write).stem
-        after = runner.run(runner.from_dict(data, name=data["name"])).metrics.get("max_abs_error")
+        from .scenario import from_dict
+
+        after = runner.run(from_dict(data, source=s.source, default_name=data["name"])).metrics.get("max_abs_error")
         own = f"; on this scenario's move the max error is {after:.3g} m" if after is not None else ""
         data["description"] = (f"Tuned from {s.name} by ffbench tune ({chosen.name}, {chosen.runs} runs): on the tuning move the max error fell "
                                f"from {t.error_before:.3g} to {chosen.error_after:.3g} m ({t.error_before / chosen.error_after:.0f}x){own}."
@@ -467,40 +501,58 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
 
 def cmd_learn(args: argparse.Namespace) -> int:
+    """Exit codes: 0 converged or stopped, 1 diverged, 2 bad input."""
     import tomli_w
 
-    from . import learn as learn_mod
-
+    from . import learning as learn_mod
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
-    if args.trials < 1:
-        raise InputError("--trials", str(args.trials), "must be at least 1")
-    if args.lead is not None and args.lead < 0:
-        raise InputError("--lead", str(args.lead), "must be >= 0 samples")
+    if args.plot and Path(args.plot).suffix.lower() != ".png":
+        raise InputError("--plot", args.plot, "the figure is written as PNG: give a path ending in .png")
+    if args.write and Path(args.write).suffix != ".toml":
+        raise InputError("--write", args.write, "the scenario is TOML: give a path ending in .toml")
     result = learn_mod.learn(s, trials=args.trials, gain=args.gain, lead=args.lead, cutoff=args.cutoff, model_error=args.model_error)
     how = f"gain {args.gain:g}, lead {args.lead} samples" if args.lead is not None else f"model-based L (model error {args.model_error:g}), gain {args.gain:g}"
-    print(f"== learning {s.name}: {how}, Q cut-off {args.cutoff or s.controller.rate / 20:g} Hz")
+    print(f"== learning {s.name}: {how}, Q cut-off {result.settings['cutoff']:g} Hz")
     first = result.trials[0].max_abs_error
-    rows = [[str(t.index), f"{t.rms_error:.4g}", f"{t.max_abs_error:.4g}", f"{first / t.max_abs_error:.1f}x" if t.max_abs_error else "-"] for t in result.trials]
+    rows = [[str(t.index) + (" (best)" if t.index == result.best else ""), f"{t.rms_error:.4g}", f"{t.max_abs_error:.4g}",
+             f"{first / t.max_abs_error:.1f}x" if t.max_abs_error and math.isfinite(t.max_abs_error) else "-"] for t in result.trials]
     print(_table(rows, ["trial", "rms error [m]", "max error [m]", "better than trial 0"]))
-    state = "DIVERGED: learning stopped" if result.diverged else ("converged" if result.converged else f"stopped after {len(result.trials)} trials")
-    print(f"\n{state}; max error {first:.3g} -> {result.trials[-1].max_abs_error:.3g} m ({result.improvement:.0f}x)")
-    print("the learned feedforward fitted on the basis (rms residual %.3g N):" % result.fit_rms)
-    print("  " + ", ".join(f"{k} = {v:.5g}" for k, v in result.gains.items()))
+    best = result.best_trial
+    state = "DIVERGED" if result.diverged else result.state
+    print(f"\n{state}: {result.reason}")
+    print(f"best trial {best.index}: max error {first:.3g} -> {best.max_abs_error:.3g} m ({result.improvement:.0f}x)")
+    if result.gains:
+        ahead = s.delay_ticks / s.controller.rate
+        print(f"the best trial's feedforward fitted on the basis (rms residual {result.fit_rms:.3g} N), "
+              f"for a feedforward looking ahead {ahead:g} s (the input delay) plus half a period (hold):")
+        print("  " + ", ".join(f"{k} = {v:.5g}" for k, v in result.gains.items()))
+    if args.json:
+        write_atomic(Path(args.json), json.dumps(result.to_json(), indent=2) + "\n")
+        print(f"learning: {args.json}")
+    if args.plot:
+        from . import plots
+
+        plots.save_learning(result, Path(args.plot))
+        print(f"plot: {args.plot}")
     if not args.no_rrd:
         from .recording import record_learning
 
         rrd = Path(args.rrd) if args.rrd else Path("runs") / f"{s.name}-learn.rrd"
         record_learning(result, rrd)
         print(f"recording: {rrd}   (open it with: rerun {rrd})")
-    if args.write:
+    if args.write and result.gains:
         data = s.to_dict()
-        data["feedforward"] = {**data["feedforward"], "mode": "gains", **{k: round(v, 6) for k, v in result.gains.items()}}
-        data["name"], data["expect"] = Path(args.write).stem, {}
+        timing = {"lookahead": s.delay_ticks / s.controller.rate, "hold_compensation": True}
+        timing = {k: v for k, v in timing.items() if getattr(s.feedforward, k) != v}
+        data["feedforward"] = {**data["feedforward"], "mode": "gains", **{k: round(v, 6) for k, v in result.gains.items()}, **timing}
+        data["name"] = Path(args.write).stem
+        data["description"] = (f"Feedforward gains fitted by ffbench learn on trial {best.index} of {len(result.trials)} ({result.state}) of {s.name}: "
+                               f"max error {first:.3g} -> {best.max_abs_error:.3g} m with the learned force.")
+        data.pop("expect", None)  # the source's bounds are for its own feedforward
         write_atomic(Path(args.write), tomli_w.dumps(data))
         print(f"scenario with the fitted gains: {args.write}")
     return 1 if result.diverged else 0
-
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Exit codes: 0 done, 1 an [expect] bound failed, 2 bad input, 3 a sample failed to run, 130/143 Ctrl-C/SIGTERM."""
@@ -644,8 +696,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("tune", help="identify the feedforward gains by the course notes' tuning experiment and score them")
     p.add_argument("scenario", metavar="SCENARIO")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
-    p.add_argument("--write", metavar="PATH.toml", help="write the scenario with the tuned gains (default: print the [feedforward] section)")
-    p.add_argument("--runs", type=int, default=10, help="at most this many runs per method (default 10)")
+    p.add_argument("--write", metavar="PATH.toml", help="write the scenario with the tuned gains, if reliable (default: print the [feedforward] section)")
+    p.add_argument("--runs", type=int, default=10, help="at most this many runs per method (default 10; at least 1)")
     p.set_defaults(func=cmd_tune)
 
     p = sub.add_parser("learn", help="iterative learning control on the scenario's move; fits the learned force on the feedforward basis")
@@ -658,7 +710,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model-error", type=float, default=0.0, help="relative error of the model used for L (e.g. 0.2)")
     p.add_argument("--rrd", metavar="PATH", help="recording of the trials (default runs/<name>-learn.rrd)")
     p.add_argument("--no-rrd", action="store_true", help="do not record")
-    p.add_argument("--write", metavar="PATH.toml", help="write the scenario with the fitted gains")
+    p.add_argument("--json", metavar="PATH", help="write the trials' rms and max errors, the state, the best trial, the fitted gains and the fit's rms as JSON")
+    p.add_argument("--plot", metavar="PATH.png", help="write a figure: the max error per trial (log axis), the first and the best trial's errors")
+    p.add_argument("--write", metavar="PATH.toml", help="write the scenario with the gains fitted on the best trial")
     p.set_defaults(func=cmd_learn)
 
     p = sub.add_parser("sweep", help="grids and Monte Carlo over tolerances and gains: percentiles and an error budget")

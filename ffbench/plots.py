@@ -1,81 +1,362 @@
-"""Static figures (matplotlib): setpoint and position, error with its bound, force components.
+"""Static figures (matplotlib): what a scenario is about, with every bound of its ``[expect]``.
 
-One scenario: three stacked panels. Several: their errors and applied forces
-overlaid, the course notes' tuning figure ("no feedforward vs Kfc vs Kfc+Kfv
-vs all three").
+One scenario: stacked panels on one time axis: positions (the setpoint, the
+masses; for a scenario about the load B, B first), the error of the mass the
+scenario is about (B's, not A's designed lead, when the target is B), the
+other mass's error when one of its metrics is bounded, and the forces. When
+the setpoint comes to rest, a last panel shows on a log scale what is left
+after the move: the load's residual vibration. Several scenarios: the same
+panels with one colour per variant (the colours of the rerun recording),
+each variant with its own (shaped) setpoint, e.g. the course notes' tuning
+figure ("no feedforward vs Kfc vs Kfc+Kfv vs all three").
+
+Every bounded metric of a run is drawn, as a line where it applies (gid
+``bound:<metric>``, in an overlay ``bound:<name>:<metric>``); sweep
+percentiles (``p95_...``) are not a run's and are drawn by ``ffbench sweep``.
+Legends sit outside the plots, so they never cover the data.
 """
 
 from __future__ import annotations
 
+import math
+import textwrap
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")  # files only: no display needed
 import matplotlib.pyplot as plt  # noqa: E402
 
+from .files import atomic_path  # noqa: E402
+from .metrics import METRICS  # noqa: E402
+from .recording import PALETTE, target_is_b  # noqa: E402  (no rerun: the recording's names and colours)
 from .runner import Result  # noqa: E402
+from .trace import PHASES  # noqa: E402
 
 
-def _bound(ax, result: Result, color: str = "0.5") -> None:
-    bound = result.scenario.expect.get("max_abs_error")
-    if bound is not None:
-        for sign in (1, -1):
-            ax.axhline(sign * bound, color=color, lw=0.8, ls="--", label=f"bound ±{bound:.3g} m" if sign > 0 else None)
+#: Where each run metric's [expect] bound is drawn: the trace column (or panel) it bounds.
+_ERROR_METRICS = {
+    "max_abs_error": "error", "rms_error": "error", "final_error": "error",
+    **{f"max_abs_error_{p}": "error" for p in PHASES},
+    "max_abs_error_a": "error_a", "max_abs_error_b": "error_b", "rms_error_b": "error_b", "final_error_b": "error_b",
+}
+_FORCE_METRICS = {"max_abs_force": "force", "max_abs_force_feedback": "force_feedback", "max_abs_force_feedforward": "force_feedforward"}
+_POSITION_METRICS = ("overshoot", "travel", "move_time", "shaper_duration")
+_AFTER_METRICS = ("residual_vibration", "settling_time")
+_FORCES = (("force_feedback", "tab:purple", "feedback"), ("force_feedforward", "tab:green", "feedforward"), ("force", "0.15", "applied"))
+_FLOOR = 1e-12  # m: the log panel's floor (a load held by friction has exactly zero vibration)
+
+
+@dataclass
+class _Subject:
+    """What one result's figure is about: which mass, which error columns, where its bounds go."""
+
+    res: Result
+    color: Any
+    name: str  # "" for a single scenario, else the variant's name (legend prefix)
+    load: bool  # about the load B (see `ffbench.recording.target_is_b`)
+    main: list[str]  # error columns of the error panel
+    other: list[str]  # error columns of the other mass's panel (only those a bound needs)
+    rest: tuple[int, int] | None  # first moving tick and first tick of the final rest
+    after: bool = False  # with a panel of what is left after the move (two masses, or a residual metric bounded)
+
+    def color_of(self, column: str):
+        """The colour of a column's line and of its bounds: the variant's in an overlay, the signal's otherwise."""
+        if self.name:
+            return self.color
+        if column in ("error", "error_a", "error_b"):
+            on_b = column == "error_b" or (column == "error" and self.res.scenario.controller.measure == "b")
+            return "tab:orange" if on_b else ("tab:cyan" if self.load else "tab:red")  # B's, A's beside B's, the subject's
+        return {c: color for c, color, _ in _FORCES}.get(column, self.color)
+
+    def column(self, kind: str) -> str:
+        """A canonical error column ("error", "error_a", "error_b") as it is in the trace: the fed-back one is "error"."""
+        b = self.res.scenario.controller.measure == "b"
+        if (kind == "error_b" and b) or (kind == "error_a" and not b):
+            return "error"
+        return kind
+
+    def label(self, column: str) -> str:
+        two = "error_b" in self.res.trace
+        b = self.res.scenario.controller.measure == "b"
+        if not two:
+            text = "error r - x"
+        elif column == "error_b" or (column == "error" and b):
+            text = "error of B (load) r - x_b"
+        else:
+            text = "error of A r - x_a" + (" (leads B by design)" if self.load else "")
+        return f"{self.name}: {text}" if self.name else text
+
+    def bounded(self, metrics) -> list[tuple[str, float]]:
+        s = self.res.scenario
+        return [(m, s.expect[m]) for m in metrics if m in s.expect and self.res.metrics.get(m) is not None]
+
+
+def _subject(res: Result, color, name: str) -> _Subject:
+    """The figure's view of one result; `name` is set in an overlay, whose error panel holds one error per variant."""
+    tr = res.trace
+    two = "error_b" in tr
+    load = two and target_is_b(res.scenario, two_mass=True)
+    sub = _Subject(res, color, name, load, [], [], _rest_window(tr["phase"]) if len(tr) else None)
+    sub.main = [sub.column("error_b")] if load else ["error"] + (["error_b"] if two and res.scenario.controller.measure == "a" and not name else [])
+    needed = [sub.column(_ERROR_METRICS[m]) for m, _ in sub.bounded(_ERROR_METRICS)]
+    sub.other = [c for c in dict.fromkeys(needed) if c not in sub.main]
+    sub.after = sub.rest is not None and (two or bool(sub.bounded(_AFTER_METRICS)))
+    return sub
+
+
+def _rest_window(phase: np.ndarray) -> tuple[int, int] | None:
+    """First moving tick and the first tick of the final rest (as the metrics define them), or None."""
+    moving = np.flatnonzero(phase != 0)
+    if not len(moving) or moving[-1] + 1 >= len(phase):
+        return None
+    return int(moving[0]), int(moving[-1]) + 1
+
+
+def _load_position(tr) -> np.ndarray:
+    return tr["position_b"] if "position_b" in tr else tr["position"]
+
+
+def _bound_label(sub: _Subject, metric: str, bound: float) -> str:
+    text = f"{metric} ≤ {bound:.3g} {METRICS[metric][0]}"
+    return f"{sub.name}: {text}" if sub.name else text
+
+
+def _gid(sub: _Subject, metric: str) -> str:
+    return f"bound:{sub.name}:{metric}" if sub.name else f"bound:{metric}"
+
+
+def _band(ax, sub: _Subject, metric: str, bound: float, x: np.ndarray, mask: np.ndarray | None = None, ls="--", color=None) -> None:
+    """A +-bound over x (only where mask holds), as one line (the two sides split by a gap)."""
+    y = np.full(len(x), float(bound))
+    if mask is not None:
+        y[~mask] = np.nan
+    ax.plot(np.r_[x, np.nan, x], np.r_[y, np.nan, -y], color=sub.color if color is None else color, lw=0.9, ls=ls, alpha=0.9,
+            label=_bound_label(sub, metric, bound), gid=_gid(sub, metric))
+
+
+def _vline(ax, sub: _Subject, metric: str, bound: float, at: float) -> None:
+    ax.axvline(at, color=sub.color, lw=0.9, ls="-.", label=_bound_label(sub, metric, bound), gid=_gid(sub, metric))
+
+
+def _error_bounds(ax, sub: _Subject, columns: list[str]) -> None:
+    tr, t = sub.res.trace, sub.res.trace.t
+    for metric, bound in sub.bounded(_ERROR_METRICS):
+        column = sub.column(_ERROR_METRICS[metric])
+        if column not in columns:
+            continue
+        color = sub.color_of(column)
+        if metric.startswith("max_abs_error_") and metric[len("max_abs_error_"):] in PHASES:
+            _band(ax, sub, metric, bound, t, tr["phase"] == PHASES.index(metric[len("max_abs_error_"):]), color=color)
+        elif metric.startswith("rms_"):
+            _band(ax, sub, metric, bound, t[[0, -1]], ls=":", color=color)
+        elif metric.startswith("final_"):
+            k = max(2, len(t) // 20)
+            _band(ax, sub, metric, bound, t[-k:][[0, -1]], color=color)
+        else:
+            _band(ax, sub, metric, bound, t[[0, -1]], color=color)
+
+
+def _position_bounds(ax, sub: _Subject) -> None:
+    tr = sub.res.trace
+    t, x, r = tr.t, tr["position"], tr["setpoint"]
+    for metric, bound in sub.bounded(_POSITION_METRICS):
+        if metric == "travel":
+            ax.plot(np.r_[t[[0, -1]], np.nan, t[[0, -1]]], np.r_[[x[0] + bound] * 2, np.nan, [x[0] - bound] * 2], color=sub.color,
+                    lw=0.9, ls="--", label=_bound_label(sub, metric, bound), gid=_gid(sub, metric))
+        elif metric == "overshoot":
+            changes = np.flatnonzero(np.diff(r))
+            last = changes[-1] + 1
+            limit = r[-1] + np.sign(r[last] - r[last - 1]) * bound
+            ax.plot(t[[last, -1]], [limit, limit], color=sub.color, lw=0.9, ls="--", label=_bound_label(sub, metric, bound), gid=_gid(sub, metric))
+        elif sub.rest is not None:
+            first, end = sub.rest
+            if metric == "move_time":  # the move must end before this
+                _vline(ax, sub, metric, bound, t[first] + bound)
+            else:  # shaper_duration: the shaped move ends its measured penalty after the unshaped one would
+                _vline(ax, sub, metric, bound, t[end] - sub.res.metrics["shaper_duration"] + bound)
+        elif metric == "shaper_duration" and np.any(tr["phase"] != 0):  # a path that never rests: the last impulse's time
+            _vline(ax, sub, metric, bound, t[np.flatnonzero(tr["phase"] != 0)[0]] + bound)
+
+
+def _after(ax, sub: _Subject, single: bool, band_drawn: bool) -> tuple[float, float]:
+    """What is left after the move, on a log scale: the load's peak-to-peak from each time on (its value at the
+    move's end is residual_vibration) and its distance from the setpoint (settling_time's).
+
+    Returns:
+        the peak-to-peak at the move's end and the largest value drawn (for the axis limits).
+    """
+    tr = sub.res.trace
+    _, end = sub.rest
+    t = tr.t[end:]
+    x = _load_position(tr)[end:]
+    top = np.maximum.accumulate(x[::-1])[::-1]
+    bottom = np.minimum.accumulate(x[::-1])[::-1]
+    who = "B (load)" if "position_b" in tr else "the mass"
+    prefix = f"{sub.name}: " if sub.name else ""
+    ax.semilogy(t, np.maximum(top - bottom, _FLOOR), color=sub.color, lw=1.6, label=f"{prefix}peak-to-peak of {who} from t on")
+    ax.semilogy(t, np.maximum(np.abs(tr["setpoint"][end:] - x), _FLOOR), color=sub.color, lw=0.7, alpha=0.45,
+                label=f"|r - x| of {who}" if single else "_nolegend_")
+    high = max(float(np.max(np.abs(tr["setpoint"][end:] - x))), float(top[0] - bottom[0]))
+    for metric, bound in sub.bounded(_AFTER_METRICS):
+        if metric == "residual_vibration":
+            ax.plot(t[[0, -1]], [bound, bound], color=sub.color, lw=0.9, ls="--", label=_bound_label(sub, metric, bound), gid=_gid(sub, metric))
+            high = max(high, bound)
+        elif math.isfinite(bound):
+            band = sub.res.scenario.analysis.settle_band
+            if not band_drawn:
+                ax.plot(t[[0, -1]], [band, band], color="0.45", lw=0.8, ls=":", label=f"settle band {band:.3g} m")
+            high = max(high, band)
+            _vline(ax, sub, metric, bound, t[0] + bound)
+    return float(top[0] - bottom[0]), high
+
+
+def _force_bounds(ax, sub: _Subject) -> None:
+    t = sub.res.trace.t
+    for metric, bound in sub.bounded(_FORCE_METRICS):
+        _band(ax, sub, metric, bound, t[[0, -1]], color=sub.color_of(_FORCE_METRICS[metric]))
 
 
 def figure(results: Sequence[Result]):
-    """A matplotlib figure of one result, or an overlay of several."""
-    fig, axes = plt.subplots(3, 1, figsize=(9, 8.5), sharex=True, constrained_layout=True)
-    pos, err, force = axes
-    if len(results) == 1:
-        (res,) = results
-        tr = res.trace
-        fig.suptitle(f"{res.name}: {res.scenario.description}" if res.scenario.description else res.name, fontsize=9, wrap=True)
-        pos.plot(tr.t, tr["setpoint"], color="0.55", lw=2, label="setpoint")
-        if "position_b" in tr:
-            pos.plot(tr.t, tr["position_a"], color="tab:cyan", label="mass A")
-            pos.plot(tr.t, tr["position_b"], color="tab:orange", label="mass B (load)")
-        else:
-            pos.plot(tr.t, tr["position"], color="tab:blue", label="measured")
-        err.plot(tr.t, tr["error"], color="tab:red", label="error r - x")
-        if "error_b" in tr:
-            err.plot(tr.t, tr["error_b"], color="tab:orange", label="error of B")
-        _bound(err, res)
-        for col, color, label in (
-            ("force_feedback", "tab:purple", "feedback"),
-            ("force_feedforward", "tab:green", "feedforward"),
-            ("force", "0.15", "applied"),
-        ):
-            force.plot(tr.t, tr[col], color=color, label=label, lw=1.2)
+    """A matplotlib figure of one result, or an overlay of several (see the module's docstring)."""
+    single = len(results) == 1
+    if single:
+        subjects = [_subject(results[0], "0.3", "")]
     else:
-        fig.suptitle("; ".join(r.name for r in results), fontsize=9, wrap=True)
-        for i, res in enumerate(results):
-            tr, color = res.trace, f"C{i % 10}"
-            if i == 0:
-                pos.plot(tr.t, tr["setpoint"], color="0.55", lw=2, label="setpoint")
-            pos.plot(tr.t, tr["position"], color=color, label=res.name)
-            err.plot(tr.t, tr["error"], color=color, label=res.name)
-            force.plot(tr.t, tr["force"], color=color, label=res.name, lw=1.2)
+        subjects = [_subject(r, tuple(c / 255 for c in PALETTE[i % len(PALETTE)]), r.name) for i, r in enumerate(results)]
+    with_other = any(s.other for s in subjects)
+    with_after = any(s.after for s in subjects)
+    rows = ["position", "error"] + (["other"] if with_other else []) + ["force"] + (["after"] if with_after else [])
+    fig = plt.figure(figsize=(11, 2.2 * len(rows) + 0.8), layout="constrained")
+    axes: dict[str, Any] = {}
+    for i, row in enumerate(rows):
+        axes[row] = fig.add_subplot(len(rows), 1, i + 1, sharex=None if row == "after" or not axes else axes["position"])
+    if single:
+        res = results[0]
+        text = f"{res.name}: {res.scenario.description}" if res.scenario.description else res.name
+    else:
+        text = "; ".join(r.name for r in results)
+    fig.suptitle(textwrap.fill(text, 150), fontsize=9)
+
+    pos, err = axes["position"], axes["error"]
+    drawn: list[np.ndarray] = []
+    residuals, highs = [], []
+    for sub in subjects:
+        tr = sub.res.trace
+        if not len(tr):
+            continue
+        t = tr.t
+        shaped = sub.res.scenario.shaper.kind != "none"
+        # Each variant's own (possibly shaped) setpoint; one grey line when they are all the same.
+        if not any(len(d) == len(tr) and np.array_equal(d, tr["setpoint"]) for d in drawn):
+            drawn.append(tr["setpoint"])
+            same = all(len(o.res.trace) == len(tr) and np.array_equal(o.res.trace["setpoint"], tr["setpoint"]) for o in subjects)
+            label = "setpoint" + (f" ({sub.res.scenario.shaper.kind} shaped)" if shaped and (single or same) else "")
+            if single or same:
+                pos.plot(t, tr["setpoint"], color="0.6", lw=2.2, label=label)
+            else:
+                pos.plot(t, tr["setpoint"], color=sub.color, lw=1.0, ls="--",
+                         label=f"{sub.name}: setpoint" + (f" ({sub.res.scenario.shaper.kind} shaped)" if shaped else ""))
+        if single:
+            if "position_b" in tr:
+                pos.plot(t, tr["position_a"], color="tab:cyan", lw=0.9 if sub.load else 1.3, alpha=0.7 if sub.load else 1.0, label="mass A")
+                pos.plot(t, tr["position_b"], color="tab:orange", lw=1.5, label="mass B (load)")
+            else:
+                pos.plot(t, tr["position"], color="tab:blue", label="measured")
+            for column in sub.main:
+                err.plot(t, tr[column], color=sub.color_of(column), lw=1.2, label=sub.label(column))
+            for column, color, label in _FORCES:
+                axes["force"].plot(t, tr[column], color=color, label=label, lw=1.2)
+        else:
+            who = sub.load and "position_b" in tr
+            pos.plot(t, tr["position_b"] if who else tr["position"], color=sub.color, lw=1.3,
+                     label=f"{sub.name}" + (": mass B (load)" if who else (": mass A" if "position_b" in tr else "")))
+            for column in sub.main:
+                err.plot(t, tr[column], color=sub.color, lw=1.2, label=sub.label(column))
+            axes["force"].plot(t, tr["force"], color=sub.color, lw=1.2, label=f"{sub.name}: applied")
+        if sub.other:
+            for column in sub.other:
+                axes["other"].plot(t, tr[column], color=sub.color_of(column), lw=1.1, label=sub.label(column))
+        _position_bounds(pos, sub)
+        _error_bounds(err, sub, sub.main)
+        if sub.other:
+            _error_bounds(axes["other"], sub, sub.other)
+        _force_bounds(axes["force"], sub)
+        if sub.after:
+            band_drawn = any(ln.get_label().startswith("settle band") for ln in axes["after"].get_lines())
+            residual, high = _after(axes["after"], sub, single, band_drawn)
+            residuals.append(residual)
+            highs.append(high)
+
     pos.set_ylabel("position [m]")
-    err.set_ylabel("error [m]")
-    force.set_ylabel("force [N]")
-    force.set_xlabel("time [s]")
-    for ax in axes:
+    err.set_ylabel("error of B (load) [m]" if all(s.load for s in subjects) else "error [m]")
+    if with_other:
+        axes["other"].set_ylabel("error, other mass [m]")
+    axes["force"].set_ylabel("force [N]")
+    axes["force"].set_xlabel("time [s]")
+    if with_after:
+        # Three decades below the smallest residual vibration: its decay, not the end of the window (where it is 0).
+        positive = [r for r in residuals if r > 0]
+        low = max(_FLOOR, min(positive) / 1e3) if positive else _FLOOR / 10
+        axes["after"].set_ylim(low, max(max(highs) * 3, low * 100))
+        axes["after"].set_ylabel("after the move [m]")
+        axes["after"].set_xlabel("time [s]")
+        axes["after"].set_title("after the move: residual vibration of the load (log scale)", fontsize=8, loc="left")
+    for row, ax in axes.items():
+        if row in ("position", "error", "other"):
+            ax.tick_params(labelbottom=False)  # they share the force panel's time axis
         ax.grid(True, lw=0.4, alpha=0.6)
-        ax.legend(fontsize=8, loc="best")
+        if ax.get_legend_handles_labels()[0]:
+            # Outside the plot, on its right: a legend never covers the data.
+            ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.005, 1.0), borderaxespad=0.0, frameon=False)
     return fig
 
 
 def save(results: Sequence[Result], path: Path) -> None:
-    """Write the figure as a PNG (atomically)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    """Write the figure as a PNG, atomically (a unique temporary file, renamed when complete)."""
     fig = figure(results)
     try:
-        fig.savefig(tmp, dpi=110)
-        tmp.replace(path)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
     finally:
         plt.close(fig)
-        tmp.unlink(missing_ok=True)
+
+
+def save_learning(learning: Any, path: Path) -> None:
+    """Write the figure of an ILC run (`ffbench.learning.Learning`) as a PNG, atomically.
+
+    Top: the max error of each trial on a log axis (the best trial ringed).
+    Bottom: the error of the first trial and of the best one over time.
+    """
+    trials = learning.trials
+    best = learning.best_trial
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(9, 7), constrained_layout=True)
+    fig.suptitle(f"{learning.scenario.name}: iterative learning, {learning.state} ({learning.reason})", fontsize=9, wrap=True)
+    idx = [t.index for t in trials]
+    errors = [t.max_abs_error if math.isfinite(t.max_abs_error) else np.nan for t in trials]
+    top.semilogy(idx, errors, "o-", color="tab:red", label="max error")
+    top.semilogy([best.index], [best.max_abs_error], "o", ms=12, mfc="none", mec="0.15", label=f"best: trial {best.index}")
+    top.set_xlabel("trial")
+    top.set_ylabel("max error [m]")
+    top.set_xticks(idx)
+    first = trials[0]
+    shown = [first] + ([best] if best.index != first.index else [])
+    for trial, color, what in zip(shown, ("tab:red", "tab:green"), ("", ", best")):
+        # |error| on a log axis: the best trial's error is orders of magnitude below the first's.
+        bottom.semilogy(trial.t[: len(trial.error)], np.maximum(np.abs(trial.error), 1e-16), color=color, lw=0.9,
+                        label=f"trial {trial.index}{what} (max {trial.max_abs_error:.3g} m)")
+    low = min(float(np.percentile(np.abs(t.error[np.abs(t.error) > 0]), 5)) if np.any(np.abs(t.error) > 0) else 1e-16 for t in shown)
+    bottom.set_ylim(bottom=max(low, 1e-16))
+    bottom.set_xlabel("time [s]")
+    bottom.set_ylabel("|error| r - x (sensor) [m]")
+    for ax in (top, bottom):
+        ax.grid(True, lw=0.4, alpha=0.6)
+        ax.legend(fontsize=8, loc="best")
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
+    finally:
+        plt.close(fig)

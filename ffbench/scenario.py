@@ -383,7 +383,6 @@ class Scenario:
             else:
                 data[name] = value
         if isinstance(overrides, Mapping):
-            texts = []
             for key, value in overrides.items():
                 if key in TOP_LEVEL or key.split(".", 1)[0] in SECTIONS or key.startswith("expect."):
                     if "." in key:

@@ -596,7 +596,6 @@ def check_cli(data: dict, sets: list[str], two: bool, record: bool) -> None:
     try:
         before_tmp = set(os.listdir(tempfile.gettempdir()))
         proc, cwd = _run_cli(root, data, sets, two, record)
-        out = proc.stdout + proc.stderr
         note(f"exit {proc.returncode}\nstdout:\n{proc.stdout[-2000:]}\nstderr:\n{proc.stderr[-3000:]}")
         assert "Traceback" not in proc.stderr, f"traceback:\n{proc.stderr[-3000:]}"
         assert proc.returncode in (0, 1, 2), f"exit code {proc.returncode}"

@@ -122,7 +122,7 @@ def test_a_sequence_is_ruckigs_moves_one_after_the_other():
     moves = [{"distance": 0.5}, {"distance": -0.2, "max_velocity": 0.1, "pause": 1.0}, {"distance": 0.3, "order": 3}]
     s = ffbench.from_dict({"duration": 30.0, "trajectory": {"kind": "sequence", "start": 0.5, "pause": 0.25, "moves": moves}})
     res = ffbench.run(s)
-    t, r = res.trace.t, res.trace["setpoint"]
+    r = res.trace["setpoint"]
     durations = [ruckig_profile(0.5, 0.2, 0.05).duration, ruckig_profile(-0.2, 0.1, 0.05).duration, ruckig_profile(0.3, 0.2, 0.05, 0.05).duration]
     ends = np.cumsum([0.5 + durations[0], 0.25 + durations[1], 1.0 + durations[2]])
     for end, pos in zip(ends, (0.5, 0.3, 0.6)):

@@ -1,0 +1,767 @@
+"""Feedforward tuning (``ffbench tune``): the course notes' procedure, done automatically, checked and scored.
+
+The experiment is the notes' tuning move: forward and back with a pause, each
+move about a third accelerating, a third at constant velocity and a third
+decelerating, on the scenario's PD loop (integral action off). Two
+identifications of the feedforward gains, each iterated run by run with the
+previous estimate fed forward:
+
+- least squares: the applied force regressed on the setpoint's derivatives
+  (acceleration, velocity, sign of velocity; jerk and snap for two_mass),
+  evaluated at the middle of the period over which the force is held,
+  samples at rest left out (friction at rest is not Fc sign(v)). As the
+  estimate improves the motion follows the setpoint, so the regression's bias
+  (it uses the setpoint, not the motion) vanishes.
+- the phase procedure of the notes, from the error the sensor reports: in the
+  second half of each constant-acceleration stretch, the error dynamics
+  m e'' + (kv + b) e' + kp e = dm a + db v + dFc sign(v) are at quasi-steady
+  state, kp e = dm a + db v + dFc sign(v) - (kv + b) db a / kp. Kfc from the
+  error decelerating forward against accelerating backward, Kfv from the
+  error's slope while the velocity ramps (db a / kp), Kfa from the error
+  while accelerating.
+
+Both stop when the maximum error stops improving and keep the best run. The
+feedforward of the experiment looks ahead by the loop's input delay and by
+half a period (hold compensation): each tick's feedforward is then what the
+plant needs while that force acts, so gains equal to the plant's parameters
+leave no error and both iterations converge to them.
+
+Whether the result can be trusted is judged from the experiment and the
+outcome, not from the true plant (`Method.problems`; the loop's settling time
+is the scenario model's, as ``ffbench modes`` computes it):
+
+- The loop must be stable and settle within the move's phases. The phase
+  procedure reads quasi-steady errors: its constant-acceleration stretches
+  must last `SETTLED_TIME_CONSTANTS` closed-loop time constants (the slowest
+  pole's 1 / |Re s|), so that the second half of each starts a time constant
+  after the transient. A move built from the scenario's limits is slowed down
+  until they do (a profile's time scale stretches by l with v / l, a / l^2,
+  j / l^3, s / l^4), within `MAX_STEPS_PER_RUN` physics steps per run; the
+  scenario's own tuning move is used as it is, and the verdict says how much
+  to slow it (or how to make the loop settle faster).
+- The error must be readable: PD alone, at least `MIN_ERROR_OVER_SENSOR`
+  times the sensor's noise or resolution (the gains are read from it).
+- The move must accelerate the mass: the kfa term at least `MIN_MASS_SHARE`
+  of the applied force, else the mass is not determined.
+- The gains must be physical: kfa > 0, kfv, kfc (and kfj) not negative, the
+  snap gain of the sign the spring gives it. A gain whose term is under
+  `NEGLIGIBLE_SHARE` of the force is not determined by the move: its sign is
+  not judged and the result (`Method.result`) sets it to 0.
+- Least squares must be well conditioned: the condition number of its
+  column-normalised regressors at most `MAX_CONDITION`.
+- Each method must have converged: one more update from the best run
+  changes the feedforward force by less than `CONVERGED_SHARE` of the
+  applied force.
+- The gains must work: the maximum error at least `MIN_IMPROVEMENT` times
+  below PD alone.
+- Two methods that pass must agree: their rigid gains' terms differ by less
+  than `CONVERGED_SHARE` of the force, else something they do not model
+  biases one of them, and neither is trusted.
+
+The scorecard compares the gains with the true plant values, which only a
+simulator knows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from . import runner, setpoint as setpoint_mod
+from .errors import InputError
+from .scenario import Feedforward, Scenario, Shaper, Trajectory
+from .trace import Trace
+
+GAINS = ("kfa", "kfv", "kfc")
+FLEX_GAINS = ("kfj", "kfs")
+
+#: The phase procedure's constant-acceleration stretches last at least this many closed-loop time constants.
+SETTLED_TIME_CONSTANTS = 2.0
+#: A tuning move built from the scenario's limits is slowed down to at most this many physics steps per run.
+MAX_STEPS_PER_RUN = 100_000
+#: The tuned gains must cut the maximum error by at least this factor.
+MIN_IMPROVEMENT = 10.0
+#: The PD-alone error must be this many times the sensor's noise or resolution.
+MIN_ERROR_OVER_SENSOR = 100.0
+#: Largest condition number of the least-squares regressors (column-normalised).
+MAX_CONDITION = 100.0
+#: A gain whose share of the force (rms of its term / rms of the applied force) is below this is negligible.
+NEGLIGIBLE_SHARE = 0.01
+#: The mass term must be at least this share of the force: else the move hardly accelerates the mass and kfa is not determined.
+MIN_MASS_SHARE = 0.05
+#: Converged: one more update changes the feedforward force by less than this share of the applied force.
+CONVERGED_SHARE = 0.01
+
+
+def _warn(msg: str) -> None:
+    print(f"ffbench: warning: {msg}", file=sys.stderr)
+
+
+# -- the loop's timing ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LoopTiming:
+    """How fast the sampled closed loop (friction removed) forgets a disturbance.
+
+    Attributes:
+        stable: no discrete pole outside the unit circle (|z| <= 1 + 1e-9, as ``ffbench modes`` says).
+        max_abs_z: the largest discrete pole magnitude.
+        time_constant: 1 / |Re s| of the slowest pole [s] (inf when a pole does not decay).
+    """
+
+    stable: bool
+    max_abs_z: float
+    time_constant: float
+
+
+def loop_timing(s: Scenario) -> LoopTiming | None:
+    """The closed loop's timing, or None for a user's own feedback law (not the PD that it is computed for)."""
+    if s.controller.law:
+        return None
+    from . import linear, plant as plant_mod
+
+    modes = linear.closed_loop_modes(plant_mod.build(s), s)
+    rho = max(abs(m.z) for m in modes)
+    decay = min(-m.s.real for m in modes)
+    return LoopTiming(rho <= 1 + 1e-9, float(rho), 1.0 / decay if decay > 0 else math.inf)
+
+
+# -- constant-acceleration stretches ---------------------------------------------------
+
+
+def _runs(mask: np.ndarray) -> list[np.ndarray]:
+    idx = np.flatnonzero(mask)
+    return np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1) if len(idx) else []
+
+
+def _stretches(phase: np.ndarray, v: np.ndarray, a: np.ndarray, jerk: np.ndarray) -> dict[tuple[int, int], np.ndarray]:
+    """(phase, direction) -> the ticks of its longest stretch of constant acceleration (accelerating 1, decelerating 3)."""
+    eps = 1e-9 * max(float(np.max(np.abs(jerk), initial=0.0)), 1e-12)
+    out = {}
+    for code in (1, 3):
+        for direction in (1, -1):
+            runs = _runs((phase == code) & (np.sign(v) == direction) & (np.abs(jerk) <= eps) & (a != 0))
+            if runs:
+                out[(code, direction)] = max(runs, key=len)
+    return out
+
+
+def _setpoint_stretches(s: Scenario) -> dict[tuple[int, int], float]:
+    """(phase, direction) -> duration of the longest constant-acceleration stretch of the scenario's setpoint [s]."""
+    t = np.arange(s.n_ticks) / s.controller.rate
+    x = setpoint_mod.build(s).sample(t)
+    st = _stretches(setpoint_mod.phases(x), x.velocity, x.acceleration, x.jerk)
+    return {k: len(v) / s.controller.rate for k, v in st.items()}
+
+
+# -- the experiment ---------------------------------------------------------------------
+
+
+def _one_way(move: Trajectory) -> float:
+    return setpoint_mod.point_to_point(dataclasses.replace(move, back_and_forth=False)).end - move.start
+
+
+def _slowed(move: Trajectory, lam: float) -> Trajectory:
+    """The same profile `lam` times slower (every phase `lam` times longer)."""
+    return dataclasses.replace(move, max_velocity=move.max_velocity / lam, max_acceleration=move.max_acceleration / lam**2,
+                               max_jerk=move.max_jerk / lam**3, max_snap=move.max_snap / lam**4, pause=move.pause * lam)
+
+
+def _with_move(s: Scenario, move: Trajectory) -> Scenario:
+    duration = move.start + 2 * _one_way(move) + move.pause + max(1.0, _one_way(move) / 2)
+    return s.replace(trajectory=move, duration=float(math.ceil(duration * s.controller.rate) / s.controller.rate))
+
+
+def own_move(s: Scenario, two_mass: bool) -> bool:
+    """The scenario's trajectory is a tuning move itself: back and forth, order 2 or more (4 for two_mass)."""
+    tr = s.trajectory
+    return tr.kind == "point_to_point" and tr.back_and_forth and tr.order >= (4 if two_mass else 2)
+
+
+def experiment(s: Scenario, two_mass: bool = False, warn: Callable[[str], None] = _warn) -> Scenario:
+    """The tuning experiment for a scenario: its own back-and-forth move, or one built from its limits.
+
+    A two-mass plant gets a snap-limited (order 4) move: the spring's terms
+    (jerk, snap) can only be identified from a move that has them. A built move
+    is slowed down until its constant-acceleration stretches last
+    `SETTLED_TIME_CONSTANTS` closed-loop time constants (within
+    `MAX_STEPS_PER_RUN`). The feedforward runs in gains mode, looking ahead by
+    the loop's input delay and by half a period (hold compensation), so that
+    each tick's feedforward is what the plant needs while that force acts:
+    then gains equal to the plant's parameters make the error vanish, and the
+    identifications converge to them.
+    """
+    tr = s.trajectory
+    if s.controller.ki:
+        warn(f"{s.source}: controller.ki = {s.controller.ki:g} is switched off for tuning: integral action hides the error profile")
+    ff = Feedforward(lookahead=s.delay_ticks / s.controller.rate, hold_compensation=True)
+    base = s.replace(name=f"{s.name}-tuning", controller=dataclasses.replace(s.controller, ki=0.0), feedforward=ff, shaper=Shaper(), expect={})
+    if own_move(s, two_mass):
+        return _with_move(base, tr)
+    d = abs(tr.distance) if tr.kind == "point_to_point" else abs(2 * tr.amplitude)
+    d = d or 1.0
+    # Thirds: d = 2 v T / 3 and a = 3 v / T = 2 v^2 / d, within the scenario's limits.
+    v = min(tr.max_velocity, math.sqrt(tr.max_acceleration * d / 2))
+    T = 1.5 * d / v
+    order = 4 if two_mass else (3 if tr.order >= 3 else 2)
+    a = 3 * v / T
+    jerk = 12 * a / T  # jerk and snap phases of T / 12
+    move = Trajectory(
+        kind="point_to_point", order=order, distance=d, max_velocity=v, max_acceleration=a,
+        max_jerk=jerk if order >= 3 else tr.max_jerk, max_snap=12 * jerk / T, start=0.2, back_and_forth=True, pause=max(0.3, T / 6),
+    )
+    exp = _with_move(base, move)
+    timing = loop_timing(exp)
+    if timing is None or not timing.stable or not math.isfinite(timing.time_constant):
+        return exp
+    stretches = _setpoint_stretches(exp)
+    shortest = min(stretches.values(), default=0.0)
+    if not shortest:
+        return exp
+    lam = SETTLED_TIME_CONSTANTS * timing.time_constant / shortest * 1.02  # 2 %: the stretches are whole ticks
+    if lam <= 1:
+        return exp
+    slow = _with_move(base, _slowed(move, lam))
+    cap = MAX_STEPS_PER_RUN * exp.timestep  # the longest run [s]
+    for _ in range(5):  # the duration grows about linearly with lam
+        if slow.duration <= cap or lam <= 1:
+            break
+        lam = max(1.0, lam * (cap - move.start - 1.0) / (slow.duration - move.start - 1.0) * 0.99)
+        slow = _with_move(base, _slowed(move, lam))
+    return slow
+
+
+def true_gains(s: Scenario, two_mass: bool) -> dict[str, float]:
+    """The ideal gains for the fed-back mass to follow the setpoint: plant parameters.
+
+    Two-mass, to fourth order in s: feedback on A (A follows, B through
+    (c s + k) / (mB s^2 + c s + k) = 1 - (mB / k) s^2 + ...) needs
+    F = (mA + mB) a + b v + Fc sign(v) - (mB^2 / k) snap; feedback on B (the load
+    follows) needs (mA + mB) a + b (v + mB jerk / k) + Fc sign(v) + (mA mB / k) snap.
+    """
+    p = s.plant
+    if not two_mass:
+        return {"kfa": p.mass, "kfv": p.viscous, "kfc": p.coulomb}
+    rigid = {"kfa": p.mass_a + p.mass_b, "kfv": p.viscous, "kfc": p.coulomb}
+    if s.controller.measure == "b":
+        return rigid | {"kfj": p.viscous * p.mass_b / p.stiffness, "kfs": p.mass_a * p.mass_b / p.stiffness}
+    return rigid | {"kfj": 0.0, "kfs": -p.mass_b**2 / p.stiffness}
+
+
+def with_gains(s: Scenario, gains: dict[str, float]) -> Scenario:
+    """The scenario with these feedforward gains (gains mode; its look-ahead and hold compensation kept)."""
+    ff = s.feedforward
+    return s.replace(feedforward=Feedforward(lookahead=ff.lookahead, hold_compensation=ff.hold_compensation, **{k: float(v) for k, v in gains.items()}))
+
+
+def measured_error(tr: Trace) -> np.ndarray:
+    """The error a user sees: setpoint minus the sensor's reading."""
+    return tr["setpoint"] - tr["sensor_position"]
+
+
+# -- the two identifications ------------------------------------------------------------
+
+
+class _Failed(Exception):
+    """A procedure that cannot produce gains from a run (the reason is the message)."""
+
+
+def _basis(s: Scenario, tr: Trace, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """The regressors at the moving ticks (one column per gain) and the mask of those ticks.
+
+    The force applied after tick k is held for a period: it acts, on average, at its middle.
+    """
+    mid = tr.t + 0.5 / s.controller.rate
+    x = setpoint_mod.build(s).sample(mid)
+    columns = {"kfa": x.acceleration, "kfv": x.velocity, "kfc": np.sign(x.velocity), "kfj": x.jerk, "kfs": np.broadcast_to(x.snap, mid.shape)}
+    moving = (tr["phase"] != 0) & (np.abs(x.velocity) > 1e-9)
+    return np.column_stack([columns[n][moving] for n in names]), moving
+
+
+def _least_squares_step(s: Scenario, tr: Trace, names: tuple[str, ...]) -> dict[str, float]:
+    A, moving = _basis(s, tr, names)
+    if len(A) < len(names):
+        raise _Failed("the setpoint hardly moves: nothing to regress")
+    theta, *_ = np.linalg.lstsq(A, tr["force"][moving], rcond=None)
+    return dict(zip(names, map(float, theta)))
+
+
+def condition(s: Scenario, tr: Trace, names: tuple[str, ...]) -> tuple[float, tuple[str, str]]:
+    """Condition number of the column-normalised regressors, and the two gains the move separates worst."""
+    A, _ = _basis(s, tr, names)
+    norms = np.linalg.norm(A, axis=0)
+    if np.any(norms == 0):
+        zero = names[int(np.argmin(norms))]
+        return math.inf, (zero, zero)
+    _, sv, vt = np.linalg.svd(A / norms, full_matrices=False)
+    worst = np.argsort(-np.abs(vt[-1]))[:2]
+    return float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf, (names[worst[0]], names[worst[1]])
+
+
+def _windows(s: Scenario, tr: Trace) -> dict[tuple[int, int], dict]:
+    """The second half of the longest constant-acceleration stretch of each phase and direction: mean error, a, v, slope."""
+    e = measured_error(tr)
+    out = {}
+    for key, run in _stretches(tr["phase"], tr["setpoint_velocity"], tr["setpoint_acceleration"], tr["setpoint_jerk"]).items():
+        half = run[len(run) // 2 :]
+        if len(half) < 4:
+            continue
+        out[key] = {"dir": key[1], "e": float(np.mean(e[half])), "a": float(np.mean(tr["setpoint_acceleration"][half])),
+                    "v": float(np.mean(tr["setpoint_velocity"][half])), "slope": float(np.polyfit(tr.t[half], e[half], 1)[0])}
+    return out
+
+
+def _phase_step(s: Scenario, tr: Trace, gains: dict[str, float]) -> dict[str, float]:
+    """One run's corrections (dkfa, dkfv, dkfc) by the notes' phase procedure."""
+    kp, kv = s.controller.kp, s.controller.kv
+    w = _windows(s, tr)
+    if (3, 1) not in w or (1, -1) not in w:
+        raise _Failed("no stretch of constant acceleration decelerating forward and accelerating backward to compare")
+    if kp <= 0:
+        raise _Failed("kp = 0: the error does not settle to a level to read")
+    ramps = list(w.values())
+    # Kfv: while the velocity ramps, the viscous mismatch makes the error slope by db a / kp.
+    db = float(np.mean([kp * x["slope"] / x["a"] for x in ramps]))
+    # Kfc: decelerating forward vs accelerating backward (both a < 0, equal): their difference is 2 dFc + db (v_f - v_b).
+    df, ab = w[(3, 1)], w[(1, -1)]
+    dfc = kp * (df["e"] - ab["e"]) / 2 - db * (df["v"] - ab["v"]) / 2
+    # Kfa: what is left of the error while accelerating and decelerating (with the slope's own offset, (kv + b) db a / kp).
+    b = gains.get("kfv", 0.0) + db
+    dm = float(np.mean([(kp * x["e"] - db * x["v"] - dfc * x["dir"]) / x["a"] + (kv + b) * db / kp for x in ramps]))
+    return {"kfa": dm, "kfv": db, "kfc": dfc}
+
+
+@dataclass
+class Run:
+    """One run of an iteration: the gains it ran with, its max error, and the update its trace gives."""
+
+    gains: dict[str, float]
+    max_error: float
+    update: dict[str, float] | None  # None when the procedure could not read this run
+    failure: str | None = None
+
+
+@dataclass
+class Method:
+    """One identification method's outcome.
+
+    Attributes:
+        name: "least squares" or "phase procedure".
+        gains: the best run's gains; None when the procedure failed (see `failed`).
+        history: every run, in order.
+        failed: why the procedure produced no gains (None: it did).
+        problems: why its gains are unreliable (empty: reliable).
+        advice: what to change, for the problems.
+        shares: each gain's share of the applied force on the tuning move (rms of its term / rms of the force).
+        condition: least squares: the condition number of its regressors.
+        error_after: the max error with its gains [m] (None when it failed).
+        overcompensated_after: the over-compensation note on the run with its gains.
+    """
+
+    name: str
+    gains: dict[str, float] | None
+    history: list[Run]
+    failed: str | None = None
+    problems: list[str] = field(default_factory=list)
+    advice: list[str] = field(default_factory=list)
+    shares: dict[str, float] = field(default_factory=dict)
+    condition: float | None = None
+    error_after: float | None = None
+    overcompensated_after: bool = False
+
+    @property
+    def runs(self) -> int:
+        return len(self.history)
+
+    @property
+    def reliable(self) -> bool:
+        return self.gains is not None and not self.failed and not self.problems
+
+    @property
+    def undetermined(self) -> list[str]:
+        """The gains whose term is under `NEGLIGIBLE_SHARE` of the force on the tuning move: the move does not determine them."""
+        return [n for n, sh in self.shares.items() if n != "kfa" and sh < NEGLIGIBLE_SHARE]
+
+    @property
+    def result(self) -> dict[str, float]:
+        """The gains to use: the determined ones, 0 for those the move does not determine."""
+        return {n: (0.0 if n in self.undetermined else g) for n, g in (self.gains or {}).items()}
+
+
+def _iterate(name: str, exp: Scenario, start: dict[str, float], update, max_runs: int) -> Method:
+    gains = dict(start)
+    history: list[Run] = []
+    best: Run | None = None
+    for _ in range(max_runs):
+        tr = runner.run(with_gains(exp, gains)).trace
+        err = float(np.max(np.abs(measured_error(tr)))) if len(tr) == exp.n_ticks else math.inf
+        try:
+            nxt, why = (update(tr, gains), None) if math.isfinite(err) else (None, "the run diverged")
+        except _Failed as exc:
+            nxt, why = None, str(exc)
+        run = Run(dict(gains), err, nxt, why)
+        history.append(run)
+        if best is None or err < best.max_error * (1 - 1e-3):
+            best = run
+        elif len(history) > 2:
+            break  # stopped improving
+        if nxt is None:
+            break
+        gains = nxt
+    assert best is not None
+    if best is history[0]:  # never better than where it started (PD alone)
+        reason = history[0].failure or (f"no improvement over PD alone in {len(history)} runs" if len(history) > 1 else "no improvement over PD alone")
+        return Method(name, None, history, failed=reason)
+    return Method(name, best.gains, history)
+
+
+# -- over-compensation ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Overcompensation:
+    """The over-compensation check of one run (see `overcompensation`).
+
+    Attributes:
+        flagged: the feedforward over-compensates.
+        judged: the run could be judged (a settled stretch of acceleration exists).
+        excess: -mean(e sign(a)) / (m mean|a| / kp) over the settled stretches: the
+            equivalent relative excess of kfa over the mass (None when not judged).
+        dominance: -mean(e sign(a)) / rms(e) over the same samples (None when not judged).
+        reason: why it was not judged, or the figures.
+    """
+
+    flagged: bool
+    judged: bool
+    excess: float | None
+    dominance: float | None
+    reason: str
+
+
+#: Over-compensation: the opposite-sign error is at least this share of the error PD alone would have (m a / kp) ...
+OVER_EXCESS = 0.1
+#: ... and at least this share of the error's rms in the same samples.
+OVER_DOMINANCE = 0.5
+
+
+def overcompensation(tr: Trace, s: Scenario) -> Overcompensation:
+    """Whether the feedforward overdoes it: while accelerating, the settled error opposes the acceleration.
+
+    Physics: with feedforward gains kfa, kfv, kfc on a mass m (friction b, Fc) the
+    error obeys m e'' + (kv + b) e' + kp e = (m - kfa) a + (b - kfv) v + (Fc - kfc) sign(v),
+    so once the loop has settled in a stretch of acceleration the error is
+    (m - kfa) a / kp plus the friction terms: its sign is that of the acceleration
+    when the feedforward falls short, the opposite when it overdoes it (the
+    notes' "over-tuned gains reverse the sign of the error profile").
+
+    The judgement, on the error of the mass the design targets (two_mass:
+    feedforward.target for the model and sampled designs; the fed-back mass for
+    gains, which are tuned against it; the sensor's reading for the fed-back
+    mass, the true position for the other):
+
+    - Only settled samples: accelerating (phase 1; decelerating would confuse an
+      under-compensated friction, which opposes the acceleration there, with an
+      over-compensated mass), at least `SETTLED_TIME_CONSTANTS` closed-loop time
+      constants (slowest pole) after the stretch began. Before that the error is
+      the transient of the step in force (and, on a flexible plant, the load's
+      ringing), whose sign says nothing about the gains. No such samples (an
+      unstable or slowly settling loop, short phases, a cosine path slower to
+      settle than its quarter period): not judged, no note.
+    - Significant against the physics: -mean(e sign(a)) at least `OVER_EXCESS`
+      (10 %) of m mean|a| / kp, the error PD alone would have; that is, the
+      feedforward exceeds what the mass needs by a tenth or more. Smaller
+      excesses are within ordinary model uncertainty (5-20 % in mass and
+      damping) and within what the error's remaining transient leaves.
+    - Significant against the run's own error: at least `OVER_DOMINANCE` of the
+      rms error over the same samples, so the reversed sign is the profile's
+      main feature and not a small offset under ringing or a residual of
+      another cause.
+    - Beyond the sensor: more than 3 sigma / sqrt(n) of the position noise (the
+      mean over n samples) plus one resolution step (quantisation can bias a
+      mean by up to half a step).
+    """
+    no = lambda why: Overcompensation(False, False, None, None, why)  # noqa: E731
+    if not len(tr) or s.controller.kp <= 0:
+        return no("no feedback to settle against (kp = 0)" if len(tr) else "empty run")
+    two = "error_b" in tr
+    p, c = s.plant, s.controller
+    if two:
+        target = c.measure if s.feedforward.mode == "gains" else s.feedforward.target
+        e = measured_error(tr) if target == c.measure else (tr["error_b"] if target == "b" else tr["error_a"])
+        mass = (p.mass_a or 0.0) + (p.mass_b or 0.0)
+    else:
+        target, e, mass = c.measure, measured_error(tr), p.mass or 0.0
+    a = tr["setpoint_acceleration"]
+    runs = _runs((tr["phase"] == 1) & (a != 0))
+    if not runs:
+        return no("no acceleration")
+    timing = loop_timing(s)
+    if timing is None or not timing.stable:
+        return no("the loop is not a stable PD loop: it does not settle")
+    settle = SETTLED_TIME_CONSTANTS * timing.time_constant
+    ticks = [r[tr.t[r] - tr.t[r[0]] >= settle] for r in runs]
+    idx = np.concatenate(ticks) if ticks else np.array([], dtype=int)
+    if len(idx) < 4:
+        return no(f"no stretch of acceleration outlasts {SETTLED_TIME_CONSTANTS:g} closed-loop time constants ({settle:.3g} s)")
+    opposite = -float(np.mean(e[idx] * np.sign(a[idx])))
+    scale = mass * float(np.mean(np.abs(a[idx]))) / c.kp
+    rms = float(np.sqrt(np.mean(e[idx] ** 2)))
+    measured = target == c.measure
+    floor = (3 * s.sensor.noise / math.sqrt(len(idx)) + s.sensor.resolution) if measured else 0.0
+    excess, dominance = opposite / scale, (opposite / rms if rms else 0.0)
+    flagged = excess >= OVER_EXCESS and dominance >= OVER_DOMINANCE and opposite > floor
+    return Overcompensation(flagged, True, excess, dominance,
+                            f"settled error while accelerating {-opposite:+.3g} m against m a / kp = {scale:.3g} m ({-excess:+.1%}), {-dominance:+.2f} of its rms")
+
+
+def overcompensated(tr: Trace, s: Scenario) -> bool:
+    """See `overcompensation`."""
+    return overcompensation(tr, s).flagged
+
+
+# -- the whole procedure -----------------------------------------------------------------
+
+
+@dataclass
+class Tuning:
+    """The outcome of ``ffbench tune``.
+
+    Attributes:
+        problems: what makes the experiment itself unfit (an unstable loop, an unreadable error);
+            each method has its own in `Method.problems` too.
+        chosen: the reliable method with the lower error (None: no reliable gains).
+    """
+
+    scenario: Scenario
+    experiment: Scenario
+    truth: dict[str, float]
+    least_squares: Method
+    phase: Method
+    error_before: float
+    error_after: dict[str, float | None]
+    overcompensated_before: bool
+    overcompensated_after: dict[str, bool]
+    timing: LoopTiming | None = None
+    shortest_stretch: float = 0.0
+    own_move: bool = False
+    problems: list[str] = field(default_factory=list)
+    advice: list[str] = field(default_factory=list)
+
+    @property
+    def methods(self) -> tuple[Method, Method]:
+        return (self.least_squares, self.phase)
+
+    @property
+    def chosen(self) -> Method | None:
+        ok = [m for m in self.methods if m.reliable]
+        return min(ok, key=lambda m: m.error_after) if ok else None
+
+    @property
+    def reliable(self) -> bool:
+        return self.chosen is not None
+
+
+def _fmt_limits(move: Trajectory, lam: float) -> str:
+    m = _slowed(move, lam)
+    keys = ["max_velocity", "max_acceleration"] + (["max_jerk"] if move.order >= 3 else []) + (["max_snap"] if move.order >= 4 else [])
+    return " ".join(f"--set trajectory.{k}={getattr(m, k):.4g}" for k in keys) + (f" --set trajectory.pause={m.pause:.3g}" if lam > 1 else "")
+
+
+def _physical(name: str, value: float, share: float, two: bool, measure: str) -> str | None:
+    """Why a gain is not physical (None: it is)."""
+    if name == "kfa":
+        return None if value > 0 else f"kfa = {value:.4g}: a mass must be positive"
+    if share < NEGLIGIBLE_SHARE:
+        return None
+    if name in ("kfv", "kfc", "kfj") and value < 0:
+        what = {"kfv": "viscous friction", "kfc": "Coulomb friction", "kfj": "the jerk term b mB / k"}[name]
+        return f"{name} = {value:.4g} ({share:.1%} of the force): {what} cannot be negative"
+    if name == "kfs" and two:
+        want = 1 if measure == "b" else -1
+        if np.sign(value) != want:
+            return f"kfs = {value:.4g} ({share:.1%} of the force): the spring makes it {'positive (mA mB / k)' if want > 0 else 'negative (-mB^2 / k)'}"
+    return None
+
+
+def _judge(m: Method, exp: Scenario, tuning_problems: list[str], before: float, two: bool, trace_of, max_runs: int,
+           settle_advice: list[str]) -> None:
+    """Fill in a method's shares, condition, error after and problems."""
+    m.problems += tuning_problems
+    if m.gains is None:
+        return
+    tr = trace_of(m.gains)
+    used = tuple(m.gains)
+    A, moving = _basis(exp, tr, used)
+    force = tr["force"][moving]
+    rms_f = float(np.sqrt(np.mean(force**2))) if len(force) else 0.0
+    theta = np.array([m.gains[n] for n in used])
+    if rms_f > 0:
+        m.shares = {n: float(np.sqrt(np.mean((A[:, i] * theta[i]) ** 2)) / rms_f) for i, n in enumerate(used)}
+    m.error_after = float(np.max(np.abs(measured_error(tr)))) if len(tr) == exp.n_ticks else math.inf
+    m.overcompensated_after = overcompensated(tr, exp)
+    for n in used:
+        why = _physical(n, m.gains[n], m.shares.get(n, 0.0), two, exp.controller.measure)
+        if why:
+            m.problems.append(f"non-physical gain: {why}")
+    if m.shares and m.shares.get("kfa", 0.0) < MIN_MASS_SHARE:
+        m.problems.append(f"the move hardly accelerates the mass: the kfa term is {m.shares.get('kfa', 0.0):.2%} of the force "
+                          f"(under {MIN_MASS_SHARE:.0%}), so the mass is not determined")
+        m.advice.append("use a move with more acceleration (raise trajectory.max_acceleration), or one the loop settles in faster (raise controller.kv)")
+    if m.name == "least squares":
+        m.condition, pair = condition(exp, tr, used)
+        if m.condition > MAX_CONDITION:
+            m.problems.append(f"poorly conditioned regression (condition number {m.condition:.3g} > {MAX_CONDITION:g}): the move hardly separates {pair[0]} from {pair[1]}")
+            m.advice.append("use a move with distinct phases (about a third each accelerating, at constant velocity, decelerating)")
+    best = next(r for r in m.history if r.gains == m.gains)
+    if best.update is not None and rms_f > 0:
+        delta = np.array([best.update.get(n, 0.0) - m.gains[n] for n in used])
+        change = float(np.sqrt(np.mean((A @ delta) ** 2))) / rms_f
+        if change > CONVERGED_SHARE:
+            if m.runs >= max_runs and m.history[-1] is best:
+                m.problems.append(f"not converged in {m.runs} runs (still improving): one more update would change the feedforward by {change:.1%} of the force")
+                m.advice.append("allow more runs (--runs)")
+            else:
+                m.problems.append(f"did not converge: the error stopped improving after {m.runs} runs while one more update would still change the feedforward by {change:.1%} of the force")
+    if m.error_after and before / m.error_after < MIN_IMPROVEMENT:
+        m.problems.append(f"too little improvement: the max error fell only {before / m.error_after:.3g}x (under {MIN_IMPROVEMENT:g}x)")
+        if exp.delay_ticks and exp.feedforward.lookahead < exp.controller.delay:
+            m.advice.append(f"the loop has an input delay of {exp.controller.delay:g} s that gains alone cannot make up: set feedforward.lookahead = {exp.controller.delay:g} (and hold_compensation = true)")
+        elif two:
+            m.advice.append("the load rings (flexible plant): slow the move down, or design with feedforward.mode = \"model\"")
+    if m.problems and settle_advice:
+        m.advice += [a for a in settle_advice if a not in m.advice]
+
+
+def _settling_problems(s: Scenario, exp: Scenario, two: bool, timing: LoopTiming | None, shortest: float,
+                       truth: dict[str, float]) -> tuple[list[str], list[str]]:
+    """The phase procedure's problem when the loop does not settle within the move's constant-acceleration stretches, and what to change.
+
+    The numbers of the advice come from the scenario's plant (the user's model of it).
+    """
+    if timing is None:
+        return [], []
+    tau = timing.time_constant
+    if shortest >= SETTLED_TIME_CONSTANTS * tau:
+        return [], []
+    if shortest == 0:
+        return ["the move has no stretch of constant acceleration in each phase and direction to read the error in"], \
+               ["use an order 2, 3 or 4 point-to-point move, back and forth"]
+    if not math.isfinite(tau):
+        return ["the loop does not settle (a closed-loop pole on the unit circle): the error never reaches a level to read"], \
+               ["damp the loop: raise controller.kv (see ffbench modes)"]
+    why = (f"loop too slow for the move's phases: the shortest stretch of constant acceleration lasts {shortest:.3g} s, "
+           f"under {SETTLED_TIME_CONSTANTS:g} closed-loop time constants ({SETTLED_TIME_CONSTANTS:g} x {tau:.3g} s): its error never settles to a level to read")
+    advice = []
+    if own_move(s, two):
+        lam = SETTLED_TIME_CONSTANTS * tau / shortest * 1.02
+        advice.append(f"slow the tuning move down {lam:.2g}x: {_fmt_limits(s.trajectory, lam)}")
+    else:
+        advice.append(f"a tuning run of at most {MAX_STEPS_PER_RUN} physics steps cannot outlast the loop's settling")
+    c, m, b = s.controller, truth["kfa"], truth.get("kfv", 0.0)
+    if two or exp.delay_ticks or c.kp <= 0:  # no closed form for the loop's settling: its slowest pole
+        advice.append(f"or damp the loop faster: its slowest pole decays in {tau:.3g} s (see ffbench modes)")
+    elif SETTLED_TIME_CONSTANTS * math.sqrt(m / c.kp) > shortest:  # even critically damped, tau = sqrt(m / kp), too slow
+        kp = m * (SETTLED_TIME_CONSTANTS * 1.1 / shortest) ** 2
+        advice.append(f"or make the loop faster: at best (critically damped) tau = sqrt(m / kp) = {math.sqrt(m / c.kp):.3g} s; "
+                      f"with this move it needs controller.kp >= {kp:.3g} N/m and controller.kv = 2 sqrt(kp m) - b = {2 * math.sqrt(kp * m) - b:.3g} N s/m")
+    elif c.kv + b < 2 * math.sqrt(c.kp * m):
+        advice.append(f"or damp the loop faster: tau = 2 m / (kv + b) = {2 * m / (c.kv + b):.3g} s while underdamped: "
+                      f"raise controller.kv (towards critical damping, 2 sqrt(kp m) - b = {2 * math.sqrt(c.kp * m) - b:.3g} N s/m)")
+    else:
+        advice.append(f"or speed the overdamped loop up: its slow pole is about kp / (kv + b): raise controller.kp (towards (kv + b)^2 / (4 m) = {(c.kv + b) ** 2 / (4 * m):.3g} N/m)")
+    return [why], advice
+
+
+def _cross_check(ls: Method, ph: Method, exp: Scenario, trace_of) -> None:
+    """Two otherwise reliable methods must agree on the rigid gains: else something they do not model biases one of them."""
+    if not (ls.reliable and ph.reliable):
+        return
+    tr = trace_of(ls.gains)
+    A, moving = _basis(exp, tr, GAINS)
+    rms_f = float(np.sqrt(np.mean(tr["force"][moving] ** 2)))
+    for i, n in enumerate(GAINS):
+        share = abs(ls.gains[n] - ph.gains[n]) * float(np.sqrt(np.mean(A[:, i] ** 2))) / rms_f
+        if share > CONVERGED_SHARE:
+            why = (f"the two methods disagree on {n} ({ls.gains[n]:.4g} and {ph.gains[n]:.4g}, {share:.1%} of the force): "
+                   "something the gains do not model biases at least one of them")
+            for m in (ls, ph):
+                m.problems.append(why)
+            return
+
+
+def tune(s: Scenario, max_runs: int = 10) -> Tuning:
+    """Identify the feedforward gains of a scenario's plant by both methods, judge and score them."""
+    from .plant import build
+
+    if max_runs < 1:
+        raise InputError("tune", "max_runs", f"must be at least 1 (got {max_runs})")
+    plant = build(s)
+    two = plant.two_mass
+    exp = experiment(s, two)
+    names = GAINS + (FLEX_GAINS if two else ())
+    truth = true_gains(s.replace(plant=plant.params), two)
+    timing = loop_timing(exp)
+    stretches = _setpoint_stretches(exp)
+    shortest = min(stretches.values(), default=0.0) if len(stretches) == 4 else 0.0
+    problems: list[str] = []
+    advice: list[str] = []
+    if timing is not None and not timing.stable:
+        problems.append(f"the PD loop (friction removed) is unstable: its largest discrete pole has |z| = {timing.max_abs_z:.9g} > 1, so no run settles")
+        advice.append("stabilise the loop first: lower controller.kp or raise controller.kv (see ffbench modes)")
+        empty = lambda n: Method(n, None, [], failed="not run: the loop is unstable", problems=list(problems), advice=list(advice))  # noqa: E731
+        return Tuning(s, exp, truth, empty("least squares"), empty("phase procedure"), math.inf, {"least squares": None, "phase procedure": None},
+                      False, {"least squares": False, "phase procedure": False}, timing, shortest, own_move(s, two), problems, advice)
+    ph_problems, ph_advice = _settling_problems(s, exp, two, timing, shortest, truth)
+    base = runner.run(exp)
+    before = float(np.max(np.abs(measured_error(base.trace))))
+    sensor = max(s.sensor.noise, s.sensor.resolution)
+    if sensor and before < MIN_ERROR_OVER_SENSOR * sensor:
+        problems.append(f"the error PD alone ({before:.3g} m) is under {MIN_ERROR_OVER_SENSOR:g}x the sensor's noise or resolution ({sensor:.3g} m): too small to read")
+        advice.append("lower controller.kp (the error is m a / kp) or move faster")
+    travel = base.metrics.get("travel") or 0.0
+    ls = _iterate("least squares", exp, {n: 0.0 for n in names}, lambda tr, g: _least_squares_step(exp, tr, names), max_runs)
+
+    def phase_update(tr, g):
+        d = _phase_step(exp, tr, g)
+        return {n: g[n] + d[n] for n in GAINS}
+
+    # The notes' procedure tunes the rigid-body gains only.
+    ph = _iterate("phase procedure", exp, {n: 0.0 for n in GAINS}, phase_update, max_runs)
+    ph.problems += ph_problems
+    cache: dict[tuple, Trace] = {}
+
+    def trace_of(g: dict[str, float]) -> Trace:
+        key = tuple(sorted(g.items()))
+        if key not in cache:
+            cache[key] = runner.run(with_gains(exp, g)).trace
+        return cache[key]
+
+    for m in (ls, ph):
+        _judge(m, exp, problems, before, two, trace_of, max_runs, ph_advice)
+        if m.failed and travel < 0.5 * abs(exp.trajectory.distance):
+            m.advice.append(f"under PD alone the mass moved only {travel:.3g} m of the {abs(exp.trajectory.distance):g} m move (friction holds it): raise controller.kp")
+    _cross_check(ls, ph, exp, trace_of)
+    for m in (ls, ph):
+        m.advice = [a for a in advice if a not in m.advice] + m.advice
+    return Tuning(
+        scenario=s,
+        experiment=exp,
+        truth=truth,
+        least_squares=ls,
+        phase=ph,
+        error_before=before,
+        error_after={m.name: m.error_after for m in (ls, ph)},
+        overcompensated_before=overcompensated(base.trace, exp),
+        overcompensated_after={m.name: m.overcompensated_after for m in (ls, ph)},
+        timing=timing,
+        shortest_stretch=shortest,
+        own_move=own_move(s, two),
+        problems=problems,
+        advice=advice,
+    )
