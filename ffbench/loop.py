@@ -207,6 +207,7 @@ def run(
     warnings = [d.warning[i] for i in _BAD]
     kp, kv, kidt = gains.kp, gains.kv, gains.ki / gains.rate
     fl, lim = gains.force_limit, gains.divergence_limit
+    flm, clips = min(fl, MAX_FORCE), fl < MAX_FORCE  # the force limit, and MuJoCo's (beyond which it zeroes the force)
     integral = 0.0
     ticks, diverged, reason, interrupted, failure = n, False, "", False, None
 
@@ -318,13 +319,12 @@ def run(
                             qfrc[dof_b] = fbd
                         FD[k] = fa + fbd
                 f = U[k]
-                if f > fl:
-                    f = fl
-                elif f < -fl:
-                    f = -fl
-                if not -MAX_FORCE < f < MAX_FORCE:
-                    ticks, diverged, reason = k, True, f"the force to apply is {f:g} N: non-finite or beyond MuJoCo's limit of {MAX_FORCE:g} N"
-                    break
+                if not -flm < f < flm:  # one comparison in the common case; then the limit, or a divergence
+                    if clips and f == f:
+                        f = fl if f > 0 else -fl
+                    else:
+                        ticks, diverged, reason = k, True, f"the force to apply is {f:g} N: non-finite or beyond MuJoCo's limit of {MAX_FORCE:g} N"
+                        break
                 ctrl[act] = f
                 step(m, d, nstep)
                 if not k & mask:
