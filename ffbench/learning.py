@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -145,7 +145,7 @@ def check_settings(s: Scenario, trials: int, gain: float, lead: int | None, cuto
     nyquist = s.controller.rate / 2
     if cutoff is not None and not (math.isfinite(cutoff) and 0 < cutoff < nyquist):
         raise InputError("--cutoff", str(cutoff), f"must be > 0 Hz and below the Nyquist frequency, {nyquist:g} Hz (half the control rate)")
-    values = model_error.values() if isinstance(model_error, dict) else [model_error]
+    values = model_error.values() if isinstance(model_error, Mapping) else [model_error]
     for v in values:
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > -1):
             raise InputError("--model-error", str(model_error), "must be a finite number > -1 (the model's parameters are the plant's times 1 + error)")

@@ -989,7 +989,7 @@ def plan(base: Scenario, grid_args: Sequence[str] = (), vary_args: Sequence[str]
     for key, values in (base.sweep.grid or {}).items():
         where = f"{src}: sweep.grid"
         _check_key(key, where)
-        if not isinstance(values, list) or not values:
+        if not isinstance(values, (list, tuple)) or not values:
             raise InputError(src, f"sweep.grid.{key}", f"expected a non-empty list of values, got {values!r}")
         grid[key] = grid_values(key, values, where)
     for text in grid_args:
