@@ -237,8 +237,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if rrd is not None or args.spawn or args.connect or args.serve:
         from .recording import Recorder  # rerun is imported only by the writer process
 
-        recorder = Recorder(scenarios, path=outputs.stage(rrd) if rrd is not None else None, spawn=args.spawn, connect=args.connect, serve=args.serve,
-                            grpc_port=args.grpc_port, web_port=args.web_port, writer=writer)
+        recorder = Recorder(scenarios, path=outputs.stage(rrd) if rrd is not None else None, staged_for=rrd, spawn=args.spawn, connect=args.connect,
+                            serve=args.serve, grpc_port=args.grpc_port, web_port=args.web_port, writer=writer)
         if recorder.web_url:
             print(f"web viewer: {recorder.web_url}", flush=True)
     results = []
@@ -327,7 +327,8 @@ def _stage_run_outputs(args, outputs, results, failed, notes, convergence) -> No
     if args.plot:
         from . import plots
 
-        plots.save(results, outputs.stage(Path(args.plot)))
+        with outputs.writing(Path(args.plot)) as tmp:
+            plots.save(results, tmp)
 
 
 def check_table(rows: Sequence["Check"]) -> str:

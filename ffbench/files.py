@@ -127,6 +127,15 @@ class Outputs:
         self._staged.append((tmp, path))
         return tmp
 
+    @contextlib.contextmanager
+    def writing(self, path: Path | str) -> Iterator[Path]:
+        """`stage`, for a writer that takes a file name: its errors name `path`, not the temporary file."""
+        tmp = self.stage(path)
+        try:
+            yield tmp
+        except OSError as exc:
+            raise _user_error(exc, Path(path)) from None
+
     def write(self, path: Path | str, content: str | bytes) -> None:
         """Stage a text (or bytes) file."""
         tmp = self.stage(path)

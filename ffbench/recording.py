@@ -1,36 +1,54 @@
 """Rerun recordings: every run as scalar series, an animated 3D scene, documents and a default blueprint.
 
 The recording reads only the trace (and the resolved scenario and metrics for
-its documents). Signals go in columns (`send_columns`), chunk by chunk as the
-run proceeds, so a live viewer can watch a long run while it runs.
+its documents). It is written by a separate process (`Writer`), which imports
+rerun and encodes while the caller simulates: the caller only hands it the
+trace's columns, chunk by chunk as the run proceeds, over a socket. Signals
+go to rerun in columns (`send_columns`), so a live viewer can watch a long
+run while it runs.
 
 Entity paths (under ``<name>/`` when one recording holds several scenarios):
 ``signals/...`` for the series in `SERIES`, ``signals/error_bound/upper`` and
 ``.../lower`` for the ``[expect]`` bound on ``max_abs_error``, ``world/...`` for
 the 3D scene, ``scenario`` and ``metrics`` for the documents. Timeline:
 ``sim_time`` (a duration).
+
+The file is written atomically (`ffbench.files.atomic_path`): the writer
+fills a unique temporary file beside the target, which replaces the target
+only once the recording is complete. The temporary file is removed on every
+other way out: an error, Ctrl-C, SIGTERM (of either process), or the death of
+the calling process (the writer watches its socket and, on Linux, asks for a
+signal when its parent dies).
 """
 
 from __future__ import annotations
 
+import atexit
+import contextlib
+import errno
 import os
+import pickle
+import signal
 import socket
+import struct
+import subprocess
 import sys
+import threading
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
-from urllib.parse import urlparse
+from typing import TYPE_CHECKING, Any, Sequence
 
-import numpy as np
-import rerun as rr
-import rerun.blueprint as rrb
-import tomli_w
+from .files import atomic_path, check_writable
 
-from .metrics import METRICS
-from .runner import Result
-from .scenario import Scenario
-from .trace import Trace
+if TYPE_CHECKING:  # the calling process never imports rerun
+    import numpy as np
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    from .runner import Result
+    from .scenario import Scenario
+    from .trace import Trace
 
 TIMELINE = "sim_time"
 WORLD_FPS = 50.0  # the 3D scene is sampled at this rate; the signals at the control rate
@@ -65,11 +83,24 @@ SERIES: tuple[Series, ...] = (
     Series("ff_jerk", "signals/force/ff/jerk", "ff jerk", (247, 182, 210)),
     Series("ff_snap", "signals/force/ff/snap", "ff snap", (199, 199, 199)),
     Series("ff_inverse", "signals/force/ff/inverse", "ff sampled inverse", (31, 119, 180)),
+    Series("ff_function", "signals/force/ff/function", "ff your function", (44, 160, 44)),
     Series("ff_learned", "signals/force/ff/learned", "ff learned (ILC)", (214, 39, 40)),
+    Series("ff_disturbance", "signals/force/ff/disturbance", "ff measured disturbance", (140, 86, 75)),
+    Series("force_disturbance", "signals/force/disturbance", "disturbance", (127, 127, 127)),
     Series("force_p", "signals/force/fb/p", "fb P", (227, 119, 194)),
     Series("force_i", "signals/force/fb/i", "fb I", (127, 127, 127)),
     Series("force_d", "signals/force/fb/d", "fb D", (255, 187, 120)),
 )
+
+#: The trace columns a recording reads (all that is sent to the writer), besides the user_<name> ones.
+COLUMNS: tuple[str, ...] = ("t", *(s.column for s in SERIES))
+USER_PREFIX = "user_"
+
+
+def series_of(chunk) -> list[Series]:
+    """The series a stretch of trace has: those of `SERIES`, then a user's controller's signals (signals/user/<name>)."""
+    return [s for s in SERIES if s.column in chunk] + [
+        Series(c, f"signals/user/{c[len(USER_PREFIX):]}", c[len(USER_PREFIX):], (100, 100, 100)) for c in chunk if c.startswith(USER_PREFIX)]
 
 #: Colours of the variants in the overlay plots of a multi-scenario recording.
 PALETTE = ((214, 39, 40), (31, 119, 180), (44, 160, 44), (148, 103, 189), (255, 127, 14), (140, 86, 75), (227, 119, 194), (23, 190, 207), (188, 189, 34), (127, 127, 127))
@@ -86,26 +117,42 @@ def warn(message: str) -> None:
     print(f"ffbench: warning: {message}", file=sys.stderr, flush=True)
 
 
-def _time_column(t: np.ndarray) -> rr.TimeColumn:
-    # Integer nanoseconds: converted once, not by every send.
-    return rr.TimeColumn(TIMELINE, duration=np.round(t * 1e9).astype("timedelta64[ns]"))
+def target_is_b(s: Scenario, two_mass: bool | None = None) -> bool:
+    """Whether a scenario is about the load B: feedback on B, or a two-mass inverse (model, sampled) whose target is B.
 
-
-def _reachable(url: str, timeout: float = 1.0) -> bool:
-    parsed = urlparse(url)
-    try:
-        with socket.create_connection((parsed.hostname or "127.0.0.1", parsed.port or 9876), timeout=timeout):
-            return True
-    except OSError:
+    Args:
+        s: the scenario.
+        two_mass: whether its plant has two masses (default: from the model's name,
+            or by compiling the model when it is a file of the user's).
+    """
+    ff = s.feedforward
+    if s.controller.measure == "b":
+        return True
+    if ff.mode not in ("model", "sampled") or ff.target != "b":
         return False
+    if two_mass is None:
+        if s.plant.model in ("two_mass", "sliding_mass"):
+            two_mass = s.plant.model == "two_mass"
+        else:
+            from .plant import build
+
+            two_mass = build(s).two_mass
+    return two_mass
 
 
 def prefix_of(name: str, several: bool) -> str:
     return f"{name}/" if several else ""
 
 
-def blueprint(names: Sequence[str]) -> rrb.Blueprint:
-    """The default layout: the 3D scene beside stacked plots; several scenarios add an overlay tab."""
+def blueprint(names: Sequence[str], load: Sequence[bool] = ()) -> rrb.Blueprint:
+    """The default layout: the 3D scene beside stacked plots; several scenarios add an overlay tab.
+
+    Args:
+        names: the scenarios, in order.
+        load: per scenario, whether it is about the load B (see `target_is_b`):
+            its variant's error and position in the compare tab are B's.
+    """
+    import rerun.blueprint as rrb
 
     def single(p: str, title: str) -> rrb.Container:
         plots = rrb.Vertical(
@@ -134,16 +181,21 @@ def blueprint(names: Sequence[str]) -> rrb.Blueprint:
 
     if len(names) == 1:
         return rrb.Blueprint(single("", names[0]), collapse_panels=True)
+    on_b = list(load) + [False] * (len(names) - len(load))
     overlay = rrb.Vertical(
-        rrb.TimeSeriesView(name="error, all variants", origin="/", contents=[f"+ /{n}/signals/error" for n in names]),
+        rrb.TimeSeriesView(name="error, all variants", origin="/",
+                           contents=[f"+ /{n}/signals/{'error_b' if b else 'error'}" for n, b in zip(names, on_b)]),
         rrb.TimeSeriesView(name="applied force, all variants", origin="/", contents=[f"+ /{n}/signals/force/applied" for n in names]),
-        rrb.TimeSeriesView(name="position, all variants", origin="/", contents=[f"+ /{n}/signals/position/measured" for n in names]),
+        rrb.TimeSeriesView(name="position, all variants", origin="/",
+                           contents=[f"+ /{n}/signals/position/{'b' if b else 'measured'}" for n, b in zip(names, on_b)]),
         name="compare",
     )
     return rrb.Blueprint(rrb.Tabs(overlay, *(single(f"{n}/", n) for n in names)), collapse_panels=True)
 
 
 def metrics_markdown(result: Result) -> str:
+    from .metrics import METRICS
+
     s = result.scenario
     lines = [f"# {s.name}", "", s.description, "", "| metric | value | unit | bound |", "|---|---|---|---|"]
     for name, value in result.metrics.items():
@@ -157,7 +209,313 @@ def metrics_markdown(result: Result) -> str:
 
 def scenario_toml(s: Scenario) -> str:
     """The resolved scenario as TOML (unset optional keys are already left out)."""
+    import tomli_w
+
     return tomli_w.dumps(s.to_dict())
+
+
+class RecordingError(OSError):
+    """The recording could not be written (reported by the writer process); names the recording's path."""
+
+
+# -- the caller's side ------------------------------------------------------------------
+
+_HEADER = struct.Struct("!Q")
+#: Socket buffer asked for on both sides (the kernel may give less): a chunk of the trace (a few MB) then goes
+#: into the kernel at once, without waiting for the writer to read it.
+_BUFFER = 8 << 20
+#: Writers and recorders still open, stopped and dropped when the interpreter exits.
+_LIVE: set = set()
+
+
+def _send_message(sock: socket.socket, message: Any) -> None:
+    """A pickled message; numpy arrays go out of band, straight from their memory (no copy into the pickle)."""
+    buffers: list[pickle.PickleBuffer] = []
+    data = pickle.dumps(message, protocol=5, buffer_callback=buffers.append)
+    raws = [b.raw() for b in buffers]
+    sock.sendall(_HEADER.pack(len(data)) + _HEADER.pack(len(raws)) + b"".join(_HEADER.pack(r.nbytes) for r in raws) + data)
+    for raw in raws:
+        sock.sendall(raw)
+
+
+def _receive_message(sock: socket.socket) -> Any:
+    """The next message; EOFError when the other side has gone."""
+
+    def exactly(n: int) -> bytearray:
+        buf = bytearray(n)
+        view, got = memoryview(buf), 0
+        while got < n:
+            k = sock.recv_into(view[got:])
+            if not k:
+                raise EOFError
+            got += k
+        return buf
+
+    size = _HEADER.size
+    head = exactly(2 * size)
+    (n,), (count,) = _HEADER.unpack(head[:size]), _HEADER.unpack(head[size:])
+    lengths = [_HEADER.unpack_from(exactly(size))[0] for _ in range(count)]
+    data = exactly(n)
+    return pickle.loads(data, buffers=[exactly(k) for k in lengths])
+
+
+#: Seconds a writer that got SIGTERM still waits for its caller to close the recording.
+TERM_GRACE = 5.0
+
+_BOOT = "import sys; sys.path.insert(0, sys.argv[1]); from ffbench.recording import _writer_main; _writer_main(*map(int, sys.argv[2:]))"
+
+
+class Writer:
+    """The process that writes a recording: it imports rerun and encodes while the caller simulates.
+
+    Start it as early as possible (``ffbench run`` does so first thing), then
+    hand it to `Recorder`. It ends when the recording is closed or dropped,
+    and when the calling process ends or dies. It runs in a session of its own,
+    so that Ctrl-C and a signal to the caller's process group (``timeout``,
+    ``kill -- -PGID``) go to the caller alone, which then closes or drops the
+    recording. A SIGTERM sent to the writer itself (a service stop signals
+    every process) gives the caller `TERM_GRACE` seconds to close it, then the
+    writer drops it and ends.
+    """
+
+    def __init__(self) -> None:
+        ours, theirs = socket.socketpair()
+        with contextlib.suppress(OSError):
+            ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, _BUFFER)
+        main = threading.current_thread() is threading.main_thread()  # a parent-death signal follows the creating thread
+        root = str(Path(__file__).resolve().parent.parent)
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", _BOOT, root, str(theirs.fileno()), str(os.getpid()), str(int(main))],
+                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, start_new_session=True,
+                # rerun's own (Rust) log lines would add to ffbench's one line; its errors come back as exceptions.
+                env={**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "off")},
+            )
+        finally:
+            theirs.close()
+        self._sock = ours
+        self.gone = False  # the process can no longer be reached
+        self.used = False
+        _LIVE.add(self)
+
+    def send(self, message: Any) -> None:
+        if self.gone:
+            return
+        try:
+            _send_message(self._sock, message)
+        except OSError:  # it ended (an error it reports, or a signal): see `receive`
+            self.gone = True
+        except BaseException:  # Ctrl-C or SIGTERM within a message: the stream is cut; closing it ends the writer
+            self.gone = True
+            raise
+
+    def receive(self) -> Any:
+        """The writer's next message, or ("error", ...) saying why there is none."""
+        try:
+            return _receive_message(self._sock)
+        except (EOFError, OSError):
+            code = self._proc.wait()
+            how = f"was killed by signal {-code}" if code < 0 else f"ended with exit code {code}"
+            return ("error", 0, f"the recording process {how} before the recording was complete")
+
+    def release(self) -> None:
+        """Close the connection without waiting: the process has finished and is ending (it is reaped at exit)."""
+        self.gone = True
+        with contextlib.suppress(OSError):
+            self._sock.close()
+
+    def stop(self, timeout: float = 10.0, ending: bool = False) -> None:
+        """Close the connection and wait for the process to end (killing it after `timeout` seconds).
+
+        Args:
+            ending: the process is ending of itself (told to shut down): let it
+                finish before closing the connection, whose end would stop it at once.
+        """
+        _LIVE.discard(self)
+        if ending:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self._proc.wait(timeout)
+        self.gone = True
+        with contextlib.suppress(OSError):
+            self._sock.close()
+        try:
+            self._proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+
+
+class Recorder:
+    """A rerun recording of one or several runs, to a file and/or a live viewer.
+
+    Use `stream(name)` as the ``on_chunk`` of `ffbench.run`, then `finish(result)`;
+    `close()` at the end waits for the writer and moves the file into place
+    (atomically: an existing file is replaced only by a complete recording).
+    `close(complete=False)` drops it.
+
+    Args:
+        scenarios: the scenarios, in the order they run.
+        path: the .rrd file, or None for a live viewer only.
+        spawn: open a rerun viewer and stream to it.
+        connect: the URL of a running viewer to stream to.
+        serve: serve the recording (gRPC) and a web viewer until `shutdown`.
+        grpc_port, web_port: the ports of `serve` and `spawn`.
+        writer: a `Writer` started earlier (default: one is started now).
+        staged_for: set when `path` is a temporary file the caller staged for this
+            target (`ffbench.files.Outputs.stage`): the recording is written straight
+            into it and the caller renames it; errors name the target. The writer
+            still removes it if the recording is dropped or the caller dies.
+    """
+
+    def __init__(
+        self,
+        scenarios: Sequence[Scenario],
+        path: Path | str | None = None,
+        spawn: bool = False,
+        connect: str | None = None,
+        serve: bool = False,
+        grpc_port: int = 9876,
+        web_port: int = 9090,
+        writer: Writer | None = None,
+        staged_for: Path | str | None = None,
+    ) -> None:
+        self.scenarios = list(scenarios)
+        self.path = None if path is None else Path(path)
+        self._staged = staged_for is not None and self.path is not None
+        self._shown = Path(staged_for) if staged_for is not None else self.path  # the path messages name
+        self.serve = serve
+        grpc_url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+        self.web_url = f"http://localhost:{web_port}/?url={grpc_url}" if serve else None
+        self._file = None  # the atomic_path context of the file
+        self._closed = False
+        names = [s.name for s in self.scenarios]
+        several = len(names) > 1
+        load = [target_is_b(s) for s in self.scenarios]
+        runs = [(s.name, prefix_of(s.name, several), PALETTE[i % len(PALETTE)] if several else None, s.controller.measure == "b", b)
+                for i, (s, b) in enumerate(zip(self.scenarios, load))]
+        try:
+            tmp = None
+            if self._staged:
+                tmp = str(self.path)
+            elif self.path is not None:
+                check_writable(self.path)
+                self._file = atomic_path(self.path)
+                tmp = str(self._file.__enter__())
+            if writer is None or writer.used:
+                writer = Writer()
+            writer.used = True
+            self._writer = writer
+            writer.send(("open", dict(tmp=tmp, path=None if self._shown is None else str(self._shown), spawn=spawn, connect=connect,
+                                      serve=serve, grpc_port=grpc_port, web_port=web_port, names=names, load=load, runs=runs)))
+        except BaseException:
+            self._release(False)
+            if writer is not None:
+                writer.stop()
+            raise
+        _LIVE.add(self)
+
+    def stream(self, name: str):
+        """The ``on_chunk`` callback of `ffbench.run` for the scenario `name`."""
+
+        def on_chunk(chunk: Trace) -> None:
+            self.send(name, chunk)
+
+        return on_chunk
+
+    def send(self, name: str, chunk: Trace) -> None:
+        """Hand one stretch of a trace to the writer (its columns, copied into the message)."""
+        self._writer.send(("chunk", name, chunk.rate, {c: chunk[c] for c in chunk if c in COLUMNS or c.startswith(USER_PREFIX)}))
+
+    def finish(self, result: Result) -> None:
+        """The documents of a finished run and its error bound."""
+        bound = result.scenario.expect.get("max_abs_error")
+        ends = (float(result.trace.t[0]), float(result.trace.t[-1])) if len(result.trace) else None
+        self._writer.send(("finish", result.name, scenario_toml(result.scenario), metrics_markdown(result), bound, ends))
+
+    def _release(self, complete: bool) -> None:
+        """Move the file into place (complete) or remove the temporary file."""
+        if self._staged and not complete:
+            with contextlib.suppress(OSError):
+                self.path.unlink()
+        f, self._file = self._file, None
+        if f is None:
+            return
+        if complete:
+            f.__exit__(None, None, None)
+        else:  # atomic_path removes its temporary file when its block fails
+            f.__exit__(_Dropped, _Dropped(), None)
+
+    def close(self, complete: bool = True) -> None:
+        """Wait for the writer to finish; move the file into place if the recording is complete, else drop it.
+
+        Raises:
+            RecordingError: the writer could not write the recording (the file is then dropped).
+        """
+        if self._closed:
+            return
+        self._closed = True
+        _LIVE.discard(self)
+        if not complete:
+            self._writer.send(("abort",))
+            self._writer.stop()
+            self._release(False)
+            return
+        self._writer.send(("close",))
+        try:
+            reply = self._writer.receive()
+        except BaseException:  # Ctrl-C while waiting: the recording is not complete
+            self._writer.stop()
+            self._release(False)
+            raise
+        if reply[0] != "closed":
+            self._writer.stop()
+            self._release(False)
+            _, code, message = reply
+            raise RecordingError(code or errno.EIO, message, None if self._shown is None else str(self._shown))
+        if not self.serve:
+            self._writer.release()  # the file is complete: no need to wait for the process to end
+        self._release(True)
+
+    def shutdown(self) -> None:
+        """Stop serving (after `close`)."""
+        if self.serve:
+            self._writer.send(("shutdown",))
+            self._writer.stop(ending=True)
+
+
+class _Dropped(Exception):
+    """The recording is incomplete: its temporary file goes."""
+
+
+@atexit.register
+def _at_exit() -> None:
+    for item in list(_LIVE):
+        if isinstance(item, Recorder):
+            item.close(complete=False)
+    for item in list(_LIVE):
+        item.stop(timeout=5.0)
+
+
+# -- the writer's side (runs in the writer process) --------------------------------------
+
+
+def _time_column(t: np.ndarray) -> rr.TimeColumn:
+    import numpy as np
+    import rerun as rr
+
+    # Integer nanoseconds: converted once, not by every send.
+    return rr.TimeColumn(TIMELINE, duration=np.round(t * 1e9).astype("timedelta64[ns]"))
+
+
+def _reachable(url: str, timeout: float = 1.0) -> bool:
+    from urllib.parse import urlparse
+
+    parsed = urlparse(url)
+    try:
+        with socket.create_connection((parsed.hostname or "127.0.0.1", parsed.port or 9876), timeout=timeout):
+            return True
+    except OSError:
+        return False
 
 
 @dataclass
@@ -165,81 +523,58 @@ class _Run:
     prefix: str
     color: tuple[int, int, int] | None  # the variant's colour in a multi-scenario recording
     measure_b: bool
+    load: bool  # the run is about the load B: B's error and position take the variant's colour
     two_mass: bool | None = None  # known from the first chunk
 
 
-@dataclass
-class Recorder:
-    """A rerun recording of one or several runs, to a file and/or a live viewer.
+class _Rerun:
+    """The recording stream and its sinks; logs what `Recorder` hands over."""
 
-    Use `stream(name)` as the ``on_chunk`` of `ffbench.run`, then `finish(result)`;
-    `close()` at the end writes the file (atomically: an existing file is
-    replaced only by a complete recording).
-    """
+    def __init__(self, tmp: str | None, spawn: bool, connect: str | None, serve: bool, grpc_port: int, web_port: int,
+                 names: list[str], load: list[bool], runs: list[tuple], path: str | None = None) -> None:
+        import rerun as rr
 
-    scenarios: Sequence[Scenario]
-    path: Path | None = None
-    spawn: bool = False
-    connect: str | None = None
-    serve: bool = False
-    grpc_port: int = 9876
-    web_port: int = 9090
-    rec: rr.RecordingStream = field(init=False)
-    live: bool = field(init=False, default=False)
-    web_url: str | None = field(init=False, default=None)
-    _tmp: Path | None = field(init=False, default=None)
-    _runs: dict[str, _Run] = field(init=False, default_factory=dict)
-
-    def __post_init__(self) -> None:
+        self.serve = serve
         self.rec = rr.RecordingStream("ffbench", recording_id=str(uuid.uuid4()))
+        self.runs = {name: _Run(*rest) for name, *rest in runs}
         sinks: list = []
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-            sinks.append(rr.FileSink(str(self._tmp)))
-        if self.connect:
-            if _reachable(self.connect):
-                sinks.append(rr.GrpcSink(self.connect))
-                self.live = True
+        if tmp is not None:
+            sinks.append(rr.FileSink(tmp))
+        if connect:
+            if _reachable(connect):
+                sinks.append(rr.GrpcSink(connect))
             else:
-                warn(f"no rerun viewer reachable at {self.connect}; recording to the file only")
-        if self.spawn:
+                warn(f"no rerun viewer reachable at {connect}; recording to the file only")
+        if spawn:
             if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
                 warn("--spawn: no display to open a viewer on (DISPLAY is not set); use --serve for a web viewer")
             else:
-                url = f"rerun+http://127.0.0.1:{self.grpc_port}/proxy"
-                self.rec.spawn(port=self.grpc_port, connect=False)
+                url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+                self.rec.spawn(port=grpc_port, connect=False)
                 if _reachable(url, timeout=2.0):
                     sinks.append(rr.GrpcSink(url))
-                    self.live = True
                 else:
                     warn("--spawn: the rerun viewer did not start; recording to the file only")
-        if self.serve:
-            sinks.append(rr.GrpcServerSink(port=self.grpc_port))
-            grpc_url = f"rerun+http://127.0.0.1:{self.grpc_port}/proxy"
-            rr.serve_web_viewer(web_port=self.web_port, open_browser=False, connect_to=grpc_url)
-            self.web_url = f"http://localhost:{self.web_port}/?url={grpc_url}"
-            self.live = True
+        if serve:
+            sinks.append(rr.GrpcServerSink(port=grpc_port))
+            grpc_url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+            rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=grpc_url)
         self.enabled = bool(sinks)
-        names = [s.name for s in self.scenarios]
-        for i, s in enumerate(self.scenarios):
-            several = len(names) > 1
-            self._runs[s.name] = _Run(prefix_of(s.name, several), PALETTE[i % len(PALETTE)] if several else None, s.controller.measure == "b")
         if self.enabled:
-            self.rec.set_sinks(*sinks, default_blueprint=blueprint(names))
+            self.rec.set_sinks(*sinks, default_blueprint=blueprint(names, load))
 
-    # -- per run ----------------------------------------------------------------------
-
-    def _start(self, run: _Run, name: str, chunk: Trace) -> None:
+    def _start(self, run: _Run, name: str, chunk: dict) -> None:
         """Static parts, logged with the first chunk: series styles, the rail, the boxes."""
+        import rerun as rr
+
         two = "position_b" in chunk
         run.two_mass = two
         p, rec = run.prefix, self.rec
-        for s in SERIES:
-            if s.column in chunk:
-                color = run.color if run.color and s.column in ("error", "force", "position") else s.color
-                label = f"{name}: {s.label}" if run.color else s.label
-                rec.log(p + s.path, rr.SeriesLines(colors=[color], names=[label], widths=[1.5]), static=True)
+        own = ("error_b", "force", "position_b") if run.load else ("error", "force", "position")
+        for s in series_of(chunk):
+            color = run.color if run.color and s.column in own else s.color
+            label = f"{name}: {s.label}" if run.color else s.label
+            rec.log(p + s.path, rr.SeriesLines(colors=[color], names=[label], widths=[1.5]), static=True)
         rec.log(p + "world/rail", rr.Boxes3D(centers=[[0.5, 0, 0.005]], half_sizes=[[1.5, 0.01, 0.005]], colors=[(150, 150, 150)]), static=True)
         if two:
             rec.log(p + "world/mass_a", rr.Boxes3D.from_fields(half_sizes=[_CART], colors=[(51, 115, 204)], labels=["A"]), static=True)
@@ -249,32 +584,31 @@ class Recorder:
             rec.log(p + "world/mass", rr.Boxes3D.from_fields(half_sizes=[_CART], colors=[(51, 115, 204)]), static=True)
         rec.log(p + "world/setpoint", rr.Points3D.from_fields(colors=[(214, 39, 40)], radii=[0.015]), static=True)
 
-    def stream(self, name: str):
-        """The ``on_chunk`` callback of `ffbench.run` for the scenario `name`."""
-
-        def on_chunk(chunk: Trace) -> None:
-            if self.enabled:
-                self.send(name, chunk)
-
-        return on_chunk
-
-    def send(self, name: str, chunk: Trace) -> None:
+    def chunk(self, name: str, rate: float, chunk: dict) -> None:
         """Log one stretch of a trace: every series, and the 3D scene at `WORLD_FPS`."""
-        run = self._runs[name]
+        import numpy as np
+        import rerun as rr
+
+        if not self.enabled:
+            return
+        run = self.runs[name]
         if run.two_mass is None:
             self._start(run, name, chunk)
         p, rec = run.prefix, self.rec
-        times = _time_column(chunk.t)
-        for s in SERIES:
-            if s.column in chunk:
-                rec.send_columns(p + s.path, indexes=[times], columns=rr.Scalars.columns(scalars=chunk[s.column]))
+        t = chunk["t"]
+        times = _time_column(t)
+        scalars = rr.Scalars.descriptor_scalars()
+        for s in series_of(chunk):
+            # The column rr.Scalars.columns(scalars=...) builds (one scalar per row), without its per-call overhead.
+            column = rr.ComponentColumn(scalars, rr.components.ScalarBatch(chunk[s.column]))
+            rec.send_columns(p + s.path, indexes=[times], columns=[column])
         # The scene: every `step`-th tick, on the same global grid whatever the chunking.
-        step = max(1, round(chunk.rate / WORLD_FPS))
-        first = chunk.t[0] * chunk.rate
-        idx = np.flatnonzero((np.round(first) + np.arange(len(chunk))) % step == 0)
+        step = max(1, round(rate / WORLD_FPS))
+        first = t[0] * rate
+        idx = np.flatnonzero((np.round(first) + np.arange(len(t))) % step == 0)
         if not len(idx):
             return
-        wt = _time_column(chunk.t[idx])
+        wt = _time_column(t[idx])
         z = np.full(len(idx), _HEIGHT)
         zero = np.zeros(len(idx))
         if run.two_mass:
@@ -282,7 +616,8 @@ class Recorder:
             rec.send_columns(p + "world/mass_a", indexes=[wt], columns=rr.Boxes3D.columns(centers=np.c_[xa, zero, z]))
             rec.send_columns(p + "world/mass_b", indexes=[wt], columns=rr.Boxes3D.columns(centers=np.c_[xb, zero, z]))
             strips = np.stack([np.c_[xa + _CART[0], zero, z], np.c_[xb - _LOAD[0], zero, z]], axis=1)
-            rec.send_columns(p + "world/spring", indexes=[wt], columns=rr.LineStrips3D.columns(strips=list(strips)).partition([1] * len(idx)))
+            # One (frames, 2, 3) array: rerun converts it at once (a list of strips goes strip by strip).
+            rec.send_columns(p + "world/spring", indexes=[wt], columns=rr.LineStrips3D.columns(strips=strips).partition([1] * len(idx)))
         else:
             x = chunk["position"][idx]
             rec.send_columns(p + "world/mass", indexes=[wt], columns=rr.Boxes3D.columns(centers=np.c_[x, zero, z]))
@@ -290,71 +625,198 @@ class Recorder:
         r = chunk["setpoint"][idx] + (_LOAD_OFFSET if run.measure_b else 0.0)
         rec.send_columns(p + "world/setpoint", indexes=[wt], columns=rr.Points3D.columns(positions=np.c_[r, zero, z + 0.07]))
 
-    def finish(self, result: Result) -> None:
-        """The documents of a finished run and its error bound."""
+    def finish(self, name: str, toml: str, markdown: str, bound: float | None, ends: tuple[float, float] | None) -> None:
+        import numpy as np
+        import rerun as rr
+
         if not self.enabled:
             return
-        run, rec = self._runs[result.name], self.rec
-        p = run.prefix
-        rec.log(p + "scenario", rr.TextDocument(scenario_toml(result.scenario), media_type=rr.MediaType.TEXT), static=True)
-        rec.log(p + "metrics", rr.TextDocument(metrics_markdown(result), media_type=rr.MediaType.MARKDOWN), static=True)
-        bound = result.scenario.expect.get("max_abs_error")
-        if bound is not None and len(result.trace):
-            ends = result.trace.t[[0, -1]]
+        p, rec = self.runs[name].prefix, self.rec
+        rec.log(p + "scenario", rr.TextDocument(toml, media_type=rr.MediaType.TEXT), static=True)
+        rec.log(p + "metrics", rr.TextDocument(markdown, media_type=rr.MediaType.MARKDOWN), static=True)
+        if bound is not None and ends is not None:
             for side, sign in (("upper", 1.0), ("lower", -1.0)):
                 path = p + f"signals/error_bound/{side}"
                 rec.log(path, rr.SeriesLines(colors=[BOUND_COLOR], names=[f"bound {'+' if sign > 0 else '-'}{bound:.3g}"], widths=[1.0]), static=True)
-                rec.send_columns(path, indexes=[_time_column(ends)], columns=rr.Scalars.columns(scalars=[sign * bound] * 2))
+                rec.send_columns(path, indexes=[_time_column(np.array(ends))], columns=rr.Scalars.columns(scalars=[sign * bound] * 2))
 
-    def close(self, complete: bool = True) -> None:
-        """Flush and close; move the file into place if the recording is complete, else drop it."""
+    def close(self) -> None:
+        """Flush; the file's footer is written when the stream disconnects (kept open while serving)."""
         if self.enabled:
             self.rec.flush()
             if not self.serve:
                 self.rec.disconnect()
-        if self._tmp is not None:
-            if complete and self._tmp.exists():
-                os.replace(self._tmp, self.path)
-            else:
-                self._tmp.unlink(missing_ok=True)
 
     def shutdown(self) -> None:
-        """Stop serving (after `close`)."""
-        if self.enabled and self.serve:
+        if self.enabled:
             self.rec.disconnect()
 
 
+class _Exit:
+    """The writer's way out: the unfinished temporary file goes, then the process ends at once."""
+
+    def __init__(self) -> None:
+        self.tmp: str | None = None
+        self.lock = threading.Lock()  # held while rerun opens the file, so that a removal cannot precede it
+
+    def now(self, code: int, locked: bool = True) -> None:
+        if locked:
+            self.lock.acquire(timeout=10)
+        if self.tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(self.tmp)
+        with contextlib.suppress(Exception):
+            sys.stderr.flush()
+        os._exit(code)
+
+
+def _parent_death_signal(parent: int) -> None:
+    """Linux: SIGHUP to this process when its parent dies (prctl PR_SET_PDEATHSIG)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGHUP), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+
+
+def _described(exc: BaseException, tmp: str | None, path: str | None) -> tuple[int, str]:
+    """(errno or 0, one line) for an error of the writer, naming the user's path rather than the temporary one."""
+    if isinstance(exc, OSError) and exc.strerror:
+        text, code = exc.strerror, exc.errno or 0
+    else:
+        text, code = f"{type(exc).__name__}: {exc}", 0
+    text = " ".join(text.split())
+    if tmp and path:
+        text = text.replace(tmp, path)
+    where = Path(path or tmp or ".").parent
+    with contextlib.suppress(OSError):
+        import shutil
+
+        free = shutil.disk_usage(where).free
+        if free < 1 << 20 and not code:  # rerun's file writer says only that it stopped
+            code, text = errno.ENOSPC, f"No space left on device ({free} bytes free; {text})"
+    return code, f"the recording failed: {text}"
+
+
+def _writer_main(fd: int, parent: int, watch_parent: int) -> None:
+    """The writer process: read messages from the caller, log them to rerun, report the end."""
+    import queue
+
+    exit_ = _Exit()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's: it says what to do with the recording
+    signal.signal(signal.SIGHUP, lambda *_: exit_.now(128 + signal.SIGHUP, locked=False))  # the caller died
+    grace: list[threading.Timer] = []
+
+    def terminated(*_) -> None:  # the caller, stopped too, may still close the recording: give it time
+        if not grace:
+            grace.append(threading.Timer(TERM_GRACE, exit_.now, args=(128 + signal.SIGTERM,)))
+            grace[0].daemon = True
+            grace[0].start()
+
+    signal.signal(signal.SIGTERM, terminated)
+    if watch_parent:
+        _parent_death_signal(parent)
+    if os.getppid() != parent:  # the caller died before the signal was asked for
+        exit_.now(0)
+    os.set_inheritable(fd, False)  # not into a spawned viewer
+    sock = socket.socket(fileno=fd)
+    with contextlib.suppress(OSError):
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _BUFFER)
+    # The reader below gets the GIL within half a millisecond of data arriving, not the default 5 ms:
+    # the caller never waits long for its socket to drain while this process encodes.
+    sys.setswitchinterval(0.0005)
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    path: list[str | None] = [None]
+
+    def read() -> None:
+        # Reads as fast as the caller sends (it never waits for the encoding) and
+        # ends the process at once when the caller aborts or goes.
+        while True:
+            try:
+                message = _receive_message(sock)
+            except Exception:  # noqa: BLE001  (the caller went, or cut a message short)
+                exit_.now(0)
+            if message[0] == "abort":
+                exit_.now(0)
+            if message[0] == "open":
+                exit_.tmp, path[0] = message[1]["tmp"], message[1].get("path")
+            inbox.put(message)
+
+    import numpy  # noqa: F401  (before the reader unpickles arrays: one thread imports it, not two at once)
+
+    threading.Thread(target=read, daemon=True).start()
+    try:
+        import rerun  # noqa: F401  (the expensive part, while the caller simulates)
+
+        out = None
+        while True:
+            kind, *body = inbox.get()
+            if kind == "open":
+                with exit_.lock:
+                    out = _Rerun(**body[0])
+            elif kind == "chunk":
+                out.chunk(*body)
+            elif kind == "finish":
+                out.finish(*body)
+            elif kind == "close":
+                out.close()
+                exit_.tmp = None  # complete: the caller moves it into place
+                _send_message(sock, ("closed",))
+                if not out.serve:
+                    break
+            elif kind == "shutdown":
+                out.shutdown()
+                break
+    except BaseException as exc:  # noqa: BLE001  (reported to the caller as one line)
+        with contextlib.suppress(OSError):
+            _send_message(sock, ("error", *_described(exc, exit_.tmp, path[0])))
+        exit_.now(1)
+    exit_.now(0, locked=False)
+
+
 def record_learning(result, path: Path) -> None:
-    """A recording of an ILC run: each trial's error and learned force, and the max error per trial."""
-    rec = rr.RecordingStream("ffbench", recording_id=str(uuid.uuid4()))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    """A recording of an ILC run: each trial's error and learned force, and the max error per trial.
+
+    The max error per trial is a bar chart (``learn/max_abs_error_by_trial``,
+    static: shown whatever the timeline) and a series on the ``trial``
+    timeline (``learn/max_abs_error``); the trials' signals are on ``sim_time``,
+    the timeline the recording opens on.
+    """
+    import numpy as np
+    import rerun as rr
+    import rerun.blueprint as rrb
+
     n = len(result.trials)
     bp = rrb.Blueprint(
         rrb.Horizontal(
-            rrb.TimeSeriesView(name="max error per trial", origin="/learn/max_abs_error"),
+            rrb.BarChartView(name="max error per trial [m]", origin="/learn/max_abs_error_by_trial"),
             rrb.Vertical(
                 rrb.TimeSeriesView(name="error, every trial", origin="/learn", contents=[f"+ /learn/trial_{i:02d}/error" for i in range(n)]),
                 rrb.TimeSeriesView(name="learned force, every trial", origin="/learn", contents=[f"+ /learn/trial_{i:02d}/ff_learned" for i in range(n)]),
             ),
             column_shares=[1, 2],
         ),
+        rrb.TimePanel(state="collapsed", timeline=TIMELINE),
         collapse_panels=True,
     )
-    rec.set_sinks(rr.FileSink(str(tmp)), default_blueprint=bp)
-    for t in result.trials:
-        color = PALETTE[t.index % len(PALETTE)]
-        times = _time_column(t.t)
-        for name, values in (("error", t.error), ("ff_learned", t.learned[: len(t.t)])):
-            entity = f"learn/trial_{t.index:02d}/{name}"
-            rec.log(entity, rr.SeriesLines(colors=[color], names=[f"trial {t.index} {name}"]), static=True)
-            rec.send_columns(entity, indexes=[times], columns=rr.Scalars.columns(scalars=values))
-    rec.log("learn/max_abs_error", rr.SeriesLines(colors=[(214, 39, 40)], names=["max error"]), static=True)
-    rec.send_columns(
-        "learn/max_abs_error",
-        indexes=[rr.TimeColumn("trial", sequence=[t.index for t in result.trials])],
-        columns=rr.Scalars.columns(scalars=[t.max_abs_error for t in result.trials]),
-    )
-    rec.flush()
-    rec.disconnect()
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        rec = rr.RecordingStream("ffbench", recording_id=str(uuid.uuid4()))
+        rec.set_sinks(rr.FileSink(str(tmp)), default_blueprint=bp)
+        for t in result.trials:
+            color = PALETTE[t.index % len(PALETTE)]
+            times = _time_column(t.t)
+            for name, values in (("error", t.error), ("ff_learned", t.learned[: len(t.t)])):
+                entity = f"learn/trial_{t.index:02d}/{name}"
+                rec.log(entity, rr.SeriesLines(colors=[color], names=[f"trial {t.index} {name}"]), static=True)
+                rec.send_columns(entity, indexes=[times], columns=rr.Scalars.columns(scalars=values))
+        errors = np.array([t.max_abs_error for t in result.trials])
+        rec.log("learn/max_abs_error_by_trial", rr.BarChart(errors, abscissa=np.array([t.index for t in result.trials], dtype=float),
+                                                           color=(214, 39, 40)), static=True)
+        rec.log("learn/max_abs_error", rr.SeriesLines(colors=[(214, 39, 40)], names=["max error"]), static=True)
+        rec.send_columns(
+            "learn/max_abs_error",
+            indexes=[rr.TimeColumn("trial", sequence=[t.index for t in result.trials])],
+            columns=rr.Scalars.columns(scalars=errors),
+        )
+        rec.flush()
+        rec.disconnect()

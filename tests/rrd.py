@@ -53,3 +53,48 @@ def blueprint_views(path: Path) -> list[tuple[str, str, str]]:
             col = lambda n: rb.column(n).to_pylist()[0][0]  # noqa: E731
             views.append((col("ViewBlueprint:class_identifier"), col("ViewBlueprint:display_name"), col("ViewBlueprint:space_origin")))
     return views
+
+
+def blueprint_contents(path: Path) -> dict[str, list[list[str]]]:
+    """View name -> the content queries of every view of that name in the default blueprint."""
+    reader = RrdReader(str(path))
+    (bp,) = reader.blueprints()
+    names, queries = {}, {}
+    for chunk in reader.stream(store=bp):
+        rb = chunk.to_record_batch()
+        entity = chunk.entity_path
+        if "ViewBlueprint:display_name" in rb.schema.names:
+            names[entity] = rb.column("ViewBlueprint:display_name").to_pylist()[0][0]
+        if "ViewContents:query" in rb.schema.names:
+            queries[entity.rsplit("/", 1)[0]] = rb.column("ViewContents:query").to_pylist()[0]
+    out: dict[str, list[list[str]]] = defaultdict(list)
+    for entity, name in names.items():
+        out[name].append(queries.get(entity, []))
+    return dict(out)
+
+
+def time_panel_timeline(path: Path) -> str | None:
+    """The timeline the default blueprint opens the time panel on (None: the viewer's choice)."""
+    reader = RrdReader(str(path))
+    (bp,) = reader.blueprints()
+    for chunk in reader.stream(store=bp):
+        rb = chunk.to_record_batch()
+        if "TimePanelBlueprint:timeline" in rb.schema.names:
+            return rb.column("TimePanelBlueprint:timeline").to_pylist()[0][0]
+    return None
+
+
+def static_component(path: Path, entity: str, component: str):
+    """The value of a static component (e.g. "BarChart:values", "SeriesLines:colors") of an entity."""
+    for chunk in RrdReader(str(path)).stream():
+        if chunk.entity_path.lstrip("/") == entity and chunk.is_static:
+            rb = chunk.to_record_batch()
+            if component in rb.schema.names:
+                return rb.column(component).to_pylist()[0]
+    raise KeyError(f"{entity}: {component}")
+
+
+def timelines(path: Path, entity: str) -> set[str]:
+    """The timelines an entity's temporal data is on."""
+    return {name for chunk in RrdReader(str(path)).stream() if chunk.entity_path.lstrip("/") == entity and not chunk.is_static
+            for name in chunk.timeline_names}

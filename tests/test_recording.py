@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
+from pathlib import Path
 import signal
 import socket
 import subprocess
@@ -16,9 +18,10 @@ import numpy as np
 import pytest
 
 import ffbench
-from ffbench.recording import SERIES, Recorder
+from ffbench.recording import PALETTE, SERIES, Recorder, RecordingError, record_learning
+from ffbench.trace import Trace
 from reference import SCENARIOS
-from rrd import blueprint_views, entities, scalars, static_text
+from rrd import blueprint_contents, blueprint_views, entities, scalars, static_component, static_text, time_panel_timeline, timelines
 
 
 def record(tmp_path, *names, overrides=()):
@@ -170,18 +173,193 @@ def test_interrupted_run_keeps_the_old_recording(tmp_path):
     assert not list(tmp_path.glob(".keep.rrd.*"))
 
 
-def test_plot(tmp_path):
-    from ffbench import plots
+def test_compare_view_shows_the_load(tmp_path):
+    """A variant whose target is B is compared by B's error and position, in its own colour."""
+    names = ["handbook-two-mass-k20-model", "handbook-two-mass-k20-ff"]  # target b (model) / rigid-body gains on A
+    path, results = record(tmp_path, *names)
+    contents = blueprint_contents(path)
+    (errors,) = contents["error, all variants"]
+    (positions,) = contents["position, all variants"]
+    assert errors == [f"+ /{names[0]}/signals/error_b", f"+ /{names[1]}/signals/error"]
+    assert positions == [f"+ /{names[0]}/signals/position/b", f"+ /{names[1]}/signals/position/measured"]
+    rgba = lambda c: (c[0] << 24) | (c[1] << 16) | (c[2] << 8) | 255  # noqa: E731
+    assert static_component(path, f"{names[0]}/signals/error_b", "SeriesLines:colors") == [rgba(PALETTE[0])]
+    assert static_component(path, f"{names[1]}/signals/error", "SeriesLines:colors") == [rgba(PALETTE[1])]
+    got = scalars(path)
+    np.testing.assert_array_equal(got[f"{names[0]}/signals/error_b"][1], results[0].trace["error_b"])
 
-    res = ffbench.run(ffbench.load(SCENARIOS / "notes-friction-full-ff.toml"))
-    fig = plots.figure([res])
-    pos, err, force = fig.axes
-    lines = {ln.get_label(): ln for ln in err.get_lines()}
-    np.testing.assert_array_equal(lines["error r - x"].get_ydata(), res.trace["error"])
-    bound = res.scenario.expect["max_abs_error"]
-    assert any(np.allclose(ln.get_ydata(), bound) for ln in err.get_lines())
-    proc = cli("run", SCENARIOS / "notes-friction-no-ff.toml", SCENARIOS / "notes-friction-full-ff.toml", "--no-rrd", "--plot", tmp_path / "f.png")
-    assert proc.returncode == 0, proc.stderr
-    assert (tmp_path / "f.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    proc = cli("run", SCENARIOS / "notes-friction-no-ff.toml", "--no-rrd", "--plot", tmp_path / "f.jpg")
-    assert proc.returncode == 2 and "--plot" in proc.stderr
+
+def test_learning_recording_opens_on_its_panels(tmp_path):
+    """The max error per trial is a static bar chart (shown whatever the timeline); the rest is on sim_time."""
+    from ffbench.learning import learn
+
+    r = learn(ffbench.load(SCENARIOS / "notes-friction-no-ff.toml"), trials=3)
+    path = tmp_path / "l.rrd"
+    record_learning(r, path)
+    assert time_panel_timeline(path) == "sim_time"
+    views = blueprint_views(path)
+    assert ("BarChart", "max error per trial [m]", "/learn/max_abs_error_by_trial") in views
+    (bars,) = static_component(path, "learn/max_abs_error_by_trial", "BarChart:values")
+    np.testing.assert_array_equal(bars["buffer"], [t.max_abs_error for t in r.trials])
+    (abscissa,) = static_component(path, "learn/max_abs_error_by_trial", "BarChart:abscissa")
+    assert list(abscissa["buffer"]) == [t.index for t in r.trials]
+    # Every time-series view shows data on the timeline the recording opens on.
+    for name in ("error, every trial", "learned force, every trial"):
+        (queries,) = blueprint_contents(path)[name]
+        for q in queries:
+            assert timelines(path, q.removeprefix("+ /")) == {"sim_time"}, q
+    got = scalars(path)
+    np.testing.assert_array_equal(got["learn/trial_01/error"][1], r.trials[1].error)
+    assert timelines(path, "learn/max_abs_error") == {"trial"}  # the README's series, kept
+    assert not list(tmp_path.glob(".l.*"))
+
+
+# -- the writer process: atomic files, every way out --------------------------------------
+
+
+def writers_of(pid: int) -> list[int]:
+    """The recording writer processes started by process `pid` (their command line names it)."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                argv = (d / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if any(b"_writer_main" in a for a in argv) and str(pid).encode() in argv:
+                found.append(int(d.name))
+    return found
+
+
+def wait_for(condition, timeout=60.0, what=""):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def temporaries(folder: Path, stem: str) -> list[Path]:
+    return list(folder.glob(f".{stem}.*"))
+
+
+def long_run(tmp_path, rrd: Path, duration=600, **kw):
+    return subprocess.Popen([sys.executable, "-m", "ffbench", "run", SCENARIOS / "notes-friction-full-ff.toml", "--set", f"duration={duration}",
+                             "--rrd", rrd], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def readable_or_old(path: Path, old: bytes) -> None:
+    """The recording at `path` is the old file, or a complete one (with its footer) holding the run."""
+    if path.read_bytes() == old:
+        return
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # "no footer" would be a truncated file
+        assert "signals/error" in scalars(path)
+
+
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="finds the writer through /proc")
+def test_writer_ends_with_the_command(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-m", "ffbench", "run", SCENARIOS / "notes-pd-order2.toml"], cwd=tmp_path,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    wait_for(lambda: writers_of(proc.pid) or proc.poll() is not None, what="the writer")
+    assert proc.wait(timeout=120) == 0, proc.stderr.read()
+    assert not writers_of(proc.pid)
+    assert "signals/error" in scalars(tmp_path / "runs" / "notes-pd-order2.rrd")
+
+
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="finds the writer through /proc")
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGTERM to the group", "SIGINT to the group", "SIGKILL"])
+def test_stopped_run_keeps_the_recording_whole(tmp_path, how):
+    """However the command is stopped, the old recording is kept or replaced by a whole one, no temporary file
+    stays, and the writer ends (on SIGKILL of its parent, by itself)."""
+    rrd = tmp_path / "keep.rrd"
+    rrd.write_bytes(b"old recording")
+    proc = long_run(tmp_path, rrd, start_new_session=True)
+    try:
+        wait_for(lambda: temporaries(tmp_path, "keep") and writers_of(proc.pid), what="the recording to start")
+        (writer,) = writers_of(proc.pid)
+        time.sleep(0.5)  # into the simulation
+        if how == "SIGTERM":
+            proc.send_signal(signal.SIGTERM)
+        elif how == "SIGKILL":
+            proc.kill()
+        else:  # Ctrl-C in a terminal, `timeout`: the whole process group
+            os.killpg(proc.pid, signal.SIGTERM if how.startswith("SIGTERM") else signal.SIGINT)
+        code = proc.wait(timeout=120)
+        assert code == {"SIGKILL": -9, "SIGINT to the group": 130}.get(how, 143), proc.stderr.read()
+        wait_for(lambda: not Path(f"/proc/{writer}").exists() or b"zombie" in Path(f"/proc/{writer}/status").read_bytes().lower(),
+                 timeout=30, what="the writer to end")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not temporaries(tmp_path, "keep")
+    readable_or_old(rrd, b"old recording")
+
+
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="finds the writer through /proc")
+def test_writer_killed_is_one_line_and_keeps_the_old_file(tmp_path):
+    rrd = tmp_path / "keep.rrd"
+    rrd.write_bytes(b"old recording")
+    proc = long_run(tmp_path, rrd, duration=300)
+    try:
+        wait_for(lambda: writers_of(proc.pid), what="the writer")
+        (writer,) = writers_of(proc.pid)
+        os.kill(writer, signal.SIGKILL)
+        out, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert proc.returncode == 2 and len(lines) == 1, err
+    assert str(rrd) in lines[0] and "killed by signal 9" in lines[0]
+    assert "== notes-friction-full-ff" in out  # the run itself completed and reported
+    assert rrd.read_bytes() == b"old recording" and not temporaries(tmp_path, "keep")
+
+
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="finds the writer through /proc")
+def test_writer_given_sigterm_lets_the_run_close_the_recording(tmp_path):
+    """A service stop signals every process: the writer still completes the recording its caller closes in time."""
+    rrd = tmp_path / "keep.rrd"
+    proc = long_run(tmp_path, rrd, duration=60)
+    try:
+        wait_for(lambda: writers_of(proc.pid), what="the writer")
+        (writer,) = writers_of(proc.pid)
+        os.kill(writer, signal.SIGTERM)
+        out, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        t, _ = scalars(rrd)["signals/error"]
+    assert t[-1] == pytest.approx(60.0, abs=1e-3) and not temporaries(tmp_path, "keep")
+
+
+def test_writer_error_comes_back_as_one_line(tmp_path):
+    path = tmp_path / "keep.rrd"
+    path.write_bytes(b"old recording")
+    s = ffbench.load(SCENARIOS / "notes-pd-order2.toml")
+    rec = Recorder([s], path=path)
+    rec.send(s.name, Trace({"t": np.arange(3) / 1000.0}, rate=1000.0))  # no positions: the writer fails on it
+    with pytest.raises(RecordingError) as info:
+        rec.close()
+    message = str(info.value)
+    assert "\n" not in message and "the recording failed: KeyError" in message and str(path) in message
+    assert path.read_bytes() == b"old recording" and not temporaries(tmp_path, "keep")
+
+
+@pytest.mark.parametrize("bad", ["a folder", "under a file"])
+def test_bad_rrd_path_is_refused_before_running(tmp_path, bad):
+    target = tmp_path / "d" if bad == "a folder" else tmp_path / "f" / "x.rrd"
+    if bad == "a folder":
+        target.mkdir()
+    else:
+        (tmp_path / "f").write_text("a file")
+    proc = cli("run", SCENARIOS / "notes-pd-order2.toml", "--rrd", target, cwd=tmp_path)
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert str(target if bad == "a folder" else tmp_path / "f") in lines[0] or str(target) in lines[0]
+    assert "==" not in proc.stdout  # nothing ran
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["d"] if bad == "a folder" else ["f"])

@@ -279,3 +279,17 @@ def test_api_types_are_checked():
         s.replace(physics=s.physics.__class__(noslip_iterations=2**200))
     with pytest.raises(ffbench.InputError, match="controller.kp"):
         s.with_overrides({"controller.kp": -1.0})
+
+
+def test_user_signals_and_disturbances_are_in_the_recording(tmp_path):
+    """signals/user/<name> and signals/force/disturbance, sample for sample equal to the trace (read back from the file)."""
+    from rrd import scalars
+
+    s = ffbench.load(SCENARIOS / "notes-pd-order2.toml", ["duration=2"])
+    s = s.with_overrides(disturbance=[{"kind": "step", "force": 0.3, "start": 1.0}])
+    result = ffbench.run(s, controller=Observer())
+    path = ffbench.record([result], tmp_path / "r.rrd")
+    got = scalars(path)
+    np.testing.assert_array_equal(got["signals/user/seen"][1], result.trace["user_seen"])
+    np.testing.assert_array_equal(got["signals/force/disturbance"][1], result.trace["force_disturbance"])
+    np.testing.assert_allclose(got["signals/force/disturbance"][0], result.trace.t, atol=1e-9)
