@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 from ffbench.metrics import METRIC_NAMES
-from ffbench.scenario import SECTIONS
+from ffbench.scenario import LISTS, SECTIONS
 from ffbench.trace import COLUMNS
 from reference import ROOT, SCENARIOS
 
@@ -13,6 +13,10 @@ README = (ROOT / "README.md").read_text()
 
 
 def test_every_scenario_key_is_documented():
+    for name, cls in LISTS.items():
+        assert f"`[[{name}]]`" in README
+        for f in dataclasses.fields(cls):
+            assert f"| `{f.name}` |" in README, f"{name}.{f.name} missing from README"
     for section, cls in SECTIONS.items():
         assert f"`[{section}]`" in README
         for f in dataclasses.fields(cls):
