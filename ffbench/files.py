@@ -56,15 +56,8 @@ def check_writable(path: Path, what: str = "") -> None:
         raise _user_error(exc, path) from None
 
 
-@contextlib.contextmanager
-def atomic_path(path: Path | str) -> Iterator[Path]:
-    """A unique temporary path beside `path` to write to; it replaces `path` if the block succeeds.
-
-    For writers that want a file name (matplotlib, rerun). The temporary file
-    keeps the target's suffix (so a writer that picks its format from it
-    still does).
-    """
-    path = Path(path)
+def _temporary_beside(path: Path) -> Path:
+    """A new, unique, pending temporary file beside `path`, keeping its suffix; errors name `path`."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         if path.is_dir():
@@ -75,6 +68,19 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
         raise _user_error(exc, path) from None
     tmp = Path(name)
     _PENDING.add(tmp)
+    return tmp
+
+
+@contextlib.contextmanager
+def atomic_path(path: Path | str) -> Iterator[Path]:
+    """A unique temporary path beside `path` to write to; it replaces `path` if the block succeeds.
+
+    For writers that want a file name (matplotlib, rerun). The temporary file
+    keeps the target's suffix (so a writer that picks its format from it
+    still does).
+    """
+    path = Path(path)
+    tmp = _temporary_beside(path)
     try:
         yield tmp
         os.chmod(tmp, _umask_mode())
@@ -114,16 +120,7 @@ class Outputs:
     def stage(self, path: Path | str) -> Path:
         """A temporary file beside `path` (keeping its suffix) that becomes `path` at `commit`."""
         path = Path(path)
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            if path.is_dir():
-                raise OSError(errno.EISDIR, "is a directory", str(path))
-            fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
-            os.close(fd)
-        except OSError as exc:
-            raise _user_error(exc, path) from None
-        tmp = Path(name)
-        _PENDING.add(tmp)
+        tmp = _temporary_beside(path)
         self._staged.append((tmp, path))
         return tmp
 
