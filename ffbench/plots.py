@@ -315,12 +315,24 @@ def figure(results: Sequence[Result]):
     return fig
 
 
-def save(results: Sequence[Result], path: Path) -> None:
-    """Write the figure as a PNG, atomically (a unique temporary file, renamed when complete)."""
+def save(results: Sequence[Result], path: Path, staged_for: Path | None = None) -> None:
+    """Write the figure as a PNG, atomically (a unique temporary file, renamed when complete).
+
+    Args:
+        staged_for: set when `path` is already a temporary file staged for this target
+            (`ffbench.files.Outputs.stage`): the figure is written straight into it, and
+            an error names the target.
+    """
     fig = figure(results)
     try:
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, dpi=110, format="png")
+        if staged_for is None:
+            with atomic_path(path) as tmp:
+                fig.savefig(tmp, dpi=110, format="png")
+        else:
+            try:
+                fig.savefig(path, dpi=110, format="png")
+            except OSError as exc:
+                raise OSError(exc.errno, exc.strerror or str(exc), str(staged_for)) from None
     finally:
         plt.close(fig)
 

@@ -261,6 +261,8 @@ def _receive_message(sock: socket.socket) -> Any:
 
 #: Seconds a writer that got SIGTERM still waits for its caller to close the recording.
 TERM_GRACE = 5.0
+#: The signals the writer handles itself (blocked until its handlers are in place).
+_WRITER_SIGNALS = {signal.SIGTERM, signal.SIGHUP}
 
 _BOOT = "import sys; sys.path.insert(0, sys.argv[1]); from ffbench.recording import _writer_main; _writer_main(*map(int, sys.argv[2:]))"
 
@@ -284,6 +286,10 @@ class Writer:
             ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, _BUFFER)
         main = threading.current_thread() is threading.main_thread()  # a parent-death signal follows the creating thread
         root = str(Path(__file__).resolve().parent.parent)
+        # Started with SIGTERM and SIGHUP blocked (a signal mask survives exec): one that comes while it starts
+        # waits for its handlers instead of killing it before it can clean up.
+        masked = hasattr(signal, "pthread_sigmask")
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, _WRITER_SIGNALS) if masked else None
         try:
             self._proc = subprocess.Popen(
                 [sys.executable, "-c", _BOOT, root, str(theirs.fileno()), str(os.getpid()), str(int(main))],
@@ -292,6 +298,8 @@ class Writer:
                 env={**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "off")},
             )
         finally:
+            if masked:
+                signal.pthread_sigmask(signal.SIG_SETMASK, previous)
             theirs.close()
         self._sock = ours
         self.gone = False  # the process can no longer be reached
@@ -534,7 +542,7 @@ class _Rerun:
                  names: list[str], load: list[bool], runs: list[tuple], path: str | None = None) -> None:
         import rerun as rr
 
-        self.serve = serve
+        self.serve, self.tmp = serve, tmp
         self.rec = rr.RecordingStream("ffbench", recording_id=str(uuid.uuid4()))
         self.runs = {name: _Run(*rest) for name, *rest in runs}
         sinks: list = []
@@ -643,9 +651,24 @@ class _Rerun:
     def close(self) -> None:
         """Flush; the file's footer is written when the stream disconnects (kept open while serving)."""
         if self.enabled:
-            self.rec.flush()
+            self._flush()
             if not self.serve:
                 self.rec.disconnect()
+
+    def _flush(self, step: float = 0.5, patience: float = 3.0) -> None:
+        """rerun's flush, while it makes progress: a file writer that died (a full disk) makes rerun's own wait
+        endless (and its disconnect too), so a file that stops growing for `patience` seconds is an error."""
+        waited, size = 0.0, -1
+        while True:
+            try:
+                self.rec.flush(timeout_sec=step)
+                return
+            except RuntimeError:  # "Flush timed out"
+                grown = self.tmp is not None and os.path.exists(self.tmp) and os.path.getsize(self.tmp) != size
+                size = os.path.getsize(self.tmp) if self.tmp is not None and os.path.exists(self.tmp) else size
+                waited = 0.0 if grown else waited + step
+                if waited >= (patience if self.tmp is not None else 10 * patience):
+                    raise OSError(0, "rerun stopped writing the recording (its writer failed)") from None  # errno: see _described
 
     def shutdown(self) -> None:
         if self.enabled:
@@ -714,6 +737,8 @@ def _writer_main(fd: int, parent: int, watch_parent: int) -> None:
             grace[0].start()
 
     signal.signal(signal.SIGTERM, terminated)
+    if hasattr(signal, "pthread_sigmask"):
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, _WRITER_SIGNALS)
     if watch_parent:
         _parent_death_signal(parent)
     if os.getppid() != parent:  # the caller died before the signal was asked for
