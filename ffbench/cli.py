@@ -78,7 +78,7 @@ def summary(result: runner.Result) -> str:
     """A readable table of one run's metrics, with the bounds of ``[expect]``."""
     s = result.scenario
     head = f"== {s.name}" + (f": {s.description}" if s.description else "")
-    status = f"DIVERGED at t = {result.diverged_at:.4g} s" if result.diverged else "ok"
+    status = (f"DIVERGED at t = {result.diverged_at:.4g} s" + (f" ({result.trace.divergence})" if result.trace.divergence else "")) if result.diverged else "ok"
     info = (
         f"   plant {s.plant.model}, {s.duration:g} s, control {s.controller.rate:g} Hz "
         f"({s.steps_per_tick} physics steps of {s.timestep:g} s, {s.physics.integrator}), delay {s.delay_ticks} ticks: {status}"
