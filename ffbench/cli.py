@@ -328,7 +328,7 @@ def _stage_run_outputs(args, outputs, results, failed, notes, convergence) -> No
         from . import plots
 
         with outputs.writing(Path(args.plot)) as tmp:
-            plots.save(results, tmp)
+            plots.save(results, tmp, staged_for=Path(args.plot))
 
 
 def check_table(rows: Sequence["Check"]) -> str:
