@@ -24,7 +24,6 @@ collection error with its one-line ``InputError``. Items carry the marker
 
 from __future__ import annotations
 
-import math
 import os
 import re
 from pathlib import Path
@@ -140,12 +139,7 @@ class BoundsFailed(Exception):
         super().__init__(f"{sum(not r.passed for r in rows)} of {len(rows)} checks failed")
 
 
-def _fmt(value: float | None) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, float) and not math.isfinite(value):
-        return str(value)
-    return f"{value:.4g}"
+from .cli import _fmt  # noqa: E402  (the CLI's number format, so the table reads the same)
 
 
 def table(rows: list) -> str:
