@@ -27,15 +27,16 @@ import numpy as np
 
 from .errors import InputError
 from .loop import Ripple
+from .plant import KINDS
 from .scenario import Scenario
 
 
 @dataclass(frozen=True)
 class Forces:
-    """The disturbances of a run at the ticks.
+    """The disturbances of a run at the ticks: (ticks, N) arrays, one column per channel.
 
     Attributes:
-        on_a, on_b: open-loop forces on A and on B [N] (None where none act).
+        on_a, on_b: open-loop forces on each channel's driven joint A and its load B [N] (None where none act).
         ripples: the position-dependent ones, for the loop.
         compensation: minus the measured open-loop forces, the feedforward part ``ff_disturbance`` [N].
         measured_on_b: the measured open-loop forces on B [N] (for the spring's static inverse).
@@ -52,18 +53,34 @@ class Forces:
         return self.on_a is not None or self.on_b is not None or bool(self.ripples)
 
 
-def forces(s: Scenario, t: np.ndarray, two_mass: bool) -> Forces:
-    """The scenario's disturbances at the ticks `t` [s]."""
-    n = len(t)
-    on = {"a": None, "b": None}
-    compensation = np.zeros(n)
-    measured_b = np.zeros(n)
+def target(s: Scenario, i: int, plant) -> tuple[int, bool]:
+    """Where disturbance i acts: (the channel, on its load joint B). `on` is "a", "b" (a two-body plant's load) or a joint's name."""
+    on = s.disturbance[i].on
+    if on == "b":
+        if not plant.two_mass:
+            raise InputError(s.source, f"disturbance[{i}].on", "'b' needs a two_mass or two_inertia plant (a load behind a spring)")
+        return 0, True
+    if on == "a":
+        return 0, False
+    if on in plant.joints:
+        return plant.joints.index(on), False
+    if plant.two_mass and on == KINDS[plant.kind][1]:  # the load joint by its name (slide_b, hinge_b)
+        return 0, True
+    raise InputError(s.source, f"disturbance[{i}].on", f"{on!r} is not a joint of this plant: \"a\"" + (", \"b\"" if plant.two_mass else "")
+                     + f" or one of {', '.join(plant.joints)}")
+
+
+def forces(s: Scenario, t: np.ndarray, plant) -> Forces:
+    """The scenario's disturbances at the ticks `t` [s], on the plant's channels."""
+    n, nc = len(t), plant.n
+    on = {False: None, True: None}
+    compensation = np.zeros((n, nc))
+    measured_b = np.zeros((n, nc))
     ripples = []
     for i, dist in enumerate(s.disturbance):
-        if dist.on == "b" and not two_mass:
-            raise InputError(s.source, f"disturbance[{i}].on", "'b' needs a two_mass plant; a sliding_mass has one mass")
+        j, on_b = target(s, i, plant)
         if dist.kind == "ripple":
-            ripples.append(Ripple(dist.force, 2 * math.pi / dist.pitch, dist.phase, dist.on == "b", dist.measured, dist.start))
+            ripples.append(Ripple(dist.force, 2 * math.pi / dist.pitch, dist.phase, on_b, dist.measured, dist.start, j))
             continue
         active = t >= dist.start
         if dist.kind == "step":
@@ -72,9 +89,11 @@ def forces(s: Scenario, t: np.ndarray, two_mass: bool) -> Forces:
             f = dist.force * np.sin(2 * math.pi * dist.frequency * (t - dist.start) + dist.phase) * active
         else:  # noise
             f = np.random.default_rng(dist.seed).normal(0.0, dist.force, n) * active
-        on[dist.on] = f if on[dist.on] is None else on[dist.on] + f
+        if on[on_b] is None:
+            on[on_b] = np.zeros((n, nc))
+        on[on_b][:, j] += f
         if dist.measured:
-            compensation -= f
-            if dist.on == "b":
-                measured_b += f
-    return Forces(on["a"], on["b"], tuple(ripples), compensation, measured_b)
+            compensation[:, j] -= f
+            if on_b:
+                measured_b[:, j] += f
+    return Forces(on[False], on[True], tuple(ripples), compensation, measured_b)

@@ -107,11 +107,29 @@ class NotLinearisable(ValueError):
     """The plant's step map is not finite at rest (parameters far beyond what MuJoCo integrates)."""
 
 
+def holding_forces(plant: Plant) -> np.ndarray:
+    """The actuator forces that hold the plant at rest at its home pose (gravity and passive forces; zero for the lumped plants)."""
+    u0 = np.zeros(plant.model.nu)
+    if plant.lumped:
+        return u0
+    m = plant.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = plant.home
+    mujoco.mj_forward(m, d)
+    for c in plant.channels:
+        u0[c.actuator] = d.qfrc_bias[c.dof_a] - d.qfrc_passive[c.dof_a]
+    return u0
+
+
 def _step_matrices(plant: Plant) -> tuple[np.ndarray, np.ndarray]:
+    """The step map's Jacobians about rest at the home pose, held there by `holding_forces`."""
     m = copy.copy(plant.model)
     m.dof_frictionloss[:] = 0.0
     m.opt.noslip_iterations = 0
     d = mujoco.MjData(m)
+    u0 = holding_forces(plant)
+    d.qpos[:] = plant.home
+    d.ctrl[:] = u0
     mujoco.mj_forward(m, d)
     nx = 2 * m.nv + m.na
     A = np.zeros((nx, nx))
@@ -129,7 +147,7 @@ def _step_matrices(plant: Plant) -> tuple[np.ndarray, np.ndarray]:
         mujoco.mj_step(m, d)
         return np.concatenate([d.qpos, d.qvel])
 
-    x0, u0 = np.zeros(nx), np.zeros(m.nu)
+    x0 = np.concatenate([np.asarray(plant.home, dtype=float), np.zeros(m.nv)])
     for i in range(nx):
         dx = np.zeros(nx)
         dx[i] = eps
@@ -157,43 +175,53 @@ def plant_modes(plant: Plant) -> list[Mode]:
 
 
 def closed_loop_matrix(plant: Plant, s: Scenario) -> np.ndarray:
-    """The sampled closed loop, state (x, u_(k-1) .. u_(k-n), I_(k-1)), for zero setpoint.
+    """The sampled closed loop of every channel, about rest at the home pose, for zero setpoint.
 
+    State: x, then for each channel j its delay line u_(k-1) .. u_(k-n_j) and its integral I_(k-1)
+    (left out where ki_j = 0: a pole at 1 the loop does not have). For channel j,
     u_k = -kp y_k - kv y'_k + (ki / rate) I_k, I_k = I_(k-1) - y_k, and the
-    force applied over period k is u_(k-n), n the delay in ticks.
+    force applied over period k is u_(k-n_j), n_j its delay in ticks.
     """
+    from .robot import per_joint
+
     c = s.controller
     Phi, Gam = tick_matrices(plant, s.steps_per_tick)
     nv = plant.model.nv
     nx = Phi.shape[0]
-    iq, iv = (plant.qpos_b, plant.qvel_b) if c.measure == "b" else (plant.qpos_a, plant.qvel_a)
-    C = np.zeros(nx)
-    C[iq] = 1.0
-    Cv = np.zeros(nx)
-    Cv[nv + iv] = 1.0
-    kidt = c.ki / c.rate
-    Kx = -(c.kp + kidt) * C - c.kv * Cv  # u_k = Kx x_k + kidt I_(k-1)
-    nd = s.delay_ticks
-    n = nx + nd + 1
+    kp, kv, ki = (per_joint(s, plant, f"controller.{k}") for k in ("kp", "kv", "ki"))
+    delays = [int(round(d * c.rate)) for d in per_joint(s, plant, "controller.delay")]
+    # Where each channel's states are: its delay line, then its integral.
+    starts, at = [], nx
+    for nd in delays:
+        starts.append(at)
+        at += nd + 1
+    n = at
     M = np.zeros((n, n))
-    ii = nx + nd  # index of I_(k-1)
-    g = Gam[:, 0]
-    if nd == 0:
-        M[:nx, :nx] = Phi + np.outer(g, Kx)
-        M[:nx, ii] = g * kidt
-    else:
-        M[:nx, :nx] = Phi
-        M[:nx, nx + nd - 1] = g  # the oldest command is applied
-        M[nx, :nx] = Kx  # u_k enters the line
-        M[nx, ii] = kidt
-        for j in range(1, nd):
-            M[nx + j, nx + j - 1] = 1.0
-    M[ii, :nx] = -C
-    M[ii, ii] = 1.0
-    if c.ki == 0:  # no integral state: drop it (a pole at 1 that the loop does not have)
-        keep = [i for i in range(n) if i != ii]
-        M = M[np.ix_(keep, keep)]
-    return M
+    M[:nx, :nx] = Phi
+    for j, ch in enumerate(plant.channels):
+        iq, iv = (ch.qpos_b, ch.dof_b) if c.measure == "b" else (ch.qpos_a, ch.dof_a)
+        C = np.zeros(nx)
+        C[iq] = 1.0
+        Cv = np.zeros(nx)
+        Cv[nv + iv] = 1.0
+        kidt = ki[j] / c.rate
+        Kx = -(kp[j] + kidt) * C - kv[j] * Cv  # u_k = Kx x_k + kidt I_(k-1)
+        nd, line = delays[j], starts[j]
+        ii = line + nd  # index of I_(k-1)
+        g = Gam[:, ch.actuator]
+        if nd == 0:
+            M[:nx, :nx] += np.outer(g, Kx)
+            M[:nx, ii] = g * kidt
+        else:
+            M[:nx, line + nd - 1] = g  # the oldest command is applied
+            M[line, :nx] = Kx  # u_k enters the line
+            M[line, ii] = kidt
+            for i in range(1, nd):
+                M[line + i, line + i - 1] = 1.0
+        M[ii, :nx] = -C
+        M[ii, ii] = 1.0
+    keep = [i for i in range(n) if not any(i == starts[j] + delays[j] and ki[j] == 0 for j in range(plant.n))]
+    return M[np.ix_(keep, keep)] if len(keep) < n else M
 
 
 def closed_loop_modes(plant: Plant, s: Scenario) -> list[Mode]:
@@ -207,3 +235,19 @@ def least_damped_oscillatory(modes: list[Mode]) -> Mode | None:
     """The oscillatory mode with the smallest damping ratio (below the Nyquist frequency)."""
     osc = [md for md in modes if md.oscillatory and math.isfinite(md.frequency) and not md.nyquist]
     return min(osc, key=lambda md: md.damping) if osc else None
+
+
+def least_damped_of_channel(plant: Plant, s: Scenario, j: int) -> Mode | None:
+    """Channel j's least damped oscillatory mode of the closed loop: of the modes that move its joint most (of all joints,
+    by the eigenvector's position entries), the least damped; the loop's least damped one for a plant of one channel."""
+    if plant.n == 1:
+        return least_damped_oscillatory(closed_loop_modes(plant, s))
+    period = 1.0 / s.controller.rate
+    values, vectors = np.linalg.eig(closed_loop_matrix(plant, s))
+    rows = [c.qpos_b if s.controller.measure == "b" else c.qpos_a for c in plant.channels]
+    own = []
+    for z, v in zip(values, vectors.T):
+        share = np.abs(v[rows])
+        if share[j] >= share.max() and share[j] > 0:
+            own.append(_discrete_mode(complex(z), period))
+    return least_damped_oscillatory(own)

@@ -46,14 +46,25 @@ TIP_METRICS: dict[str, tuple[str, str]] = {
 METRICS.update(TIP_METRICS)
 METRIC_NAMES = tuple(METRICS)
 
-#: Per-joint metrics of a plant with several joints: ``<name>_<joint>`` (e.g. ``max_abs_error_elbow``), in the joint's units.
+#: The metrics of one channel: a plant of one joint has them under these names, one of several joints as
+#: ``<name>_<joint>`` (e.g. ``max_abs_error_elbow``, ``overshoot_elbow``), in the joint's units.
 JOINT_METRICS: dict[str, tuple[str, str]] = {
-    "max_abs_error": ("m or rad", "the joint's maximum abs(setpoint - position)"),
-    "rms_error": ("m or rad", "root mean square of the joint's error"),
-    "final_error": ("m or rad", "abs(error) of the joint at the last tick"),
-    "max_abs_force": ("N or N m", "the joint's maximum abs(applied force)"),
+    name: (("m or rad" if unit == "m" else "N or N m" if unit == "N" else unit), meaning)
+    for name, (unit, meaning) in METRICS.items()
+    if name not in TIP_METRICS and name not in ("max_abs_error_a", "max_abs_error_b", "rms_error_b", "final_error_b", "move_time", "shaper_duration")
 }
-_JOINT_METRIC = re.compile(rf"({'|'.join(JOINT_METRICS)})_([A-Za-z][A-Za-z0-9_]*)")
+#: Longest names first, so that max_abs_error_accelerating_elbow is the accelerating phase's metric of the joint elbow.
+_JOINT_METRIC = re.compile(rf"({'|'.join(sorted(JOINT_METRICS, key=len, reverse=True))})_([A-Za-z][A-Za-z0-9_]*)")
+
+
+def names(joints: tuple[str, ...] = (), tool: bool = False, two_body: bool = False) -> tuple[str, ...]:
+    """The metrics a plant has: one joint's (`joints` empty), or each joint's with its suffix; the tool point's; the load's."""
+    out = list(JOINT_METRICS) if not joints else list(joint_metric_names(joints))
+    if two_body and not joints:
+        out += ["max_abs_error_a", "max_abs_error_b", "rms_error_b", "final_error_b"]
+    if tool:
+        out += list(TIP_METRICS)
+    return tuple(out) + ("move_time", "shaper_duration")
 
 
 def joint_metric_names(joints) -> tuple[str, ...]:
@@ -119,15 +130,13 @@ def _motion_window(phase: np.ndarray) -> tuple[int, int] | None:
     return int(moving[0]), int(moving[-1]) + 1
 
 
-def _vibration(trace: Trace, settle_band: float) -> dict[str, float | None]:
-    window = _motion_window(trace["phase"]) if len(trace) else None
+def _vibration(t: np.ndarray, phase: np.ndarray, setpoint: np.ndarray, load: np.ndarray, settle_band: float) -> dict[str, float | None]:
+    window = _motion_window(phase) if len(t) else None
     if window is None:
         return {"residual_vibration": None, "settling_time": None, "move_time": None}
     first, end = window
-    t = trace.t
-    load = trace["position_b"] if "position_b" in trace else trace["position"]
     after = load[end:]
-    outside = np.flatnonzero(np.abs(trace["setpoint"][end:] - after) > settle_band)
+    outside = np.flatnonzero(np.abs(setpoint[end:] - after) > settle_band)
     if not len(outside):
         settle = 0.0
     elif outside[-1] + 1 < len(after):
@@ -141,54 +150,55 @@ def _vibration(trace: Trace, settle_band: float) -> dict[str, float | None]:
     }
 
 
-def compute(trace: Trace, settle_band: float = 1e-3) -> dict[str, float | None]:
-    """All metrics of a trace (see `METRICS`); `shaper_duration` is the runner's, from the scenario."""
-    e = trace["error"]
+def _channel(trace: Trace, col, settle_band: float) -> dict[str, float | None]:
+    """The metrics of one channel, its columns read through `col(base)`."""
+    e = trace[col("error")]
+    position = trace[col("position")]
     out: dict[str, float | None] = {
         "max_abs_error": _max_abs(e),
         "rms_error": _rms(e),
         "final_error": _final(e),
-        "overshoot": _overshoot(trace["setpoint"], trace["position"]),
-        "travel": _max_abs(trace["position"] - trace["position"][0]) if len(trace) else None,
-        "max_abs_force": _max_abs(trace["force"]),
-        "max_abs_force_feedback": _max_abs(trace["force_feedback"]),
-        "max_abs_force_feedforward": _max_abs(trace["force_feedforward"]),
+        "overshoot": _overshoot(trace[col("setpoint")], position),
+        "travel": _max_abs(position - position[0]) if len(trace) else None,
+        "max_abs_force": _max_abs(trace[col("force")]),
+        "max_abs_force_feedback": _max_abs(trace[col("force_feedback")]),
+        "max_abs_force_feedforward": _max_abs(trace[col("force_feedforward")]),
     }
     two = "error_b" in trace
     out["max_abs_error_a"] = _max_abs(trace["error_a"]) if two else None
     out["max_abs_error_b"] = _max_abs(trace["error_b"]) if two else None
     out["rms_error_b"] = _rms(trace["error_b"]) if two else None
     out["final_error_b"] = _final(trace["error_b"]) if two else None
-    out.update(_vibration(trace, settle_band))
-    out["shaper_duration"] = None
+    load = trace["position_b"] if two else position
+    out.update(_vibration(trace.t, trace["phase"], trace[col("setpoint")], load, settle_band))
     phase = trace["phase"]
     for code, name in enumerate(_PHASE_METRICS):
         out[name] = _max_abs(e[phase == code])
-    out.update({name: None for name in TIP_METRICS})  # one joint: no tool point
     return out
 
 
-def compute_joints(trace: Trace, joints: tuple[str, ...]) -> dict[str, float | None]:
-    """The metrics of a plant with several joints: per joint, the tool point's, and the move's timing.
-
-    The one-joint metrics (max_abs_error, ...) do not apply (None): the joints' units differ.
-    """
-    out: dict[str, float | None] = {name: None for name in METRIC_NAMES}
-    for j in joints:
-        e = trace[f"error_{j}"]
-        out[f"max_abs_error_{j}"] = _max_abs(e)
-        out[f"rms_error_{j}"] = _rms(e)
-        out[f"final_error_{j}"] = _final(e)
-        out[f"max_abs_force_{j}"] = _max_abs(trace[f"force_{j}"])
+def compute(trace: Trace, settle_band: float = 1e-3) -> dict[str, float | None]:
+    """All metrics of a trace (see `METRICS`): a plant of one joint's under their names; of several joints, each joint's
+    with its suffix (`JOINT_METRICS`), the tool point's and the move's timing, the one-joint names None (the joints' units differ).
+    `shaper_duration` is the runner's, from the scenario."""
+    if not trace.joints:
+        out = _channel(trace, lambda base: base, settle_band)
+    else:
+        out = {name: None for name in METRIC_NAMES}
+        for j in trace.joints:
+            each = _channel(trace, lambda base: f"{base}_{j}", settle_band)
+            out.update({f"{m}_{j}": each[m] for m in JOINT_METRICS})
+        window = _motion_window(trace["phase"]) if len(trace) else None
+        if window is not None:
+            out["move_time"] = float(trace.t[window[1]] - trace.t[window[0]])
+    out["shaper_duration"] = None
+    for name in TIP_METRICS:
+        out[name] = None
     if "tip_error" in trace:
         d = trace["tip_error"]
         out["max_tip_error"] = _max_abs(d)
         out["rms_tip_error"] = _rms(d)
         out["final_tip_error"] = _final(d)
-    window = _motion_window(trace["phase"]) if len(trace) else None
-    if window is not None:
-        out["move_time"] = float(trace.t[window[1]] - trace.t[window[0]])
-    out["shaper_duration"] = 0.0
     return out
 
 
@@ -198,6 +208,4 @@ def unit(name: str, trace: Trace | None = None, rotary: bool = False) -> str:
     if joint is None:
         return metric_unit(name, rotary) if name in METRICS or name.split("_", 1)[0] in SWEEP_PREFIXES else ""
     u = dict(zip(trace.joints, trace.units)).get(joint, "m") if trace is not None else "m"
-    if name.startswith("max_abs_force"):
-        return "N m" if u == "rad" else "N"
-    return u
+    return metric_unit(name[: -len(joint) - 1], u == "rad")

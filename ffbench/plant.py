@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import mujoco
+import numpy as np
 
 from .errors import InputError
 from .scenario import Plant as PlantParams, Scenario
@@ -43,16 +44,46 @@ KINDS = {
 
 
 @dataclass(frozen=True)
-class Plant:
-    """A compiled plant and the ids the loop needs, resolved once.
+class Channel:
+    """One actuated joint of a plant: what the loop drives and what it feeds back.
 
     Attributes:
-        model: the compiled MuJoCo model (auto-reset disabled).
-        kind: "sliding_mass", "two_mass", "rotary_inertia" or "two_inertia" (`KINDS`).
+        name: the driven joint's name (it names the trace columns and metrics of a plant with several).
+        unit: its position unit, "m" (slide) or "rad" (hinge).
+        actuator: the actuator's index.
+        qpos_a, dof_a: qpos and dof address of the driven joint A.
+        qpos_b, dof_b: those of the load joint B behind a spring, fed back with ``controller.measure = "b"``
+            (A's own for a channel without a load).
+    """
+
+    name: str
+    unit: str
+    actuator: int
+    qpos_a: int
+    dof_a: int
+    qpos_b: int
+    dof_b: int
+
+    @property
+    def force_unit(self) -> str:
+        return "N m" if self.unit == "rad" else "N"
+
+
+@dataclass(frozen=True)
+class Plant:
+    """A compiled plant of N channels (one joint is N = 1) and the ids the loop needs, resolved once.
+
+    Attributes:
+        model: the compiled MuJoCo model, the true plant (auto-reset disabled; a robot's error motions applied).
+        kind: "sliding_mass", "two_mass", "rotary_inertia", "two_inertia" (`KINDS`: a lumped model whose
+            linear parameters ffbench knows), or "mjcf" (any other model: a robot, a user's MJCF).
         params: the effective physical parameters (scenario values, else the file's).
-        actuator: index of the force actuator.
-        qpos_a, qvel_a: addresses of the (motor-side) mass A; the only mass of a sliding_mass.
-        qpos_b, qvel_b: addresses of the load mass B (equal to A's for a sliding_mass).
+        channels: the actuated joints, in actuator order.
+        home: the start pose, the whole qpos (the model's "home" keyframe, else qpos0).
+        design: the feedforward's model of an "mjcf" plant (nominal geometry, scaled masses; None for a lumped one).
+        tool: the tool site's id (None: the model has none, or a lumped plant).
+        coulomb: each channel's Coulomb level in the design [N or N m] (None for a lumped plant: `params.coulomb`).
+        errors: the error motions applied to the true plant (name -> value).
 
     A rotary plant's inertia is its mass, its angle the position and its torque the force.
     """
@@ -60,11 +91,67 @@ class Plant:
     model: mujoco.MjModel
     kind: str
     params: PlantParams
-    actuator: int
-    qpos_a: int
-    qvel_a: int
-    qpos_b: int
-    qvel_b: int
+    channels: tuple[Channel, ...]
+    home: np.ndarray
+    design: mujoco.MjModel | None = None
+    tool: int | None = None
+    coulomb: np.ndarray | None = None
+    errors: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        """How many channels (actuated joints)."""
+        return len(self.channels)
+
+    @property
+    def joints(self) -> tuple[str, ...]:
+        return tuple(c.name for c in self.channels)
+
+    @property
+    def units(self) -> tuple[str, ...]:
+        return tuple(c.unit for c in self.channels)
+
+    @property
+    def actuators(self) -> tuple[int, ...]:
+        return tuple(c.actuator for c in self.channels)
+
+    @property
+    def qpos(self) -> tuple[int, ...]:
+        """Each channel's driven joint's qpos address."""
+        return tuple(c.qpos_a for c in self.channels)
+
+    @property
+    def dof(self) -> tuple[int, ...]:
+        return tuple(c.dof_a for c in self.channels)
+
+    def force_unit(self, j: int) -> str:
+        return self.channels[j].force_unit
+
+    @property
+    def lumped(self) -> bool:
+        """Its linear parameters (mass, friction, stiffness) are known: what the sampled inverse and the two-body designs need (`CAPABILITIES`)."""
+        return self.kind in KINDS
+
+    # The one-channel queries of a lumped plant (its channel 0).
+    @property
+    def actuator(self) -> int:
+        return self.channels[0].actuator
+
+    @property
+    def qpos_a(self) -> int:
+        return self.channels[0].qpos_a
+
+    @property
+    def qvel_a(self) -> int:
+        return self.channels[0].dof_a
+
+    @property
+    def qpos_b(self) -> int:
+        return self.channels[0].qpos_b
+
+    @property
+    def qvel_b(self) -> int:
+        return self.channels[0].dof_b
 
     @property
     def two_mass(self) -> bool:
@@ -74,12 +161,30 @@ class Plant:
     @property
     def rotary(self) -> bool:
         """Hinge joints: angles in rad, velocities in rad/s, torques in N m, inertias in kg m^2."""
-        return KINDS[self.kind][3] == "hinge"
+        return all(u == "rad" for u in self.units)
 
     @property
     def keys(self) -> tuple[str, ...]:
-        """The [plant] keys of its kind."""
-        return KINDS[self.kind][4]
+        """The [plant] keys of its kind (() for an "mjcf" plant: its parameters are its MJCF's)."""
+        return KINDS[self.kind][4] if self.kind in KINDS else ()
+
+
+#: What needs a lumped model (`Plant.lumped`): feature -> why. Every refusal for an "mjcf" plant comes from here.
+CAPABILITIES: dict[str, str] = {
+    "feedforward.mode = \"sampled\"": "the sampled inverse and ZPETC invert the exact sampled transfer function of the lumped linear model",
+    "ffbench tune": "the basis fit and its verdict are judged against the lumped model's true gains",
+    "ffbench learn": "the learning operator is designed on the lumped model's exact sampled loop",
+    "ffbench modes": "the closed loop's modes come from the lumped plant's linearisation",
+    "ffbench frf": "the measured FRF is judged beside the lumped model's exact one",
+    "ffbench shaper": "the mode is fitted to the lumped loop's FRF",
+}
+
+
+def require_lumped(plant: "Plant", feature: str, source: str, key: str) -> None:
+    """Refuse `feature` (a key of `CAPABILITIES`) on a plant without a lumped model, in one line with the reason."""
+    if not plant.lumped:
+        raise InputError(source, key, f"{feature} needs a lumped plant (sliding_mass, two_mass, hinge, two_inertia): {CAPABILITIES[feature]}; "
+                         f"this model's joints: {', '.join(plant.joints)}")
 
 
 def model_path(name: str, source: str = "<dict>") -> Path:
@@ -185,12 +290,11 @@ def build(scenario: Scenario) -> Plant:
     except Exception as exc:  # MuJoCo raises ValueError with the parser's message
         raise InputError(src, "plant.model", f"cannot load {path}: {str(exc).strip().splitlines()[0]}") from None
 
-    if len(spec.actuators) > 1:
-        raise InputError(src, "plant.model", f"{path}: {len(spec.actuators)} actuators, a model with several joints: `ffbench run`, `check` and `sweep` "
-                         "drive it (each joint under its own name); this command drives one joint")
     kind = next((k for k in ("two_mass", "two_inertia", "sliding_mass", "rotary_inertia") if _find(spec.joints, KINDS[k][0]) is not None), None)
-    if kind is None:
-        raise InputError(src, "plant.model", f"{path}: no joint named 'slide' (sliding mass), 'slide_a' (two mass), 'hinge' (rotary inertia) or 'hinge_a' (two inertia)")
+    if len(spec.actuators) != 1 or kind is None:  # no lumped model: any MJCF, each actuated joint a channel
+        from . import robot
+
+        return robot.build(scenario)
     name_a, name_b, name_tendon, joint_type, allowed = KINDS[kind]
     two = name_b is not None
     joint_a = _find(spec.joints, name_a)
@@ -299,13 +403,6 @@ def build(scenario: Scenario) -> Plant:
             viscous=float(model.dof_damping[ja.dofadr[0]]),
             coulomb=float(model.dof_frictionloss[ja.dofadr[0]]),
         )
-    return Plant(
-        model=model,
-        kind=kind,
-        params=params,
-        actuator=actuators[0],
-        qpos_a=int(ja.qposadr[0]),
-        qvel_a=int(ja.dofadr[0]),
-        qpos_b=int(jb.qposadr[0]),
-        qvel_b=int(jb.dofadr[0]),
-    )
+    unit = "rad" if joint_type == "hinge" else "m"
+    channel = Channel(joint_a.name, unit, actuators[0], int(ja.qposadr[0]), int(ja.dofadr[0]), int(jb.qposadr[0]), int(jb.dofadr[0]))
+    return Plant(model=model, kind=kind, params=params, channels=(channel,), home=np.array(model.qpos0, dtype=float))

@@ -71,12 +71,18 @@ class RunInfo:
         plant: the effective plant parameters (``mass``, ``viscous``, ``coulomb``; for two_mass
             ``mass_a``, ``mass_b``, ``stiffness``, ``damping``, ``viscous``, ``coulomb``; for the rotary
             plants ``inertia`` or ``inertia_a``, ``inertia_b`` in place of the masses) [SI].
-        kind: "sliding_mass", "two_mass", "rotary_inertia" or "two_inertia". On a rotary plant (hinge
+        kind: "sliding_mass", "two_mass", "rotary_inertia", "two_inertia", or "mjcf" (any other model; `plant` is then empty). On a rotary plant (hinge
             joints) every position here is an angle [rad] and every force a torque [N m].
         measure: the fed-back mass, "a" or "b".
         setpoint: the whole run's setpoint at the ticks (after the shaper): `Samples` with
             arrays ``t``, ``position``, ``velocity``, ``acceleration``, ``jerk``, ``snap``, for look-ahead.
         n_ticks: ticks in the run.
+        joints: the actuated joints' names, in actuator order (one for a plant of one joint).
+        units: each joint's position unit, "m" or "rad".
+
+    With several joints every position, velocity and force in the `Reading` is a read-only numpy
+    array (one value per joint, in actuator order), the setpoint's arrays are (ticks, joints), and
+    the law returns one force per joint.
     """
 
     rate: float
@@ -86,6 +92,8 @@ class RunInfo:
     measure: str
     setpoint: Samples
     n_ticks: int
+    joints: tuple[str, ...] = ()
+    units: tuple[str, ...] = ()
     _signals: dict[str, np.ndarray] | None = None
     _k: int = 0
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from .errors import InputError
 from .metrics import JOINT_METRICS, METRICS
-from .plant import check_motor, model_path
+from .plant import Channel, Plant, check_motor, model_path
 from .scenario import PER_JOINT, Scenario, joint_values
 
 #: The error motions of the SCARA (handbook Table 10.2), their unit and how they are applied.
@@ -50,41 +50,8 @@ _BODIES = {"eps_z1": "arm1", "eps_z2": "arm2", "eps_x3": "quill", "eps_y3": "qui
 _NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
 
 
-@dataclass(frozen=True)
-class Robot:
-    """A compiled multi-joint plant and what the loop and the designs need.
-
-    Attributes:
-        model: the true plant (error motions applied; auto-reset off).
-        design: the feedforward's model (nominal geometry, scaled masses, no friction constraint).
-        joints: the actuated joints' names, in actuator order.
-        units: each joint's position unit, "rad" or "m".
-        actuators: actuator index of each joint.
-        qpos, dof: each joint's qpos and dof address.
-        home: the start pose, the whole qpos (the model's "home" keyframe, else qpos0).
-        tool: the tool site's id (None: the model has no site).
-        coulomb: each joint's Coulomb level in the design [N m or N].
-        errors: the error motions applied to the true plant (name -> value).
-    """
-
-    model: mujoco.MjModel
-    design: mujoco.MjModel
-    joints: tuple[str, ...]
-    units: tuple[str, ...]
-    actuators: tuple[int, ...]
-    qpos: tuple[int, ...]
-    dof: tuple[int, ...]
-    home: np.ndarray
-    tool: int | None
-    coulomb: np.ndarray
-    errors: dict[str, float]
-
-    @property
-    def n(self) -> int:
-        return len(self.joints)
-
-    def force_unit(self, j: int) -> str:
-        return "N m" if self.units[j] == "rad" else "N"
+#: A robot is a plant like any other: N channels (`ffbench.plant.Plant`, kind "mjcf").
+Robot = Plant
 
 
 def joint_names(scenario: Scenario) -> tuple[str, ...]:
@@ -196,8 +163,10 @@ def build(scenario: Scenario) -> Robot:
     if s.feedforward.mode == "model":
         _scale_masses(design, s.feedforward.model_error, src)
 
-    joints, units, acts, qpos, dof = [], [], [], [], []
+    channels: list[Channel] = []
     hinge, slide = int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)
+    if model.nu == 0:
+        raise InputError(src, "plant.model", f"{path}: no actuator: ffbench drives a model through <motor> actuators on its joints")
     for i in range(model.nu):
         jid = int(model.actuator_trnid[i, 0])
         jtype = int(model.jnt_type[jid]) if model.actuator_trntype[i] == mujoco.mjtTrn.mjTRN_JOINT else None
@@ -207,26 +176,42 @@ def build(scenario: Scenario) -> Robot:
         name = model.joint(jid).name
         if not name or not _NAME.fullmatch(name):
             raise InputError(src, "plant.model", f"{path}: the joint of actuator {i} needs a name of letters, digits and '_' (it names trace columns and metrics), got {name!r}")
-        if name in joints:
+        if name in (c.name for c in channels):
             raise InputError(src, "plant.model", f"{path}: two actuators drive joint {name!r}")
-        clash = next((f"{m}_{name}" for m in JOINT_METRICS if f"{m}_{name}" in METRICS), None)
-        if clash:
-            raise InputError(src, "plant.model", f"{path}: joint {name!r} would name its metrics like the one-joint metric {clash}: rename the joint")
-        joints.append(name)
-        units.append("rad" if jtype == hinge else "m")
-        acts.append(i)
-        qpos.append(int(model.jnt_qposadr[jid]))
-        dof.append(int(model.jnt_dofadr[jid]))
+        if model.nu > 1:
+            clash = next((f"{m}_{name}" for m in JOINT_METRICS if f"{m}_{name}" in METRICS), None)
+            if clash:
+                raise InputError(src, "plant.model", f"{path}: joint {name!r} would name its metrics like the one-joint metric {clash}: rename the joint")
+            clash = next((f"{c}_{name}" for c in trace_columns() if f"{c}_{name}" in trace_columns()), None)
+            if clash:
+                raise InputError(src, "plant.model", f"{path}: joint {name!r} would name its trace columns like the column {clash}: rename the joint")
+        adr, dof = int(model.jnt_qposadr[jid]), int(model.jnt_dofadr[jid])
+        channels.append(Channel(name, "rad" if jtype == hinge else "m", i, adr, dof, adr, dof))
     key = next((k for k in range(model.nkey) if model.key(k).name == "home"), None)
     home = np.array(model.key_qpos[key] if key is not None else model.qpos0, dtype=float)
+    for c in channels:  # the start pose within each limited joint's range
+        jid = int(model.actuator_trnid[c.actuator, 0])
+        lo, hi = model.jnt_range[jid]
+        if model.jnt_limited[jid] and not lo <= home[c.qpos_a] <= hi:
+            raise InputError(src, "plant.model", f"{path}: the start pose puts joint {c.name} at {home[c.qpos_a]:g} {c.unit}, outside its range [{lo:g}, {hi:g}]")
     tool = None
     if model.nsite:
         named = [i for i in range(model.nsite) if model.site(i).name == "tool"]
         tool = named[0] if named else model.nsite - 1
-    robot = Robot(model=model, design=design, joints=tuple(joints), units=tuple(units), actuators=tuple(acts), qpos=tuple(qpos), dof=tuple(dof),
-                  home=home, tool=tool, coulomb=np.array([design.dof_frictionloss[d] for d in dof]), errors=errors)
+    robot = Plant(model=model, kind="mjcf", params=p, channels=tuple(channels), home=home, design=design, tool=tool,
+                  coulomb=np.array([design.dof_frictionloss[c.dof_a] for c in channels]), errors=errors)
     _check_lists(s, robot)
     return robot
+
+
+def trace_columns() -> tuple[str, ...]:
+    from .trace import CHANNEL_COLUMNS
+
+    return tuple(CHANNEL_COLUMNS)
+
+
+#: Per-joint keys whose unit does not depend on the joint's (seconds, hertz, a ratio): a scalar serves joints of mixed units.
+_SAME_UNIT = ("controller.delay", "shaper.frequency", "shaper.damping")
 
 
 def per_joint(s: Scenario, robot: Robot, key: str, shown: str | None = None) -> np.ndarray:
@@ -241,7 +226,7 @@ def per_joint(s: Scenario, robot: Robot, key: str, shown: str | None = None) -> 
     if len(values) == 1 and robot.n > 1:
         if name == "target":
             raise InputError(s.source, where, f"expected {robot.n} joint positions ({', '.join(robot.joints)}), got one")
-        if len(set(robot.units)) > 1 and values[0] not in (0.0, math.inf) and key != "controller.delay":  # seconds: the same unit for every joint
+        if len(set(robot.units)) > 1 and values[0] not in (0.0, math.inf) and key not in _SAME_UNIT:
             raise InputError(s.source, where, f"one value for joints of mixed units ({_joint_list(robot)}): give a list of {robot.n}, one per joint")
         values = values * robot.n
     if len(values) != robot.n:
@@ -259,34 +244,37 @@ def _joint_list(robot: Robot) -> str:
 
 
 def _check_lists(s: Scenario, robot: Robot) -> None:
-    """Every per-joint key has one value per joint, and what several joints cannot do yet is refused by name."""
-    if s.trajectory.kind == "point_to_point" and s.trajectory.target is None and s.trajectory.order is not None:
+    """Every per-joint key has one value per joint, and what needs a lumped model or one joint is refused by name."""
+    from .plant import require_lumped
+
+    tr = s.trajectory
+    one = robot.n == 1 and tr.target is None and not any("target" in m for m in (tr.moves or ()))  # one joint moved as a one-joint plant is
+    if not one and tr.kind == "point_to_point" and tr.target is None and tr.order is not None:
         raise InputError(s.source, "trajectory.target", f"a model with several joints moves in joint space: give target = [...], one position per joint ({_joint_list(robot)})")
     for key in PER_JOINT:
         if key.startswith("trajectory.") and key not in used_limits(s.trajectory.order):
             continue
-        if key == "trajectory.target" and s.trajectory.target is None:
+        section, name = key.split(".")
+        if getattr(getattr(s, section), name) is None:
             continue
         per_joint(s, robot, key)
-    tr = s.trajectory
-    if tr.distance != 1.0:
-        raise InputError(s.source, "trajectory.distance", f"is for one joint; a model with several joints moves to trajectory.target = [...] ({_joint_list(robot)})")
-    if tr.kind == "sequence" and tr.target is not None:
-        raise InputError(s.source, "trajectory.target", 'with kind = "sequence" each [[trajectory.moves]] gives its own target')
-    if tr.kind == "sequence" and tr.back_and_forth:
-        raise InputError(s.source, "trajectory.back_and_forth", 'not with kind = "sequence": make the way back a move of its own')
-    if tr.kind in ("cosine", "file"):
-        raise InputError(s.source, "trajectory.kind", f"{tr.kind!r} is for one joint; several joints move point_to_point or by a sequence of targets")
-    for key, unsupported in (("controller.law", s.controller.law is not None), ("shaper.kind", s.shaper.kind != "none"),
-                             ("sensor", not s.sensor.ideal), ("disturbance", bool(s.disturbance)),
-                             ("controller.measure", s.controller.measure != "a"),
-                             ("feedforward.mode", s.feedforward.mode not in ("gains", "model"))):
-        if unsupported:
-            raise InputError(s.source, key, "not available for a model with several joints (yet): it works on one joint")
+    if not one:
+        if tr.distance != 1.0:
+            raise InputError(s.source, "trajectory.distance", f"is for one joint; a model with several joints moves to trajectory.target = [...] ({_joint_list(robot)})")
+        if tr.kind == "sequence" and tr.target is not None:
+            raise InputError(s.source, "trajectory.target", 'with kind = "sequence" each [[trajectory.moves]] gives its own target')
+        if tr.kind == "sequence" and tr.back_and_forth:
+            raise InputError(s.source, "trajectory.back_and_forth", 'not with kind = "sequence": make the way back a move of its own')
+        if tr.kind in ("cosine", "file"):
+            raise InputError(s.source, "trajectory.kind", f"{tr.kind!r} moves one joint; several joints move point_to_point or by a sequence of targets")
+    if s.controller.measure != "a":
+        raise InputError(s.source, "controller.measure", f"'b' feeds back a load joint behind a spring: this model's channels ({_joint_list(robot)}) have none")
+    if s.feedforward.mode == "sampled":
+        require_lumped(robot, 'feedforward.mode = "sampled"', s.source, "feedforward.mode")
+    for i, dist in enumerate(s.disturbance):
+        if dist.on not in ("a",) + robot.joints:
+            raise InputError(s.source, f"disturbance[{i}].on", f"{dist.on!r} is not a joint of this model: one of {', '.join(robot.joints)} (or 'a', the first)")
     ff = s.feedforward
-    for key in ("kfj", "kfs"):
-        if getattr(ff, key):
-            raise InputError(s.source, f"feedforward.{key}", "not available for a model with several joints (yet)")
     if ff.mode == "gains" and ff.model_error not in (0, 0.0):
         raise InputError(s.source, "feedforward.model_error", 'only for mode = "model"')
 
@@ -318,16 +306,16 @@ def tool_positions(model: mujoco.MjModel, home: np.ndarray, qpos_adr: tuple[int,
     return out
 
 
-def inverse_dynamics(robot: Robot, position: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray) -> np.ndarray:
-    """The joint forces that make the design model follow the setpoint: `mj_inverse` at each tick, plus Coulomb by sign(v).
+def inverse_dynamics_parts(robot: Robot, position: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The joint forces that make the design model follow the setpoint: `mj_inverse` at each tick, and Coulomb by sign(v).
 
     Args:
         position, velocity, acceleration: (ticks, joints) of the setpoint.
 
     Returns:
-        (ticks, joints) forces [N m or N]: inertia with its coupling, Coriolis and
+        (rigid, coulomb), each (ticks, joints) [N m or N]: inertia with its coupling, Coriolis and
         centrifugal terms, gravity and joint damping (MuJoCo's inverse dynamics of
-        the design model with its friction constraint disabled), and each joint's
+        the design model with its friction constraint disabled); and each joint's
         Coulomb level times the sign of its setpoint velocity. Joints that are
         not actuated are at their home position and at rest in the design.
     """
@@ -350,7 +338,13 @@ def inverse_dynamics(robot: Robot, position: np.ndarray, velocity: np.ndarray, a
             out[k] = qfrc
     finally:
         m.opt.disableflags = saved
-    return out[:, dof] + robot.coulomb * np.sign(velocity)
+    return out[:, dof], robot.coulomb * np.sign(velocity)
+
+
+def inverse_dynamics(robot: Robot, position: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray) -> np.ndarray:
+    """The whole computed-torque feedforward, (ticks, joints): `inverse_dynamics_parts` summed."""
+    rigid, coulomb = inverse_dynamics_parts(robot, position, velocity, acceleration)
+    return rigid + coulomb
 
 
 def error_motion_jacobian(scenario: Scenario, q: np.ndarray, keys=tuple(ERROR_MOTIONS), h: float = 1e-6) -> dict[str, np.ndarray]:

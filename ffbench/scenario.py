@@ -269,7 +269,7 @@ class Sensor:
 
     @property
     def ideal(self) -> bool:
-        return self.noise == 0 and self.resolution == 0 and self.velocity == "measured"
+        return all(v == 0 for v in joint_values(self.noise) + joint_values(self.resolution)) and self.velocity == "measured"
 
 
 def _sweep_table(value: Any) -> str | None:
@@ -303,7 +303,8 @@ class Disturbance:
     pitch: float = param(0.01, float, "m", "ripple: force sin(2 pi x / pitch + phase), x the position of the mass it acts on", _positive_finite)
     phase: float = param(0.0, float, "rad", "sine and ripple: the phase", _finite)
     seed: int = param(0, int, doc="noise: its seed", check=_nonnegative)
-    on: str = param("a", str, doc='the mass it acts on: "a" (the actuated one) or "b" (two_mass: the load)', check=_one_of("a", "b"))
+    on: str = param("a", str, doc='the joint it acts on: "a" (the actuated one; a robot\'s first joint) or "b" (two_mass, two_inertia: the load), or a robot\'s joint by name',
+                  check=lambda v: None if re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", v) else "must be \"a\", \"b\" or a joint's name")
     measured: bool = param(False, bool, doc="measured: the feedforward subtracts it at the same tick (on B it cancels the net force, and with feedback on A the spring's static deflection; B's transient remains)")
 
 
@@ -315,7 +316,7 @@ class Analysis:
 
 
 def _fields_of(keys: Sequence[str]) -> tuple[dataclasses.Field, ...]:
-    classes = {"trajectory": Trajectory, "controller": Controller, "feedforward": Feedforward}
+    classes = {"trajectory": Trajectory, "controller": Controller, "feedforward": Feedforward, "shaper": Shaper, "sensor": Sensor}
     out = []
     for key in keys:
         section, name = key.split(".")
@@ -475,7 +476,8 @@ def _suggest(name: str, candidates: Sequence[str]) -> str:
 #: Keys a plant with several joints takes as lists, one value per joint (a scalar: the same for every joint of one unit).
 PER_JOINT = ("trajectory.target", "trajectory.max_velocity", "trajectory.max_acceleration", "trajectory.max_jerk", "trajectory.max_snap",
              "controller.kp", "controller.kv", "controller.ki", "controller.delay", "controller.force_limit",
-             "feedforward.kfa", "feedforward.kfv", "feedforward.kfc")
+             "feedforward.kfa", "feedforward.kfv", "feedforward.kfc", "feedforward.kfj", "feedforward.kfs",
+             "shaper.frequency", "shaper.damping", "sensor.noise", "sensor.resolution")
 _PER_JOINT_FIELDS = _fields_of(PER_JOINT)
 #: The most joints a list may give values for.
 MAX_JOINTS = 64
@@ -636,12 +638,13 @@ def _check_consistency(s: Scenario) -> None:
     if need > 0.5 * available:
         raise InputError(src, "duration", f"{s.duration:g} s at {s.controller.rate:g} Hz is {s.duration * s.controller.rate:.3g} control ticks, "
                          f"about {need / 1e9:.3g} GB of memory: more than half of the {available / 1e9:.3g} GB available")
-    q = s.sensor.resolution
-    if q and q < s.physics.divergence_limit * 2.0**-50:
-        raise InputError(src, "sensor.resolution", f"{q:g} m is below what a double resolves over +-{s.physics.divergence_limit:g} m "
-                         f"(physics.divergence_limit): at least {s.physics.divergence_limit * 2.0**-50:.3g} m, or 0 for none")
-    if s.sensor.noise >= s.physics.divergence_limit:
-        raise InputError(src, "sensor.noise", f"{s.sensor.noise:g} m is not below physics.divergence_limit ({s.physics.divergence_limit:g} m)")
+    for q in joint_values(s.sensor.resolution):
+        if q and q < s.physics.divergence_limit * 2.0**-50:
+            raise InputError(src, "sensor.resolution", f"{q:g} m is below what a double resolves over +-{s.physics.divergence_limit:g} m "
+                             f"(physics.divergence_limit): at least {s.physics.divergence_limit * 2.0**-50:.3g} m, or 0 for none")
+    for noise in joint_values(s.sensor.noise):
+        if noise >= s.physics.divergence_limit:
+            raise InputError(src, "sensor.noise", f"{noise:g} m is not below physics.divergence_limit ({s.physics.divergence_limit:g} m)")
     ff = s.feedforward
     if hasattr(ff.model_error, "items") and s.plant.model in ONE_JOINT_MODELS:  # a table per body is for a robot's own model
         for key in ff.model_error:
@@ -649,7 +652,7 @@ def _check_consistency(s: Scenario) -> None:
                 raise InputError(src, "feedforward.model_error", f"unknown plant parameter {key!r}{_suggest(key, MODEL_PARAMETERS)}; one of {', '.join(MODEL_PARAMETERS)}")
     if ff.mode != "gains":
         for key in ("kfa", "kfv", "kfc", "kfj", "kfs"):
-            if getattr(ff, key) != 0.0:
+            if any(v != 0.0 for v in joint_values(getattr(ff, key))):
                 raise InputError(src, f"feedforward.{key}", f"set, but mode = {ff.mode!r} derives the feedforward from the plant; use mode = \"gains\" for hand-set gains")
     if (ff.mode == "function") != (ff.function is not None):
         raise InputError(src, "feedforward.function" if ff.function is None else "feedforward.mode",

@@ -28,7 +28,10 @@ DERIVATIVES = ("position", "velocity", "acceleration", "jerk", "snap")
 
 @dataclass(frozen=True)
 class Samples:
-    """A setpoint sampled at times ``t`` [s]: position [m] and derivatives up to snap [m/s^4]."""
+    """A setpoint sampled at times ``t`` [s]: position [m] and derivatives up to snap [m/s^4].
+
+    Each derivative is an array (ticks,) for one joint, or (ticks, joints) for several.
+    """
 
     t: np.ndarray
     position: np.ndarray
@@ -36,6 +39,12 @@ class Samples:
     acceleration: np.ndarray
     jerk: np.ndarray
     snap: np.ndarray
+
+    def joint(self, j: int) -> "Samples":
+        """Joint j's samples, as a one-joint setpoint's ((ticks,) arrays)."""
+        if np.ndim(self.position) == 1:
+            return self
+        return Samples(self.t, *(np.broadcast_to(getattr(self, name), np.shape(self.position))[:, j] for name in DERIVATIVES))
 
 
 class Setpoint(Protocol):
@@ -407,33 +416,30 @@ def phases(sp: Samples) -> np.ndarray:
 # -- joint space (several joints) -------------------------------------------------
 
 
-@dataclass(frozen=True)
-class JointSamples:
-    """A joint-space setpoint sampled at times ``t``: each derivative an array (ticks, joints)."""
-
-    t: np.ndarray
-    position: np.ndarray
-    velocity: np.ndarray
-    acceleration: np.ndarray
-    jerk: np.ndarray
-    snap: np.ndarray
-
-    def joint(self, j: int) -> Samples:
-        """Joint j's samples, as a one-joint setpoint's."""
-        return Samples(self.t, *(getattr(self, name)[:, j] for name in DERIVATIVES))
+#: Samples of several joints are `Samples` of (ticks, joints) arrays.
+JointSamples = Samples
 
 
 @dataclass(frozen=True)
 class JointSpace:
-    """One `Piecewise` per joint, sharing their breakpoints' times (time-synchronised moves)."""
+    """A setpoint per channel (one-joint setpoints: `Piecewise`, `Cosine`, shaped ones...), sampled together.
 
-    joints: tuple[Piecewise, ...]
+    Its samples are (ticks, joints) arrays; a plant of one joint has one.
+    """
+
+    joints: tuple
     end: float
 
-    def sample(self, t: np.ndarray) -> JointSamples:
+    def sample(self, t: np.ndarray) -> Samples:
         t = np.asarray(t, dtype=float)
         each = [p.sample(t) for p in self.joints]
-        return JointSamples(t, *(np.column_stack([getattr(e, name) for e in each]) for name in DERIVATIVES))
+        return Samples(t, *(np.column_stack([np.broadcast_to(np.asarray(getattr(e, name), dtype=float), t.shape) for e in each])
+                            for name in DERIVATIVES))
+
+
+def channels(sp, n: int) -> JointSpace:
+    """A one-joint setpoint as the setpoint of a plant of one channel (n = 1)."""
+    return JointSpace((sp,), end=sp.end) if n == 1 else sp
 
 
 @dataclass(frozen=True)

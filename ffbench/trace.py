@@ -62,21 +62,14 @@ COLUMNS: dict[str, tuple[str, str]] = {
 }
 
 
-#: Per-joint columns of a plant with several joints: ``<base>_<joint>`` (e.g. ``error_elbow``), in the joint's units
-#: ("m" here reads "m or rad", "N" reads "N or N m").
-JOINT_COLUMNS: dict[str, tuple[str, str]] = {
-    "setpoint": ("m", "the joint's setpoint position"),
-    "setpoint_velocity": ("m/s", "the joint's setpoint velocity"),
-    "setpoint_acceleration": ("m/s^2", "the joint's setpoint acceleration"),
-    "setpoint_jerk": ("m/s^3", "the joint's setpoint jerk"),
-    "position": ("m", "the joint's position"),
-    "velocity": ("m/s", "the joint's velocity"),
-    "error": ("m", "the joint's tracking error, setpoint - position"),
-    "force_feedback": ("N", "the joint's feedback force, kp e + kv e' + ki int e"),
-    "force_feedforward": ("N", "the joint's feedforward force (hand-set gains, or the inverse dynamics in mode model)"),
-    "force_command": ("N", "the joint's feedback + feedforward computed at this tick"),
-    "force": ("N", "the force applied to the joint over the next period (delayed, clipped)"),
+#: The columns of one channel (every column but time, phase, the two-body plant's a/b and the tool point's):
+#: a plant of one joint has them under these names, one of several joints as ``<base>_<joint>`` (e.g. ``error_elbow``),
+#: in the joint's units ("m" here reads "m or rad", "N" reads "N or N m").
+CHANNEL_COLUMNS: dict[str, tuple[str, str]] = {
+    name: value for name, value in COLUMNS.items() if name not in ("t", "phase", "position_a", "position_b", "error_a", "error_b")
 }
+#: The former name of `CHANNEL_COLUMNS`.
+JOINT_COLUMNS = CHANNEL_COLUMNS
 
 #: The tool point of a plant with several joints (a site of the model), in the world frame.
 TIP_COLUMNS: dict[str, tuple[str, str]] = {
@@ -89,10 +82,8 @@ COLUMNS.update(TIP_COLUMNS)
 
 def unit_of(base: str, unit: str) -> str:
     """The unit of a per-joint column for a joint whose positions are in `unit` ("m" or "rad")."""
-    u = JOINT_COLUMNS[base][0]
-    if unit == "rad":
-        return {"m": "rad", "m/s": "rad/s", "m/s^2": "rad/s^2", "m/s^3": "rad/s^3", "N": "N m"}[u]
-    return u
+    u = CHANNEL_COLUMNS[base][0]
+    return rotary_unit(u) if unit == "rad" else u
 
 
 def rotary_unit(unit: str) -> str:
@@ -138,7 +129,7 @@ class Trace:
         if "t" not in self.columns:
             raise ValueError("a trace needs a 't' column")
         n = len(self.columns["t"])
-        per_joint = {f"{base}_{j}" for base in JOINT_COLUMNS for j in self.joints}
+        per_joint = {f"{base}_{j}" for base in CHANNEL_COLUMNS for j in self.joints}
         for name, values in self.columns.items():
             if name not in COLUMNS and not name.startswith(USER_PREFIX) and name not in per_joint:
                 raise ValueError(f"unknown trace column {name!r}")
