@@ -635,7 +635,7 @@ def measure(s: Scenario, options: Options = Options()) -> Measurement:
 
     rate = s.controller.rate
     n, _ = check_options(options, rate)
-    plant = plant_mod.build(s)
+    plant = plant_mod.build_lumped(s, "ffbench frf")
     transient = options.transient if options.transient is not None else transient_periods(s, plant, n)
     ex = excitation(options, rate, transient)
     ms = s.replace(duration=(ex.ticks - 1) / rate)

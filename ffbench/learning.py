@@ -246,6 +246,9 @@ def learn(
     model_error=0.0,
 ) -> Learning:
     """Run up to `trials` trials of iterative learning on the scenario's move (see the module's docstring)."""
+    from .plant import build_lumped
+
+    build_lumped(s, "ffbench learn")
     check_settings(s, trials, gain, lead, cutoff, model_error)
     L = _learning_operator(s, model_error, lead, gain)
     Q = _q_filter(s.controller.rate, cutoff)

@@ -174,10 +174,15 @@ CAPABILITIES: dict[str, str] = {
     "feedforward.mode = \"sampled\"": "the sampled inverse and ZPETC invert the exact sampled transfer function of the lumped linear model",
     "ffbench tune": "the basis fit and its verdict are judged against the lumped model's true gains",
     "ffbench learn": "the learning operator is designed on the lumped model's exact sampled loop",
-    "ffbench modes": "the closed loop's modes come from the lumped plant's linearisation",
     "ffbench frf": "the measured FRF is judged beside the lumped model's exact one",
-    "ffbench shaper": "the mode is fitted to the lumped loop's FRF",
 }
+
+
+def build_lumped(scenario: Scenario, feature: str) -> "Plant":
+    """The scenario's plant, for a feature that needs a lumped model (`CAPABILITIES`); one line naming why otherwise."""
+    plant = build(scenario)
+    require_lumped(plant, feature, scenario.source, "plant.model")
+    return plant
 
 
 def require_lumped(plant: "Plant", feature: str, source: str, key: str) -> None:

@@ -699,11 +699,11 @@ def _cross_check(ls: Method, ph: Method, exp: Scenario, trace_of) -> None:
 
 def tune(s: Scenario, max_runs: int = 10) -> Tuning:
     """Identify the feedforward gains of a scenario's plant by both methods, judge and score them."""
-    from .plant import build
+    from .plant import build_lumped
 
     if max_runs < 1:
         raise InputError("tune", "max_runs", f"must be at least 1 (got {max_runs})")
-    plant = build(s)
+    plant = build_lumped(s, "ffbench tune")
     two = plant.two_mass
     exp = experiment(s, two)
     names = GAINS + (FLEX_GAINS if two else ())

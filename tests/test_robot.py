@@ -187,7 +187,7 @@ def test_a_users_xy_stage_is_two_sliding_masses():
         reference = np.asarray(sp)
         open_loop = one.controller.kp * reference + one.controller.kv * ref[f"setpoint_velocity_{name}"] + one.feedforward.kfa * ref[f"setpoint_acceleration_{name}"]
         data = loop.run(ready.plant, runner.gains_of(one), reference, open_loop)
-        assert np.max(np.abs(data.x - r.trace[f"position_{name}"])) < 1e-12 * max(1.0, np.max(np.abs(data.x)))
+        assert np.max(np.abs(data.x[:, 0] - r.trace[f"position_{name}"])) < 1e-12 * max(1.0, np.max(np.abs(data.x)))
 
 
 # -- the handbook's targets ---------------------------------------------------------------------
@@ -299,7 +299,8 @@ def test_summary_and_json_carry_joint_units(tmp_path):
     ("expect.max_abs_error_wrist=1", "expect.max_abs_error_wrist: no joint 'wrist'"),
     ("plant.mass=2", "plant.mass: does not apply to a model with several joints"),
     ("feedforward.model_error={arm3 = 0.1}", "no body 'arm3'"),
-    ("shaper.kind='zv'", "shaper.kind: not available for a model with several joints"),
+    ("shaper.kind='zv'", "shaper.frequency: the closed loop has no oscillatory mode that moves joint shoulder most to shape for"),
+    ("feedforward.mode='sampled'", "feedforward.mode: feedforward.mode = \"sampled\" needs a lumped plant"),
     ("controller.kp=[[1, 2], 3, 4]", "controller.kp[0]: expected a number (one per joint), got list"),
     ("plant.eps_z1=1e300", "plant.eps_z1: must be within +-1"),
     ("trajectory.distance=2", "trajectory.distance: is for one joint"),
@@ -315,8 +316,9 @@ def test_bad_lists_get_one_line_and_exit_2(override, needle):
 def test_one_joint_plants_refuse_lists_and_joint_commands_refuse_robots():
     proc = cli("run", "notes-pd-order2", "--no-rrd", "--set", "controller.kp=[1, 2]")
     assert proc.returncode == 2 and "controller.kp: 2 values, but the plant has one joint" in proc.stderr
-    proc = cli("tune", SCENARIOS / "scara-pd.toml")
-    assert proc.returncode == 2 and "3 actuators, a model with several joints" in proc.stderr and "Traceback" not in proc.stderr
+    for command in ("tune", "learn", "frf"):
+        proc = cli(command, SCENARIOS / "scara-pd.toml")
+        assert proc.returncode == 2 and f"ffbench {command} needs a lumped plant" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
     # A list of one is the scalar.
     s = ffbench.load(SCENARIOS / "notes-pd-order2.toml", ["controller.kp=[40]"])
     assert s.controller.kp == 40.0
