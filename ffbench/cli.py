@@ -89,6 +89,11 @@ def _not_the_input(flag: str, out: str | None, path: Path) -> None:
         raise InputError(flag, out, "is the scenario file being read: write the new scenario to another file")
 
 
+def _g(value) -> str:
+    """A key's value for a message: a number, or one per joint."""
+    return "[" + ", ".join(f"{v:g}" for v in value) + "]" if isinstance(value, (tuple, list)) else f"{value:g}"
+
+
 def _delays(s: Scenario) -> str:
     """The input delay in ticks: one number, or one per joint ([10, 2, 2])."""
     from .scenario import joint_values
@@ -410,11 +415,12 @@ def cmd_modes(args: argparse.Namespace) -> int:
 
     if s.controller.law is not None:
         print(f"note: controller.law ({s.controller.law}) is your own law: the closed loop below is the built-in "
-              f"[controller] gains' (kp {s.controller.kp:g}, kv {s.controller.kv:g}, ki {s.controller.ki:g}), not your law's", file=sys.stderr)
+              f"[controller] gains' (kp {_g(s.controller.kp)}, kv {_g(s.controller.kv)}, ki {_g(s.controller.ki)}), not your law's", file=sys.stderr)
     print(f"== {s.name}: plant {s.plant.model}, friction removed (MuJoCo's linearisation of one physics step)")
     rows = [[kind(m), *f_and_damping(m), f"{m.s.real:.4g} {m.s.imag:+.4g}j"] for m in pm]
     print(_table(rows, ["mode", "f [Hz]", "damping", "pole s [1/s]"]))
-    print(f"\nclosed loop, sampled at {c.rate:g} Hz, delay {s.delay_ticks} ticks, kp {c.kp:g}, kv {c.kv:g}, ki {c.ki:g}")
+    print(f"\nclosed loop, sampled at {c.rate:g} Hz, delay {_delays(s)} ticks, kp {_g(c.kp)}, kv {_g(c.kv)}, ki {_g(c.ki)}"
+          + ("" if plant.n == 1 else f" (joints {', '.join(plant.joints)}; about the home pose, held against gravity)"))
     rows = [[f"{abs(m.z):.6g}", kind(m), *f_and_damping(m), "UNSTABLE" if abs(m.z) > 1 + 1e-9 else ""] for m in cl]
     print(_table(rows, ["|z|", "mode", "f [Hz]", "damping", ""]))
     verdict = "stable" if stable else "UNSTABLE"

@@ -365,7 +365,9 @@ def run(
                         info._k = k
                         try:
                             out = law(k, reading)
-                        except (Exception, SystemExit) as exc:  # the user's code: reported as theirs, with the tick
+                        except KeyboardInterrupt:  # Ctrl-C or SIGTERM while the law ran: an interrupted run, not the law's failure
+                            raise
+                        except BaseException as exc:  # the user's code (sys.exit() too): reported as theirs, with the tick
                             ticks, failure = k, (describe(exc), exc)
                             break
                         problem = _law_output(out, nc, fb_out)

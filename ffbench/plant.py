@@ -232,18 +232,6 @@ def mujoco_warnings():
         mujoco.set_mju_user_warning(previous)
 
 
-def _check_actuator(model: mujoco.MjModel, i: int, path: Path, src: str) -> None:
-    """The one actuator must be a plain force (motor) whose force is the control: the trace's force is what MuJoCo applies.
-
-    Anything else would make the reported force not the applied one, so it is
-    refused with the reason (and what to use instead).
-    """
-    if model.nu != 1:
-        raise InputError(src, "plant.model", f"{path}: {model.nu} actuators, a model with several joints: `ffbench run`, `check` and `sweep` "
-                         "drive it (each joint under its own name); this command drives one force actuator (on the joint 'slide' or 'slide_a')")
-    check_motor(model, i, path, src)
-
-
 def check_motor(model: mujoco.MjModel, i: int, path: Path, src: str) -> None:
     """Actuator i must be a plain motor on a joint, gear 1, unlimited, undelayed: its control is the force the trace reports."""
     name = model.actuator(i).name or f"#{i}"
@@ -259,6 +247,12 @@ def check_motor(model: mujoco.MjModel, i: int, path: Path, src: str) -> None:
     if model.actuator_ctrllimited[i] or model.actuator_forcelimited[i]:
         raise InputError(src, "plant.model", f"{what} limits its control or force (ctrlrange/forcerange clip it silently); "
                          "remove the range and use controller.force_limit, which the trace reports")
+    jid = int(model.actuator_trnid[i, 0])
+    if model.jnt_actfrclimited[jid]:
+        lo, hi = model.jnt_actfrcrange[jid]
+        raise InputError(src, "plant.model", f"{what}: its joint {model.joint(jid).name!r} limits the actuator force to [{lo:g}, {hi:g}] "
+                         "(actuatorfrcrange clips it silently, so the trace would report forces MuJoCo does not apply); "
+                         "remove it and use controller.force_limit, which the trace reports")
     if model.actuator_delay[i] > 0:
         raise InputError(src, "plant.model", f"{what} has a delay of its own; remove it and use controller.delay")
 
@@ -381,7 +375,7 @@ def build(scenario: Scenario) -> Plant:
     actuators = [i for i in range(model.nu) if model.actuator_trnid[i, 0] == ja.id]
     if not actuators:
         raise InputError(src, "plant.model", f"{path}: no actuator on joint {joint_a.name!r}")
-    _check_actuator(model, actuators[0], path, src)
+    check_motor(model, actuators[0], path, src)
     body_ids = (model.jnt_bodyid[ja.id], model.jnt_bodyid[jb.id])
     if joint_type == "hinge":  # the inertia about the axis: the joint-space mass at rest, armature included
         inertias = {"inertia_a": float(model.dof_M0[ja.dofadr[0]]), "inertia_b": float(model.dof_M0[jb.dofadr[0]])} if two else {"inertia": float(model.dof_M0[ja.dofadr[0]])}

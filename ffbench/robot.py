@@ -177,15 +177,10 @@ def build(scenario: Scenario) -> Robot:
             raise InputError(src, "plant.model", f"{path}: the joint of actuator {i} needs a name of letters, digits and '_' (it names trace columns and metrics), got {name!r}")
         if name in (c.name for c in channels):
             raise InputError(src, "plant.model", f"{path}: two actuators drive joint {name!r}")
-        if model.nu > 1:
-            clash = next((f"{m}_{name}" for m in JOINT_METRICS if f"{m}_{name}" in METRICS), None)
-            if clash:
-                raise InputError(src, "plant.model", f"{path}: joint {name!r} would name its metrics like the one-joint metric {clash}: rename the joint")
-            clash = next((f"{c}_{name}" for c in trace_columns() if f"{c}_{name}" in trace_columns()), None)
-            if clash:
-                raise InputError(src, "plant.model", f"{path}: joint {name!r} would name its trace columns like the column {clash}: rename the joint")
         adr, dof = int(model.jnt_qposadr[jid]), int(model.jnt_dofadr[jid])
         channels.append(Channel(name, "rad" if jtype == hinge else "m", i, adr, dof, adr, dof))
+    if len(channels) > 1:
+        _check_names(tuple(c.name for c in channels), src, path)
     key = next((k for k in range(model.nkey) if model.key(k).name == "home"), None)
     home = np.array(model.key_qpos[key] if key is not None else model.qpos0, dtype=float)
     for c in channels:  # the start pose within each limited joint's range
@@ -203,10 +198,20 @@ def build(scenario: Scenario) -> Robot:
     return robot
 
 
-def trace_columns() -> tuple[str, ...]:
-    from .trace import CHANNEL_COLUMNS
+def _check_names(joints: tuple[str, ...], src: str, path: Path) -> None:
+    """The joints' columns and metrics (``<base>_<joint>``) name one thing each: no joint makes another's name or a fixed one."""
+    from .trace import CHANNEL_COLUMNS, COLUMNS
 
-    return tuple(CHANNEL_COLUMNS)
+    for bases, fixed, what in ((CHANNEL_COLUMNS, COLUMNS, "trace column"), (JOINT_METRICS, METRICS, "metric")):
+        seen: dict[str, str] = {}
+        for joint in joints:
+            for base in bases:
+                name = f"{base}_{joint}"
+                other = seen.get(name) or (name if name in fixed else None)
+                if other is not None:
+                    by = f"joint {seen[name]!r}'s" if name in seen else "the plant's"
+                    raise InputError(src, "plant.model", f"{path}: joint {joint!r} would name its {what} {name!r} like {by} {what}: rename the joint")
+                seen[name] = joint
 
 
 #: Per-joint keys whose unit does not depend on the joint's (seconds, hertz, a ratio): a scalar serves joints of mixed units.
@@ -338,12 +343,6 @@ def inverse_dynamics_parts(robot: Robot, position: np.ndarray, velocity: np.ndar
     finally:
         m.opt.disableflags = saved
     return out[:, dof], robot.coulomb * np.sign(velocity)
-
-
-def inverse_dynamics(robot: Robot, position: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray) -> np.ndarray:
-    """The whole computed-torque feedforward, (ticks, joints): `inverse_dynamics_parts` summed."""
-    rigid, coulomb = inverse_dynamics_parts(robot, position, velocity, acceleration)
-    return rigid + coulomb
 
 
 def error_motion_jacobian(scenario: Scenario, q: np.ndarray, keys=tuple(ERROR_MOTIONS), h: float = 1e-6) -> dict[str, np.ndarray]:

@@ -210,6 +210,9 @@ def _controller_of(s: Scenario, controller: Any) -> Any:
             raise InputError(s.source, "controller.params", f"{s.controller.law} is not a class: it takes no parameters")
         else:
             controller = target
+        if not callable(controller):
+            raise InputError(s.source, key, f"{s.controller.law} is {type(controller).__name__} {controller!r:.40}, not a law: give a class, "
+                             "or a callable law(k, reading) -> force (see ffbench.protocols.Controller)")
     if not callable(controller):
         raise TypeError(f"controller: expected a callable law(k, reading) -> force (see ffbench.protocols.Controller), got {type(controller).__name__}")
     return controller

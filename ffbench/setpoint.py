@@ -416,10 +416,6 @@ def phases(sp: Samples) -> np.ndarray:
 # -- joint space (several joints) -------------------------------------------------
 
 
-#: Samples of several joints are `Samples` of (ticks, joints) arrays.
-JointSamples = Samples
-
-
 @dataclass(frozen=True)
 class JointSpace:
     """A setpoint per channel (one-joint setpoints: `Piecewise`, `Cosine`, shaped ones...), sampled together.
@@ -435,11 +431,6 @@ class JointSpace:
         each = [p.sample(t) for p in self.joints]
         return Samples(t, *(np.column_stack([np.broadcast_to(np.asarray(getattr(e, name), dtype=float), t.shape) for e in each])
                             for name in DERIVATIVES))
-
-
-def channels(sp, n: int) -> JointSpace:
-    """A one-joint setpoint as the setpoint of a plant of one channel (n = 1)."""
-    return JointSpace((sp,), end=sp.end) if n == 1 else sp
 
 
 @dataclass(frozen=True)

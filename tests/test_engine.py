@@ -213,3 +213,93 @@ def test_scara_with_shaper_sensor_and_a_measured_disturbance():
     assert 0 < fc < 2.0
     assert hit.metrics["final_error_elbow"] == pytest.approx((2.0 - fc) / kp, rel=0.02)
     assert np.max(np.abs(cancelled.trace["position_elbow"] - nominal.trace["position_elbow"])) < 1e-9
+
+
+def test_the_xy_stages_closed_loop_modes_are_its_two_axes_modes(tmp_path):
+    """The N-channel closed loop (per-joint delay lines and integrals) of two uncoupled axes: its poles are both axes' poles."""
+    raw = _xy(tmp_path)
+    raw = {k: v for k, v in raw.items() if k in ("name", "duration", "plant", "trajectory", "controller")}
+    raw["controller"] = {**raw["controller"], "ki": [50.0, 0.0]}
+    xy = ffbench.modes(ffbench.from_dict(raw))
+    singles = []
+    for j in range(2):
+        one = {"duration": 3.0, "plant": {"model": "sliding_mass", **AXES[j]},
+               "controller": {"kp": raw["controller"]["kp"][j], "kv": raw["controller"]["kv"][j], "ki": raw["controller"]["ki"][j],
+                              "delay": raw["controller"]["delay"][j]}}
+        singles += [m.z for m in ffbench.modes(ffbench.from_dict(one)).closed_loop]
+    got = np.sort_complex(np.array([m.z for m in xy.closed_loop]))
+    want = np.sort_complex(np.array(singles))
+    assert len(got) == len(want) == (2 + 2 + 1) + (2 + 1)  # x: position and velocity, 2 ticks of delay, its integral; y: 2, 1 tick
+    assert np.max(np.abs(got - want)) < 1e-8, np.max(np.abs(got - want))
+
+
+
+# -- what the one engine refuses, and what it checks on every plant ---------------------------------
+
+
+def _model(tmp_path: Path, xml: str, **keys) -> ffbench.Scenario:
+    path = tmp_path / "m.xml"
+    path.write_text(xml)
+    return ffbench.from_dict({"duration": 1.0, "plant": {"model": str(path)}, **keys})
+
+
+def test_a_joints_actuatorfrcrange_is_refused_not_ignored(tmp_path):
+    xml = XY.replace('damping="0.5"/>', 'damping="0.5" actuatorfrcrange="-0.5 0.5"/>')
+    with pytest.raises(ffbench.InputError, match=r"joint 'y' limits the actuator force to \[-0.5, 0.5\].*controller.force_limit"):
+        ffbench.prepare(_model(tmp_path, xml, trajectory={"order": 1, "target": [0.1, 0.1], "max_velocity": [1.0, 1.0]}))
+
+
+@pytest.mark.parametrize("names, clash", [(("x", "feedback_x"), "force_feedback_x"), (("x", "accelerating_x"), "max_abs_error_accelerating_x"),
+                                          (("b", "c"), "position_b")])
+def test_joint_names_whose_columns_or_metrics_would_clash_are_refused(tmp_path, names, clash):
+    xml = XY.replace('joint name="x"', f'joint name="{names[0]}"').replace('joint="x"', f'joint="{names[0]}"')
+    xml = xml.replace('joint name="y"', f'joint name="{names[1]}"').replace('joint="y"', f'joint="{names[1]}"')
+    with pytest.raises(ffbench.InputError, match=rf"would name its (trace column|metric) '{clash}'"):
+        ffbench.prepare(_model(tmp_path, xml, trajectory={"order": 1, "target": [0.1, 0.1], "max_velocity": [1.0, 1.0]}))
+
+
+def test_a_passive_body_flying_away_is_a_divergence(tmp_path):
+    """A free body that no actuator drives is checked too (every 256 ticks): 1 km away is no result to report."""
+    rock = '<body name="rock" pos="0 0 1"><freejoint/><geom size="0.1" mass="1"/></body></worldbody>'
+    xml = XY.replace("</worldbody>", rock).replace("<mujoco>", '<mujoco><option gravity="{g} 0 0"/>')
+    move = {"order": 1, "target": [0.1, 0.1], "max_velocity": [1.0, 1.0]}
+    assert not ffbench.run(_model(tmp_path, xml.format(g=0), duration=2.0, trajectory=move)).diverged
+    r = ffbench.run(_model(tmp_path, xml.format(g=1000), duration=2.0, trajectory=move))
+    assert r.diverged and "a joint that no actuator drives left +-1000" in r.trace.divergence
+    # x = g t^2 / 2 reaches 1000 m at t = 1.414 s; the check runs every 0.256 s
+    assert 1.414 <= r.diverged_at <= 1.414 + 0.257
+
+
+def test_a_start_pose_outside_a_joints_range_is_refused(tmp_path):
+    xml = XY.replace('axis="0 1 0"', 'axis="0 1 0" limited="true" range="0.2 0.5"')
+    with pytest.raises(ffbench.InputError, match=r"the start pose puts joint y at 0 m, outside its range \[0.2, 0.5\]"):
+        ffbench.prepare(_model(tmp_path, xml, trajectory={"order": 1, "target": [0.1, 0.3], "max_velocity": [1.0, 1.0]}))
+
+
+@pytest.mark.parametrize("law", ["math:pi", "numpy:pi"])
+def test_a_law_that_is_not_callable_is_one_line(tmp_path, law):
+    s = ffbench.from_dict({"duration": 0.1, "controller": {"law": law}})
+    with pytest.raises(ffbench.InputError, match=r"controller.law: .* is float .*not a law"):
+        ffbench.prepare(s)
+
+
+@pytest.mark.parametrize("exc", [SystemExit(3), GeneratorExit()])
+def test_a_law_that_raises_a_base_exception_is_the_laws_failure(exc):
+    def law(k, rd):
+        if k == 100:
+            raise exc
+        return 0.0
+
+    with pytest.raises(ffbench.UserCodeError, match=r"tick 100") as info:
+        ffbench.run(ffbench.load("notes-pd-order2"), controller=law)
+    assert len(info.value.result.trace) == 100
+
+
+def test_a_law_interrupted_by_ctrl_c_is_an_interrupted_run():
+    def law(k, rd):
+        if k == 100:
+            raise KeyboardInterrupt
+        return 0.0
+
+    r = ffbench.run(ffbench.load("notes-pd-order2"), controller=law)
+    assert r.trace.interrupted_at == pytest.approx(0.1) and len(r.trace) == 100
