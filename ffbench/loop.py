@@ -241,7 +241,9 @@ def run(
     R, C = _columns(r, n, nc), _columns(open_loop, n, nc)
     E = _columns(excitation, n, nc) if excitation is not None and law_given else None
     NS = _columns(noise, n, nc)
-    X, XM, V, Y, I = ([array("d", bytes(8 * n)) for _ in J] for _ in range(5))
+    X, XM, V, I = ([array("d", bytes(8 * n)) for _ in J] for _ in range(4))
+    load = [c.qpos_a != c.qpos_b for c in ch]
+    Y = [array("d", bytes(8 * n)) if load[j] else X[j] for j in J]  # a channel without a load: its other body is itself
     U = [array("d", bytes(8 * (n + nd[j]))) for j in J]
     for j in J:  # before the run the plant was at rest and held: the delay lines hold that command
         for i in range(nd[j]):
@@ -307,13 +309,19 @@ def run(
             for k in range(n):
                 for j in J:
                     x = qpos[iq[j]]
-                    y = qpos[io[j]]
                     # Comparisons with NaN are false, so a non-finite state lands here too
                     # (a non-finite velocity makes the position non-finite one step later).
-                    if not (-lim < x < lim and -lim < y < lim):
+                    if not -lim < x < lim:
                         ticks, diverged = k, True
                         reason = f"the position{'' if nc == 1 else ' of ' + names[j]} left +-{lim:g} {units[j]} (physics.divergence_limit)"
                         break
+                    if load[j]:  # the channel's other body (two-body plants): recorded and checked too
+                        y = qpos[io[j]]
+                        if not -lim < y < lim:
+                            ticks, diverged = k, True
+                            reason = f"the position{'' if nc == 1 else ' of ' + names[j] + ' or its load'} left +-{lim:g} {units[j]} (physics.divergence_limit)"
+                            break
+                        Y[j][k] = y
                     xm = x + NS[j][k]
                     q = qres[j]
                     if q:
@@ -326,11 +334,19 @@ def run(
                     X[j][k] = x
                     XM[j][k] = xm
                     V[j][k] = v
-                    Y[j][k] = y
                     integral[j] += R[j][k] - xm
                     I[j][k] = integral[j]
-                    if not extra:
-                        U[j][k + nd[j]] = C[j][k] - kp[j] * xm - kv[j] * v + kidt[j] * integral[j]
+                    if not extra:  # the built-in law alone: command, delay line, limit and actuator in the same pass
+                        line = U[j]
+                        line[k + nd[j]] = C[j][k] - kp[j] * xm - kv[j] * v + kidt[j] * integral[j]
+                        f = line[k]
+                        if not -flm[j] < f < flm[j]:  # one comparison in the common case; then the limit, or a divergence
+                            if clips[j] and f == f:
+                                f = fl[j] if f > 0 else -fl[j]
+                            else:
+                                ticks, diverged, reason = k, True, _force_reason(f, nc, names[j], units[j])
+                                break
+                        ctrl[act[j]] = f
                 if diverged:
                     break
                 if extra:
@@ -402,18 +418,15 @@ def run(
                                 qfrc[dof_b[j]] = fbd
                             FD[j][k] = fa + fbd
                         U[j][k + nd[j]] = u
-                for j in J:
-                    f = U[j][k]
-                    if not -flm[j] < f < flm[j]:  # one comparison in the common case; then the limit, or a divergence
-                        if clips[j] and f == f:
-                            f = fl[j] if f > 0 else -fl[j]
-                        else:
-                            ticks, diverged = k, True
-                            u_ = "N m" if units[j] == "rad" else "N"
-                            reason = (f"the force to apply{'' if nc == 1 else ' to ' + names[j]} is {f:g} {u_}: "
-                                      f"non-finite or beyond MuJoCo's limit of {MAX_FORCE:g} {u_}")
-                            break
-                    ctrl[act[j]] = f
+                    for j in J:
+                        f = U[j][k]
+                        if not -flm[j] < f < flm[j]:
+                            if clips[j] and f == f:
+                                f = fl[j] if f > 0 else -fl[j]
+                            else:
+                                ticks, diverged, reason = k, True, _force_reason(f, nc, names[j], units[j])
+                                break
+                        ctrl[act[j]] = f
                 if diverged:
                     break
                 if Q is not None:
@@ -437,6 +450,11 @@ def run(
     if diverged and not reason:
         reason = "MuJoCo: " + (messages[0] if messages else "a warning about the state")
     return data(ticks, diverged, reason, interrupted, failure)
+
+
+def _force_reason(f: float, nc: int, name: str, unit: str) -> str:
+    u = "N m" if unit == "rad" else "N"
+    return f"the force to apply{'' if nc == 1 else ' to ' + name} is {f:g} {u}: non-finite or beyond MuJoCo's limit of {MAX_FORCE:g} {u}"
 
 
 def _law_output(out, nc: int, into: list[float]) -> str:

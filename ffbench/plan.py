@@ -152,23 +152,21 @@ def squeezed(plant: plant_mod.Plant, sp: setpoint_mod.Samples) -> setpoint_mod.S
 
 
 def _user_array(s: Scenario, plant: plant_mod.Plant, key: str, when: str, out: Any, n: int, what: str) -> np.ndarray:
-    """User code's array of one value per tick (per joint): as (ticks, N) floats, or a clear `UserCodeError`."""
+    """User code's array of one `what` (a noun: "force") per tick (and joint): as (ticks, N) floats, or a clear `UserCodeError`."""
     from .usercode import UserCodeError
 
     raw = np.asarray(out) if not isinstance(out, (str, bytes)) else np.asarray([out])
     if raw.dtype.kind not in "iuf" or raw.dtype == bool:
-        raise UserCodeError(s.source, key, when, f"returned {type(out).__name__} of {raw.dtype}, not an array of real {what}")
+        raise UserCodeError(s.source, key, when, f"returned {type(out).__name__} of {raw.dtype}, not an array of real numbers ({what}s)")
     values = raw.astype(float)
-    shapes = [(n,)] if plant.n == 1 else []
-    shapes.append((n, plant.n))
-    if values.shape not in shapes:
-        want = " or ".join(str(sh) for sh in shapes)
-        raise UserCodeError(s.source, key, when, f"returned shape {values.shape}: expected one of {what} per tick" + ("" if plant.n == 1 else " and joint") + f", {want}")
+    want = (n,) if plant.n == 1 else (n, plant.n)
+    if values.shape not in (want, (n, plant.n)):
+        raise UserCodeError(s.source, key, when, f"returned shape {values.shape}: expected one {what} per tick" + ("" if plant.n == 1 else " and joint") + f", {want}")
     values = values.reshape(n, plant.n)
     bad = np.argwhere(~np.isfinite(values))
     if len(bad):
         k = int(bad[0][0])
-        raise UserCodeError(s.source, key, when, f"returned {values[k, bad[0][1]]!r} at tick {k} (t = {k / s.controller.rate:g} s): {what} must be finite")
+        raise UserCodeError(s.source, key, when, f"returned {values[k, bad[0][1]]!r} at tick {k} (t = {k / s.controller.rate:g} s): {what}s must be finite")
     return values
 
 
@@ -183,7 +181,7 @@ def _user_feedforward(s: Scenario, plant: plant_mod.Plant, fn: Callable, at: set
         out = fn(read_only(squeezed(plant, at)), Parameters(plant_parameters(plant)), **params)
     except Exception as exc:
         raise UserCodeError(s.source, key, "before the run", describe(exc), exc) from None
-    return _user_array(s, plant, key, "before the run", out, len(at.t), "forces")
+    return _user_array(s, plant, key, "before the run", out, len(at.t), "force")
 
 
 def read_only(sp: setpoint_mod.Samples) -> setpoint_mod.Samples:
@@ -222,7 +220,7 @@ class _UserSetpoint:
                                     f"sample(t) returned {type(out).__name__} without {f!r}: expected ffbench.setpoint.Samples")
             if f == "snap" and np.ndim(value) == 0:
                 value = np.full(len(t), float(value))
-            values = _user_array(self.s, self.plant, "setpoint", "sampling it before the run", value, len(t), f"{f} values")
+            values = _user_array(self.s, self.plant, "setpoint", "sampling it before the run", value, len(t), f"{f} value")
             arrays[f] = values[:, 0] if self.plant.n == 1 else values  # one joint: a one-joint setpoint, as the scenario's
         return setpoint_mod.Samples(t=t, **arrays)
 
