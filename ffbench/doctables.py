@@ -12,8 +12,9 @@ A docs page holds a table between two markers::
     <!-- end generated -->
 
 `python -m ffbench.doctables docs` rewrites every such block in the Markdown files
-under ``docs/``; `--check` only reports the blocks that differ (exit 1), which is what
-the tests check.
+under ``docs/``, and writes the site's home page ``docs/index.md`` from the README
+beside ``docs/`` (its links made relative to ``docs/``); `--check` writes nothing and
+only reports the pages that differ (exit 1), which is what the tests check.
 """
 
 from __future__ import annotations
@@ -203,16 +204,28 @@ def blocks(text: str) -> list[str]:
     return [m.group("name") for m in _BLOCK.finditer(text)]
 
 
+INDEX_NOTE = "<!-- generated from README.md by python -m ffbench.doctables docs: edit the README -->\n"
+
+
+def index_page(readme: str) -> str:
+    """The site's home page: the README, its links into docs/ made relative to docs/."""
+    return INDEX_NOTE + re.sub(r"\]\(docs/", "](", readme)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m ffbench.doctables", description="rewrite the generated tables in the docs' Markdown pages")
     parser.add_argument("docs", nargs="?", default="docs", help="the docs folder (default: docs)")
     parser.add_argument("--check", action="store_true", help="write nothing; exit 1 if a page differs from what the generators give")
     args = parser.parse_args(argv)
     tables = generators()
+    docs = Path(args.docs)
+    readme = docs.resolve().parent / "README.md"
+    index = docs / "index.md"
     stale = []
-    for page in sorted(Path(args.docs).rglob("*.md")):
-        text = page.read_text()
-        new = render(text, tables)
+    pages = sorted(set(docs.rglob("*.md")) | ({index} if readme.is_file() else set()))
+    for page in pages:
+        text = page.read_text() if page.is_file() else ""
+        new = index_page(readme.read_text()) if page == index and readme.is_file() else render(text, tables)
         if new != text:
             stale.append(page)
             if not args.check:
