@@ -109,6 +109,15 @@ def test_readme_is_a_front_door():
             assert page.name in linked, f"docs/{page.name} is not linked from the README"
 
 
+def test_readme_highlights_are_shipped_scenarios():
+    shipped = (DOCS / "shipped.md").read_text()
+    names = re.findall(r"^\| `([\w-]+)` \|", README, re.M)
+    assert len(names) >= 5, names
+    for name in names:
+        assert (ROOT / "scenarios" / f"{name}.toml").is_file(), f"the README's table names {name}, which is not shipped"
+        assert f"`{name}`" in shipped, f"{name} is in the README's table but not in docs/shipped.md"
+
+
 def test_readme_scenario_is_the_file():
     blocks = _fenced(README, "toml")
     assert blocks and blocks[0] == (DOCS / "first-move.toml").read_text(), "the README's scenario file is not docs/first-move.toml"
