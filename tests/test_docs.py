@@ -154,14 +154,38 @@ def _output_after(command: str) -> list[str]:
     return blocks[i + 1]
 
 
+def _shows(shown: list[str], out: list[str]) -> bool:
+    """Whether `out` holds the lines `shown` in order, contiguous except where `shown` has a "..." line."""
+    segments, current = [], []
+    for line in shown:
+        if line == "...":
+            segments.append(current)
+            current = []
+        else:
+            current.append(line)
+    segments.append(current)
+    at = 0
+    for segment in segments:
+        starts = [i for i in range(at, len(out) - len(segment) + 1) if out[i:i + len(segment)] == segment]
+        if not starts:
+            return False
+        at = starts[0] + len(segment)
+    return True
+
+
+def test_shows_reads_the_ellipsis():
+    out = ["a", "b", "c", "d"]
+    assert _shows(["a", "...", "c", "d"], out) and _shows(["b", "c"], out)
+    assert not _shows(["a", "c"], out) and not _shows(["c", "...", "a"], out)
+
+
 def test_tour_run_prints_what_the_readme_shows(clone, capsys):
     command = "ffbench run docs/first-move.toml --plot first-move.png"
     assert cli.main(shlex.split(command)[1:]) == 0
     out = capsys.readouterr().out.splitlines()
-    shown = [line for line in _output_after(command) if line and line != "..."]
+    shown = _output_after(command)
     assert len(shown) >= 8
-    for line in shown:
-        assert line in out, f"the README shows {line!r}; ffbench prints:\n" + "\n".join(out)
+    assert _shows(shown, out), "the README shows:\n" + "\n".join(shown) + "\nffbench prints:\n" + "\n".join(out)
     assert (clone / "first-move.png").is_file() and (clone / "runs" / "first-move.rrd").is_file()
 
 
@@ -176,9 +200,8 @@ def test_tour_check_passes_as_the_readme_shows(clone, capsys):
     assert command == "ffbench check my-move.toml"
     assert cli.main(shlex.split(command)[1:]) == 0
     out = capsys.readouterr().out.splitlines()
-    i = next(i for i, b in enumerate(_indented(README)) if b and b[0].startswith("scenario  metric"))
-    for line in _indented(README)[i]:
-        assert line.rstrip() in [o.rstrip() for o in out], f"the README shows {line!r}; ffbench check prints:\n" + "\n".join(out)
+    shown = next(b for b in _indented(README) if b and b[0].startswith("scenario  metric"))
+    assert _shows([line.rstrip() for line in shown], [o.rstrip() for o in out]), "ffbench check prints:\n" + "\n".join(out)
 
 
 # -- troubleshooting ------------------------------------------------------------------
