@@ -297,6 +297,12 @@ def _setpoint(s: Scenario, plant: plant_mod.Plant, given: Any) -> tuple[Any, int
         one = setpoint_mod.build(s)
         home = float(plant.home[plant.qpos_a])
         return setpoint_mod.JointSpace((one if home == 0.0 else _Offset(one, home),), end=one.end), 0
+    if tr.kind in ("cosine", "file"):  # every joint its own column: the cosine from its home position, the file's absolute positions
+        each = setpoint_mod.build(s, plant.joints)
+        if tr.kind == "cosine":
+            home = plant.home[list(plant.qpos)]
+            each = setpoint_mod.JointSpace(tuple(_Offset(c, float(h)) if h else c for c, h in zip(each.joints, home)), end=each.end)
+        return each, 0
     moves, pauses = _joint_moves(s, plant)
     lead = int(np.argmax(np.abs(moves[0].target - moves[0].start) / moves[0].max_velocity))
     return setpoint_mod.joint_space(moves, s.trajectory.start, pauses, s.source), lead

@@ -215,7 +215,7 @@ def _check_names(joints: tuple[str, ...], src: str, path: Path) -> None:
 
 
 #: Per-joint keys whose unit does not depend on the joint's (seconds, hertz, a ratio): a scalar serves joints of mixed units.
-_SAME_UNIT = ("controller.delay", "shaper.frequency", "shaper.damping")
+_SAME_UNIT = ("controller.delay", "shaper.frequency", "shaper.damping", "trajectory.frequency")
 
 
 def per_joint(s: Scenario, robot: Robot, key: str, shown: str | None = None) -> np.ndarray:
@@ -256,7 +256,7 @@ def _check_lists(s: Scenario, robot: Robot) -> None:
     if not one and tr.kind == "point_to_point" and tr.target is None and tr.order is not None:
         raise InputError(s.source, "trajectory.target", f"a model with several joints moves in joint space: give target = [...], one position per joint ({_joint_list(robot)})")
     for key in PER_JOINT:
-        if key.startswith("trajectory.") and key not in used_limits(s.trajectory.order):
+        if key.startswith("trajectory.") and key not in used_limits(s.trajectory.order) + (("trajectory.amplitude", "trajectory.frequency") if tr.kind == "cosine" else ()):
             continue
         section, name = key.split(".")
         if getattr(getattr(s, section), name) is None:
@@ -269,8 +269,6 @@ def _check_lists(s: Scenario, robot: Robot) -> None:
             raise InputError(s.source, "trajectory.target", 'with kind = "sequence" each [[trajectory.moves]] gives its own target')
         if tr.kind == "sequence" and tr.back_and_forth:
             raise InputError(s.source, "trajectory.back_and_forth", 'not with kind = "sequence": make the way back a move of its own')
-        if tr.kind in ("cosine", "file"):
-            raise InputError(s.source, "trajectory.kind", f"{tr.kind!r} moves one joint; several joints move point_to_point or by a sequence of targets")
     if s.controller.measure != "a":
         raise InputError(s.source, "controller.measure", f"'b' feeds back a load joint behind a spring: this model's channels ({_joint_list(robot)}) have none")
     if s.feedforward.mode == "sampled":

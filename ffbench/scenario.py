@@ -474,7 +474,7 @@ def _suggest(name: str, candidates: Sequence[str]) -> str:
 
 
 #: Keys a plant with several joints takes as lists, one value per joint (a scalar: the same for every joint of one unit).
-PER_JOINT = ("trajectory.target", "trajectory.max_velocity", "trajectory.max_acceleration", "trajectory.max_jerk", "trajectory.max_snap",
+PER_JOINT = ("trajectory.target", "trajectory.amplitude", "trajectory.frequency", "trajectory.max_velocity", "trajectory.max_acceleration", "trajectory.max_jerk", "trajectory.max_snap",
              "controller.kp", "controller.kv", "controller.ki", "controller.delay", "controller.force_limit",
              "feedforward.kfa", "feedforward.kfv", "feedforward.kfc", "feedforward.kfj", "feedforward.kfs",
              "shaper.frequency", "shaper.damping", "sensor.noise", "sensor.resolution")

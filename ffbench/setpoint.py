@@ -320,10 +320,12 @@ def _quintic_moves(t: np.ndarray, x: np.ndarray, source: str, key: str, path: Pa
     return _Moves(t, x, tuple(splines))
 
 
-def from_file(path: Path, source: str = "<dict>", key: str = "trajectory.path") -> Sampled:
-    """The setpoint of a CSV file: columns t and position, optionally velocity, acceleration, jerk."""
-    from scipy.interpolate import BPoly
+def from_file(path: Path, source: str = "<dict>", key: str = "trajectory.path", joints: tuple[str, ...] = ()) -> "Sampled | JointSpace":
+    """The setpoint of a CSV file: columns t and position, optionally velocity, acceleration, jerk.
 
+    For several joints (`joints`) the columns are ``position_<joint>`` (and ``velocity_<joint>``, ...), one
+    set per joint, and the setpoint is a `JointSpace` of one `Sampled` per joint.
+    """
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
@@ -332,13 +334,15 @@ def from_file(path: Path, source: str = "<dict>", key: str = "trajectory.path") 
     if len(lines) < 2:
         raise InputError(source, key, f"{path}: expected a header row and samples")
     header = [h.strip() for h in lines[0].split(",")]
-    known = ("t", "position", "velocity", "acceleration", "jerk")
+    bases = ("position", "velocity", "acceleration", "jerk")
+    suffixes = [f"_{j}" for j in joints] if joints else [""]
+    known = ("t",) + tuple(b + x for x in suffixes for b in bases)
     for name in header:
         if name not in known:
             raise InputError(source, key, f"{path}: unknown column {name!r}; columns are {', '.join(known)}")
-    for name in ("t", "position"):
+    for name in ("t",) + tuple(f"position{x}" for x in suffixes):
         if name not in header:
-            raise InputError(source, key, f"{path}: missing column {name!r} (t and position are required)")
+            raise InputError(source, key, f"{path}: missing column {name!r} (t and {', '.join(f'position{x}' for x in suffixes)} are required)")
     if len(set(header)) != len(header):
         raise InputError(source, key, f"{path}: a column appears twice")
     rows = []
@@ -359,11 +363,19 @@ def from_file(path: Path, source: str = "<dict>", key: str = "trajectory.path") 
     if len(t) < 2 or np.any(np.diff(t) <= 0):
         raise InputError(source, key, f"{path}: t must increase strictly from sample to sample" + (" (it needs two samples)" if len(t) < 2 else
                          f" (line {int(np.flatnonzero(np.diff(t) <= 0)[0]) + 3})"))
-    given = [name for name in ("velocity", "acceleration", "jerk") if name in header]
+    each = [_sampled(t, {b: col[b + x] for b in bases if b + x in col}, source, key, path) for x in suffixes]
+    return JointSpace(tuple(each), end=max(e.end for e in each)) if joints else each[0]
+
+
+def _sampled(t: np.ndarray, col: dict[str, np.ndarray], source: str, key: str, path: Path) -> Sampled:
+    """One joint's setpoint from its CSV columns (position, and the derivatives given)."""
+    from scipy.interpolate import BPoly
+
+    given = [name for name in ("velocity", "acceleration", "jerk") if name in col]
     if given:
         order = ("position", "velocity", "acceleration", "jerk")
         n = max(order.index(g) for g in given)
-        missing = [order[i] for i in range(1, n + 1) if order[i] not in header]
+        missing = [order[i] for i in range(1, n + 1) if order[i] not in col]
         if missing:
             raise InputError(source, key, f"{path}: {given[-1]} given without {', '.join(missing)}: give the derivatives in order")
         values = np.column_stack([col[order[i]] for i in range(n + 1)])
@@ -371,10 +383,13 @@ def from_file(path: Path, source: str = "<dict>", key: str = "trajectory.path") 
     return Sampled(t_samples=t, interpolant=_quintic_moves(t, col["position"], source, key, path), end=float(t[-1]), given=col["position"][:, None])
 
 
-def build(scenario: Scenario) -> Setpoint:
-    """The setpoint of a scenario."""
+def build(scenario: Scenario, joints: tuple[str, ...] = ()) -> Setpoint:
+    """The setpoint of a scenario's one joint; for the cosine and file kinds also of several `joints` (a `JointSpace`)."""
     tr = scenario.trajectory
     if tr.kind == "cosine":
+        if joints:
+            amplitude, frequency = (np.broadcast_to(np.asarray(v, dtype=float), (len(joints),)) for v in (tr.amplitude, tr.frequency))
+            return JointSpace(tuple(Cosine(float(a), float(f), tr.start) for a, f in zip(amplitude, frequency)), end=math.inf)
         return Cosine(tr.amplitude, tr.frequency, tr.start)
     if tr.kind == "sequence":
         from .scenario import move_trajectories
@@ -384,7 +399,7 @@ def build(scenario: Scenario) -> Setpoint:
         path = Path(tr.path)
         if not path.is_absolute() and scenario.source not in ("<dict>", ""):
             path = Path(scenario.source).parent / path
-        return from_file(path, scenario.source)
+        return from_file(path, scenario.source, joints=joints)
     return point_to_point(tr, scenario.source)
 
 

@@ -303,3 +303,32 @@ def test_a_law_interrupted_by_ctrl_c_is_an_interrupted_run():
 
     r = ffbench.run(ffbench.load("notes-pd-order2"), controller=law)
     assert r.trace.interrupted_at == pytest.approx(0.1) and len(r.trace) == 100
+
+
+@pytest.mark.parametrize("kind", ["cosine", "file"])
+def test_an_xy_stage_follows_a_cosine_or_a_csv_per_joint_as_two_one_joint_runs(tmp_path, kind):
+    """The cosine path (amplitude and frequency per joint) and a CSV with position_<joint> columns, on the XY stage."""
+    path = tmp_path / "xy.xml"
+    path.write_text(XY)
+    t = np.linspace(0.0, 2.0, 201)
+    paths = {"x": 0.2 * (1 - np.cos(math.pi * t / 2.0)), "y": 0.05 * np.sin(math.pi * t / 2.0) ** 2}
+    if kind == "cosine":
+        trajectory = {"kind": "cosine", "amplitude": [0.2, 0.05], "frequency": [0.5, 0.8], "start": 0.1}
+    else:
+        np.savetxt(tmp_path / "job.csv", np.column_stack([t, paths["x"], paths["y"]]), delimiter=",", header="t,position_x,position_y", comments="", fmt="%.17g")
+        trajectory = {"kind": "file", "path": str(tmp_path / "job.csv")}
+    control = {"kp": [400.0, 100.0], "kv": [40.0, 10.0]}
+    r = ffbench.run(ffbench.from_dict({"duration": 2.5, "plant": {"model": str(path)}, "trajectory": trajectory, "controller": control,
+                                       "feedforward": {"kfa": [4.0, 1.0]}}))
+    for j, name in enumerate("xy"):
+        if kind == "cosine":
+            one_tr = {"kind": "cosine", "amplitude": trajectory["amplitude"][j], "frequency": trajectory["frequency"][j], "start": 0.1}
+        else:
+            np.savetxt(tmp_path / f"{name}.csv", np.column_stack([t, paths[name]]), delimiter=",", header="t,position", comments="", fmt="%.17g")
+            one_tr = {"kind": "file", "path": str(tmp_path / f"{name}.csv")}
+        one = ffbench.run(ffbench.from_dict({"duration": 2.5, "plant": {"model": "sliding_mass", **AXES[j]}, "trajectory": one_tr,
+                                             "controller": {"kp": control["kp"][j], "kv": control["kv"][j]},
+                                             "feedforward": {"kfa": [4.0, 1.0][j]}}))
+        assert np.array_equal(r.trace[f"setpoint_{name}"], one.trace["setpoint"]), name
+        peak = float(np.max(np.abs(one.trace["position"])))
+        assert np.max(np.abs(r.trace[f"position_{name}"] - one.trace["position"])) <= 1e-9 * peak, name
