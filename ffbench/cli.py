@@ -97,11 +97,32 @@ def _delays(s: Scenario) -> str:
     return str(ticks[0]) if len(ticks) == 1 else "[" + ", ".join(map(str, ticks)) + "]"
 
 
-def summary(result: runner.Result) -> str:
-    """A readable table of one run's metrics, with the bounds of ``[expect]`` (in rad and N m for a rotary plant)."""
+def _nan_metrics(result: runner.Result) -> list[str]:
+    return [name for name, value in result.metrics.items() if isinstance(value, float) and math.isnan(value)]
+
+
+def summary(result: runner.Result, failed: bool = False) -> str:
+    """A readable table of one run's metrics, with the bounds of ``[expect]`` (in rad and N m for a rotary plant).
+
+    A run that did not reach its end (interrupted, or `failed`: the user's law failed) is judged
+    against no bound: its bounds column shows "not checked", never "pass". A metric that is not a
+    number is never "ok" and fails its bound.
+    """
     s = result.scenario
     head = f"== {s.name}" + (f": {s.description}" if s.description else "")
-    status = (f"DIVERGED at t = {result.diverged_at:.4g} s" + (f" ({result.trace.divergence})" if result.trace.divergence else "")) if result.diverged else "ok"
+    cut = result.trace.interrupted_at
+    nan = _nan_metrics(result)
+    if result.diverged:
+        status = f"DIVERGED at t = {result.diverged_at:.4g} s" + (f" ({result.trace.divergence})" if result.trace.divergence else "")
+    elif failed:
+        status = "FAILED (your code, see below): the metrics are of the run up to there"
+    elif cut is not None:
+        status = f"INTERRUPTED at t = {cut:.4g} s: the metrics are of the run up to there"
+    elif nan:
+        status = f"NOT A NUMBER: {', '.join(nan)}"
+    else:
+        status = "ok"
+    unfinished = failed or cut is not None
     info = (
         f"   plant {s.plant.model}, {s.duration:g} s, control {s.controller.rate:g} Hz "
         f"({s.steps_per_tick} physics steps of {s.timestep:g} s, {s.physics.integrator}), delay {_delays(s)} ticks: {status}"
@@ -112,7 +133,14 @@ def summary(result: runner.Result) -> str:
         if value is None:
             continue
         bound = s.expect.get(name)
-        verdict = "" if bound is None else ("pass" if value <= bound else "FAIL")
+        if bound is None:
+            verdict = ""
+        elif isinstance(value, float) and math.isnan(value):
+            verdict = "FAIL: not a number"
+        elif unfinished:
+            verdict = "not checked"
+        else:
+            verdict = "pass" if value <= bound else "FAIL"
         rows.append([name, _fmt(value), metric_unit_of(name, result.trace, s.plant.rotary), _fmt(bound) if bound is not None else "", verdict])
     lines = [head, info, _table(rows, ["metric", "value", "unit", "bound", ""])]
     if result.metrics.get("max_abs_force_feedforward") and len(result.trace):
@@ -249,7 +277,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     _check_outputs(args, {"--trace": list(trace_paths.values()), "--json": [Path(args.json)] if args.json else [],
                           "--plot": [Path(args.plot)] if args.plot else [], "--rrd": [rrd] if rrd is not None else []})
     # Everything that can fail (models, setpoints, shapers, designs) fails here, before anything runs or is written.
-    prepared = [runner.prepare(s) for s in scenarios]
+    from .usercode import guard_prepared
+
+    prepared = [guard_prepared(runner.prepare(s)) for s in scenarios]
     fine = []
     if args.converge:
         fine = [s.replace(physics=dataclasses.replace(s.physics, timestep=s.timestep / 10)) for s in scenarios]
@@ -355,9 +385,19 @@ def _stage_run_outputs(args, outputs, results, failed, notes, convergence) -> No
             plots.save(results, tmp, staged_for=Path(args.plot))
 
 
+def _verdict(r: "Check") -> str:
+    if r.passed:
+        return "pass"
+    if r.not_a_number:
+        return "FAIL: not a number"
+    if r.metric == "interrupted":
+        return "FAIL: the run did not finish"
+    return "FAIL"
+
+
 def check_table(rows: Sequence["Check"]) -> str:
     body = [
-        [r.scenario, r.metric, _fmt(r.value), "" if r.bound is None else _fmt(r.bound), "pass" if r.passed else "FAIL"]
+        [r.scenario, r.metric, _fmt(r.value), "" if r.bound is None else _fmt(r.bound), _verdict(r)]
         for r in rows
     ]
     return _table(body, ["scenario", "metric", "value", "bound", "result"])
@@ -366,14 +406,31 @@ def check_table(rows: Sequence["Check"]) -> str:
 def cmd_check(args: argparse.Namespace) -> int:
     from .checks import check as check_result, check_sweep
 
+    from .usercode import guard_prepared
+
     scenarios = _load_all(_scenario_files(args.paths or [str(SCENARIOS_DIR)]), args.set)
-    prepared = [runner.prepare(s) for s in scenarios]  # everything that can fail, before anything runs
+    prepared = [guard_prepared(runner.prepare(s)) for s in scenarios]  # everything that can fail, before anything runs
     rows: list["Check"] = []
-    for s, ready in zip(scenarios, prepared):
-        result_rows = check_result(runner.run(ready)) + check_sweep(s)
+    for i, (s, ready) in enumerate(zip(scenarios, prepared)):
+        start = time.monotonic()
+        result = runner.run(ready)
+        prepared[i] = None  # its plan is no longer needed
+        cut = result.trace.interrupted_at
+        if cut is not None or _SIGNALLED:
+            # Ctrl-C, SIGTERM (a CI timeout) or a law that raised KeyboardInterrupt: the run stopped early, and
+            # a bound that holds on part of a run says nothing about the whole. No verdict, nothing passed.
+            at = f" at t = {cut:.4g} s of {s.duration:g} s" if cut is not None else ""
+            print(f"INTERRUPTED: {s.name}{at}: its run did not finish; no verdict on any scenario "
+                  f"({i} of {len(scenarios)} had finished)", flush=True)
+            print(_interrupted_line("ffbench check did not finish"), file=sys.stderr)
+            return _interrupt_code()
+        result_rows = check_result(result) + check_sweep(s)
         if len(result_rows) == 1 and not args.quiet:
             print(f"note: {s.name} has no [expect] bounds", file=sys.stderr)
         rows += result_rows
+        bad = sum(not r.passed for r in result_rows)
+        print(f"[{i + 1}/{len(scenarios)}] {s.name}: " + (f"{bad} check{'s' if bad > 1 else ''} FAILED" if bad else "within its bounds")
+              + f" ({time.monotonic() - start:.1f} s)", file=sys.stderr, flush=True)
     print(check_table(rows))
     failed = sorted({r.scenario for r in rows if not r.passed})
     print(f"\n{len(scenarios) - len(failed)} passed, {len(failed)} failed" + (f": {', '.join(failed)}" if failed else ""))
@@ -452,7 +509,10 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if args.write and Path(args.write).suffix != ".toml":
         raise InputError("--write", args.write, "the tuned scenario is TOML: give a path ending in .toml")
     _not_the_input("--write", args.write, path)
-    t = tune_mod.tune(s, max_runs=args.runs)
+    t = _unless_interrupted(lambda: tune_mod.tune(s, max_runs=args.runs))
+    if t is None:
+        print(_interrupted_line("ffbench tune did not finish: no gains (a run cut short identifies nothing)"), file=sys.stderr)
+        return _interrupt_code()
     m_, ms_, mss_ = _units(s, "m", "m/s", "m/s^2")  # rad, rad/s, rad/s^2 on a rotary plant
     exp, e_ff = t.experiment.trajectory, t.experiment.feedforward
     how = "the scenario's own tuning move" if t.own_move else "built from the scenario's limits"
@@ -539,7 +599,11 @@ def cmd_learn(args: argparse.Namespace) -> int:
     if args.write and Path(args.write).suffix != ".toml":
         raise InputError("--write", args.write, "the scenario is TOML: give a path ending in .toml")
     _not_the_input("--write", args.write, path)
-    result = learn_mod.learn(s, trials=args.trials, gain=args.gain, lead=args.lead, cutoff=args.cutoff, model_error=args.model_error)
+    result = _unless_interrupted(lambda: learn_mod.learn(s, trials=args.trials, gain=args.gain, lead=args.lead, cutoff=args.cutoff,
+                                                          model_error=args.model_error))
+    if result is None:
+        print(_interrupted_line("ffbench learn did not finish: no gains, nothing written (a trial cut short learns nothing)"), file=sys.stderr)
+        return _interrupt_code()
     how = f"gain {args.gain:g}, lead {args.lead} samples" if args.lead is not None else f"model-based L (model error {args.model_error:g}), gain {args.gain:g}"
     print(f"== learning {s.name}: {how}, Q cut-off {result.settings['cutoff']:g} Hz")
     first = result.trials[0].max_abs_error
@@ -613,7 +677,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         rows = sweep.run_sweep(p.samples, out, args.executor, args.workers, args.address, args.resume,
                                progress=not args.no_progress, plan=p)
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (main() raises Terminated for it)
-        term = isinstance(exc, Terminated)
+        term = isinstance(exc, Terminated) or _TERMINATED  # the loop may have turned SIGTERM's Terminated into a cut run
         print(f"ffbench: {'terminated' if term else 'interrupted'}{kept()}", file=sys.stderr)
         return 143 if term else 130
     except sweep.SampleError as exc:
@@ -711,11 +775,29 @@ def _json_path(value: str | None) -> None:
 def _interruptible(measure):
     """A measurement that Ctrl-C or SIGTERM stopped ends the command as interrupted (130) or terminated (143)."""
     try:
-        return measure()
+        out = measure()
     except KeyboardInterrupt:
         if _TERMINATED:
             raise Terminated() from None
         raise
+    except Exception:
+        if _SIGNALLED:  # what failed was computed from a run cut short by the signal
+            raise (Terminated() if _TERMINATED else KeyboardInterrupt()) from None
+        raise
+    if _SIGNALLED:  # the loop stopped a run at the signal and kept what ran: the measurement is of part of it
+        raise Terminated() if _TERMINATED else KeyboardInterrupt()
+    return out
+
+
+def _unless_interrupted(work):
+    """`work()`, or None when Ctrl-C or SIGTERM arrived while it ran (its runs were cut short: nothing it computed holds)."""
+    try:
+        out = work()
+    except Exception:
+        if _SIGNALLED:
+            return None
+        raise
+    return None if _SIGNALLED else out
 
 
 def frf_summary(m) -> str:
@@ -1019,12 +1101,31 @@ class Terminated(KeyboardInterrupt):
 
 
 _TERMINATED = False
+#: Ctrl-C or SIGTERM arrived during this command. The loop stops a run at the interrupt and keeps
+#: what ran (`Trace.interrupted_at`); a command that runs several (tune, learn, check) reads this
+#: to know that what it computed from them is not a finished result.
+_SIGNALLED = False
 
 
 def _on_sigterm(signum, frame) -> None:
-    global _TERMINATED
-    _TERMINATED = True
+    global _TERMINATED, _SIGNALLED
+    _TERMINATED = _SIGNALLED = True
     raise Terminated()
+
+
+def _on_sigint(signum, frame) -> None:
+    global _SIGNALLED
+    _SIGNALLED = True
+    raise KeyboardInterrupt()
+
+
+def _interrupt_code() -> int:
+    """The exit code of an interrupted command: 143 for SIGTERM, 130 for Ctrl-C (or a law that raised KeyboardInterrupt)."""
+    return 143 if _TERMINATED else 130
+
+
+def _interrupted_line(what: str) -> str:
+    return f"ffbench: {'terminated' if _TERMINATED else 'interrupted'}: {what}"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -1032,11 +1133,22 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from . import files
 
+    global _TERMINATED, _SIGNALLED
+    _TERMINATED = _SIGNALLED = False
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    previous_int = signal.getsignal(signal.SIGINT)
+    if previous_int is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _on_sigint)
     args = None
     try:
         args = build_parser().parse_args(argv)
-        return args.func(args)
+        try:
+            return args.func(args)
+        except SystemExit as exc:  # only user code calls sys.exit() inside a command: its failure, never a pass
+            code = "" if exc.code is None else repr(exc.code)
+            print(f"ffbench: error: your code (controller.law, feedforward.function) called sys.exit({code}) while ffbench ran it: "
+                  "the command did not finish", file=sys.stderr)
+            return 1
     except InputError as exc:
         print(f"ffbench: error: {exc}", file=sys.stderr)
         return 2
@@ -1058,11 +1170,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"ffbench: error: {exc}", file=sys.stderr)  # a sweep's sample could not run (not bad input)
         return 3
     except KeyboardInterrupt as exc:
-        print("ffbench: terminated" if isinstance(exc, Terminated) else "ffbench: interrupted", file=sys.stderr)
-        return 143 if isinstance(exc, Terminated) else 130
+        term = isinstance(exc, Terminated) or _TERMINATED
+        print("ffbench: terminated" if term else "ffbench: interrupted", file=sys.stderr)
+        return 143 if term else 130
     finally:
         files.cleanup()
         signal.signal(signal.SIGTERM, previous)
+        if previous_int is signal.default_int_handler:
+            signal.signal(signal.SIGINT, previous_int)
 
 
 if __name__ == "__main__":

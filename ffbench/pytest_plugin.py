@@ -131,6 +131,10 @@ class ScenarioFile(pytest.File):
         return super().repr_failure(excinfo)
 
 
+class Interrupted(Exception):
+    """A scenario's run stopped before its end (Ctrl-C, or the user's law raised KeyboardInterrupt): a failure, never a pass."""
+
+
 class BoundsFailed(Exception):
     """A scenario's measured values against its bounds, at least one of them failed."""
 
@@ -144,7 +148,8 @@ from .cli import _fmt  # noqa: E402  (the CLI's number format, so the table read
 
 def table(rows: list) -> str:
     """The checks as a table: metric, measured, bound, pass/FAIL."""
-    body = [[r.metric, _fmt(r.value), "" if r.bound is None else _fmt(r.bound), "pass" if r.passed else "FAIL"] for r in rows]
+    body = [[r.metric, _fmt(r.value), "" if r.bound is None else _fmt(r.bound),
+             "pass" if r.passed else "FAIL: not a number" if r.not_a_number else "FAIL"] for r in rows]
     header = ["metric", "measured", "bound", "result"]
     widths = [max(len(row[i]) for row in body + [header]) for i in range(len(header))]
 
@@ -162,6 +167,10 @@ def _headline(rows: list) -> str:
             continue
         if r.metric == "diverged":
             parts.append("diverged" + (f" at t = {r.value:.4g} s" if r.value is not None else ""))
+        elif r.metric == "interrupted":
+            parts.append(f"interrupted at t = {r.value:.4g} s")
+        elif r.not_a_number:
+            parts.append(f"{r.metric} is not a number (NaN)")
         elif r.value is None:
             parts.append(f"{r.metric} not measured")
         else:
@@ -179,8 +188,15 @@ class ScenarioItem(pytest.Item):
 
     def runtest(self) -> None:
         import ffbench
+        from .usercode import guard_prepared
 
-        result = ffbench.run(ffbench.prepare(self.scenario))
+        result = ffbench.run(guard_prepared(ffbench.prepare(self.scenario)))
+        cut = result.trace.interrupted_at
+        if cut is not None:
+            # Ctrl-C (or the law's own KeyboardInterrupt) stopped the run; the loop kept what ran. A bound that
+            # holds on part of a run says nothing: the test fails, and the session stops as Ctrl-C asks.
+            self.session.shouldstop = f"ffbench: the run of {self.scenario.name} was interrupted"
+            raise Interrupted(f"interrupted at t = {cut:.4g} s of {self.scenario.duration:g} s: the run did not finish, its bounds are not checked")
         rows = ffbench.check(result, sweeps=True)  # the bounds, "did not diverge", and the [sweep] percentiles
         for r in rows:
             if r.metric != "diverged":
@@ -203,6 +219,8 @@ class ScenarioItem(pytest.Item):
             return "\n".join(lines + [f"{self.scenario.name} ({_shown(self.path)}):", table(exc.rows)])
         if isinstance(exc, InputError):
             return _one_line(exc, self.path)
+        if isinstance(exc, Interrupted):
+            return f"{self.scenario.name} ({_shown(self.path)}): {exc}"
         if isinstance(exc, UserCodeError):
             text = _one_line(exc, self.path)
             if self.config.getoption("tbstyle", "auto") in ("auto", "long") and exc.original is not None:

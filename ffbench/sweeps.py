@@ -295,6 +295,10 @@ def run_sample(sample: Sample) -> dict[str, Any]:
     from .scenario import from_dict
 
     result = runner.run(from_dict(sample.scenario, source=sample.label, default_name=sample.scenario["name"]))
+    if result.trace.interrupted_at is not None:
+        # The loop stops a run at Ctrl-C / SIGTERM and keeps what ran: a cut sample is not a finished one,
+        # and is never tabulated as one. The interrupt goes on (the sweep stops, the finished rows kept).
+        raise KeyboardInterrupt(f"{sample.label}: interrupted at t = {result.trace.interrupted_at:g} s")
     row: dict[str, Any] = {"index": sample.index, "group": sample.group, **sample.settings,
                            "diverged": result.diverged, "diverged_at": result.diverged_at}
     for name in METRIC_NAMES + metrics_mod.joint_metric_names(result.trace.joints):

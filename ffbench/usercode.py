@@ -41,8 +41,64 @@ class UserCodeError(Exception):
         return "".join(traceback.format_exception(self.original))
 
 
+class LawExited(Exception):
+    """The user's code called ``sys.exit()`` (raised `SystemExit`) while ffbench ran it.
+
+    It is an `Exception`, so the loop reports it as the user's failure at that
+    tick (the trace up to there kept) instead of ending the whole process with
+    exit code 0, as a bare `SystemExit` would: a CI gate must not pass on it.
+    """
+
+    def __init__(self, code: object = None) -> None:
+        self.code = code
+        super().__init__("called sys.exit()" if code is None else f"called sys.exit({code!r})")
+
+
+class _Guarded:
+    """A user's law with its `SystemExit` turned into `LawExited` (see `guarded`)."""
+
+    __slots__ = ("law", "reset")
+
+    def __init__(self, law: Any) -> None:
+        self.law = law
+        reset = getattr(law, "reset", None)
+        if reset is not None:
+            def guarded_reset(info: Any) -> None:
+                try:
+                    reset(info)
+                except SystemExit as exc:
+                    raise LawExited(exc.code) from exc
+
+            self.reset = guarded_reset
+
+    def __call__(self, k: int, reading: Any) -> Any:
+        try:
+            return self.law(k, reading)
+        except SystemExit as exc:
+            raise LawExited(exc.code) from exc
+
+
+def guarded(law: Any) -> Any:
+    """The law, such that a ``sys.exit()`` inside it (or its ``reset``) is the law's failure, not ffbench's exit."""
+    if law is None or isinstance(law, _Guarded):
+        return law
+    return _Guarded(law)
+
+
+def guard_prepared(ready: Any) -> Any:
+    """A prepared run (`ffbench.runner.Prepared`) whose user's law is `guarded`; anything else as it is."""
+    import dataclasses
+
+    law = getattr(ready, "law", None)
+    if law is None or isinstance(law, _Guarded) or not dataclasses.is_dataclass(ready):
+        return ready
+    return dataclasses.replace(ready, law=guarded(law))
+
+
 def describe(exc: BaseException) -> str:
     """An exception as one line: its type and message."""
+    if isinstance(exc, LawExited):
+        return str(exc)
     text = " ".join(str(exc).split())
     return f"raised {type(exc).__name__}" + (f": {text}" if text else "")
 
