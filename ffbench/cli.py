@@ -233,6 +233,19 @@ def _check_outputs(args: argparse.Namespace, paths: dict[str, Sequence[Path]]) -
             raise InputError("--connect", args.connect, "expected a viewer URL like rerun+http://127.0.0.1:9876/proxy")
 
 
+def _viewer_reachable(url: str, timeout: float = 1.0) -> bool:
+    """Whether something listens at a viewer URL's host and port (as the recorder tests it before streaming)."""
+    import socket
+    from urllib.parse import urlparse
+
+    parsed = urlparse(url)
+    try:
+        with socket.create_connection((parsed.hostname or "127.0.0.1", parsed.port or 9876), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
 def _convergence(result, fine) -> dict[str, dict[str, float]]:
     """Per metric: the value at a ten times finer physics step and the change (the run's numerical error)."""
     out = {}
@@ -280,6 +293,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .usercode import guard_prepared
 
     prepared = [guard_prepared(runner.prepare(s)) for s in scenarios]
+    if args.plot:
+        _one_figure(scenarios, prepared, args.plot)
     fine = []
     if args.converge:
         fine = [s.replace(physics=dataclasses.replace(s.physics, timestep=s.timestep / 10)) for s in scenarios]
@@ -288,10 +303,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     # a run that fails halfway (a full disk, Ctrl-C before the end) leaves every existing output as it was.
     outputs = files.Outputs()
     recorder = None
-    if rrd is not None or args.spawn or args.connect or args.serve:
+    connect = args.connect
+    if connect and not _viewer_reachable(connect):
+        # Said here, where it is known whether a file is written at all (with --no-rrd and no other sink: nothing is recorded).
+        also = ([f"recording to {rrd} only"] if rrd is not None else []) + (["streaming to the spawned viewer"] if args.spawn else []) \
+            + (["serving the web viewer"] if args.serve else [])
+        print(f"ffbench: warning: no rerun viewer reachable at {connect}; "
+              + (", ".join(also) if also else "with --no-rrd nothing is recorded (start the viewer first, or drop --no-rrd)"), file=sys.stderr, flush=True)
+        connect = None
+    if rrd is not None or args.spawn or connect or args.serve:
         from .recording import Recorder  # rerun is imported only by the writer process
 
-        recorder = Recorder(scenarios, path=outputs.stage(rrd) if rrd is not None else None, staged_for=rrd, spawn=args.spawn, connect=args.connect,
+        recorder = Recorder(scenarios, path=outputs.stage(rrd) if rrd is not None else None, staged_for=rrd, spawn=args.spawn, connect=connect,
                             serve=args.serve, grpc_port=args.grpc_port, web_port=args.web_port, writer=writer)
         if recorder.web_url:
             print(f"web viewer: {recorder.web_url}", flush=True)
@@ -312,7 +335,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             if recorder:
                 recorder.finish(result)
             results.append(result)
-            print(summary(result), flush=True)
+            print(summary(result, failed=failed is not None), flush=True)
             notes[s.name] = ready.notes
             for note in ready.notes:
                 print(f"   note: {note}")
@@ -362,6 +385,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     if interrupted:
         return 143 if _TERMINATED else 130
     return 0
+
+
+def _one_figure(scenarios: Sequence[Scenario], prepared: Sequence, plot: str) -> None:
+    """One figure overlays runs of plants with one joint, or of plants with several, not both: refused before any runs."""
+    several = [s.name for s, ready in zip(scenarios, prepared) if isinstance(ready, runner.PreparedJoints)]
+    one = [s.name for s, ready in zip(scenarios, prepared) if not isinstance(ready, runner.PreparedJoints)]
+    if several and one:
+        raise InputError("--plot", plot, f"one figure overlays plants with one joint or plants with several, not both: {several[0]} has several joints, "
+                         f"{one[0]} one; plot them in separate runs (--json, --trace and the recording take the mix)")
 
 
 def _stage_run_outputs(args, outputs, results, failed, notes, convergence) -> None:

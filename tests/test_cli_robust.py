@@ -1,0 +1,80 @@
+"""The command line under odd requests (issue 18): what cannot be made is refused before anything runs,
+a failed run shows no "pass", and the messages say what really happens."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from reference import ROOT, SCENARIOS
+
+
+def ffbench(cwd: Path, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "ffbench", *map(str, args)], cwd=cwd, capture_output=True, text=True, timeout=timeout,
+                          env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
+
+
+def one_line(proc: subprocess.CompletedProcess) -> str:
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    return lines[0]
+
+
+def test_a_figure_of_one_joint_and_several_is_refused_before_running(tmp_path):
+    (tmp_path / "m.json").write_text("precious")
+    proc = ffbench(tmp_path, "run", "scara-pd", "notes-pd-order1", "--plot", "mix.png", "--json", "m.json", "--no-rrd")
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    line = one_line(proc)
+    assert line.startswith("ffbench: error: --plot: mix.png: ") and "scara-pd has several joints" in line and "notes-pd-order1 one" in line, line
+    assert "==" not in proc.stdout, "nothing ran"
+    assert (tmp_path / "m.json").read_text() == "precious" and not (tmp_path / "mix.png").exists()
+    # without the figure the mix runs, and every output holds both
+    proc = ffbench(tmp_path, "run", "scara-pd", "notes-pd-order1", "--json", "m.json", "--no-rrd", "--set", "duration=1.5")
+    assert proc.returncode == 0, proc.stderr
+    assert [d["name"] for d in json.loads((tmp_path / "m.json").read_text())] == ["scara-pd", "notes-pd-order1"]
+
+
+LAW = textwrap.dedent("""\
+    class Late:
+        '''PD (kp 40, kv 2) that fails at t = 1.001 s (tick 1001).'''
+
+        def __call__(self, k, r):
+            if k == 1001:
+                raise RuntimeError("my bug")
+            return 40.0 * (r.setpoint - r.position) + 2.0 * (r.setpoint_velocity - r.velocity)
+    """)
+
+
+def test_a_run_whose_law_fails_shows_no_pass(tmp_path):
+    (tmp_path / "late.py").write_text(LAW)
+    text = (SCENARIOS / "notes-pd-order1.toml").read_text().replace("kv = 2.0 ", 'law = "late.py:Late"\nkv = 2.0 ')
+    (tmp_path / "late.toml").write_text(text)
+    proc = ffbench(tmp_path, "run", "late.toml", "--no-rrd")
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    # the run up to there is within the bound (the move starts at t = 1 s), but it is not checked: it did not finish
+    assert "FAILED at tick 1001 (t = 1.001 s)" in proc.stdout, proc.stdout
+    assert "pass" not in proc.stdout and "not checked" in proc.stdout, proc.stdout
+    assert "late.toml: controller.law: tick 1001 (t = 1.001 s): raised RuntimeError: my bug" in proc.stderr
+
+
+def _closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_connect_to_no_viewer_says_what_is_recorded(tmp_path):
+    url = f"rerun+http://127.0.0.1:{_closed_port()}/proxy"
+    proc = ffbench(tmp_path, "run", "notes-pd-order1", "--set", "duration=2", "--connect", url, "--no-rrd")
+    assert proc.returncode == 0, proc.stderr
+    assert "file only" not in proc.stderr and "with --no-rrd nothing is recorded" in proc.stderr, proc.stderr
+    assert "recording:" not in proc.stdout and not (tmp_path / "runs").exists()
+    proc = ffbench(tmp_path, "run", "notes-pd-order1", "--set", "duration=2", "--connect", url, "--rrd", "r.rrd")
+    assert proc.returncode == 0, proc.stderr
+    assert "recording to r.rrd only" in proc.stderr and (tmp_path / "r.rrd").stat().st_size > 0, proc.stderr
