@@ -74,6 +74,15 @@ TABLE, PLAN = "samples.csv", "plan.json"
 OUTPUTS = ("summary.json", "histogram.png", "sensitivity.png", "grid.png", "worst.rrd")
 PLAN_FORMAT = "ffbench sweep plan 1"
 
+#: At most this many samples in one sweep (grid points x draws, plus the one-at-a-time draws): each is a resolved
+#: scenario held in memory and validated before any runs, so a larger sweep is refused before anything is built.
+MAX_SAMPLES = 100_000
+
+#: Scenario keys whose value names a file relative to the scenario file (a law, a feedforward function, an MJCF
+#: model, a setpoint CSV): resolved to absolute paths when a sweep is planned, so that a sample finds its file
+#: whatever it is named and wherever it runs; plan.json records each file's content hash for --resume.
+PATH_KEYS = ("controller.law", "feedforward.function", "plant.model", "trajectory.path")
+
 
 class SampleError(Exception):
     """A sample that could not be run for a reason other than bad input.
@@ -198,6 +207,66 @@ def _set(data: dict, key: str, value: Any) -> None:
 def _get(data: dict, key: str) -> Any:
     section, name = key.split(".", 1)
     return data.get(section, {}).get(name)
+
+
+def _absolute(key: str, value: Any, source: str) -> Any:
+    """A path-valued key's value (`PATH_KEYS`) made absolute against the scenario file's folder; anything else as it is."""
+    if not isinstance(value, str) or source in ("<dict>", "") or key not in PATH_KEYS:
+        return value
+    folder = Path(source).resolve().parent
+    if key in ("controller.law", "feedforward.function"):
+        where, sep, name = value.rpartition(":")
+        if not sep or not where.endswith(".py") or Path(where).is_absolute():
+            return value  # "module:Name", or already absolute
+        return f"{folder / where}:{name}"
+    if key == "plant.model":
+        from .plant import BUILTIN
+
+        if value in BUILTIN or Path(value).is_absolute():
+            return value
+    elif Path(value).is_absolute():
+        return value
+    return str(folder / value)
+
+
+def files_of(samples: Sequence[Sample]) -> list[Path]:
+    """Every file the samples read when they run (a law, a feedforward function, an MJCF model, a setpoint CSV), once each."""
+    from .plant import BUILTIN, MODELS_DIR
+
+    found: list[Path] = []
+    for s in samples:
+        for key in PATH_KEYS:
+            value = _get(s.scenario, key)
+            if not isinstance(value, str):
+                continue
+            if key in ("controller.law", "feedforward.function"):
+                where, sep, _ = value.rpartition(":")
+                if not sep or not where.endswith(".py"):
+                    continue  # an importable module: not a file of the plan
+                path = Path(where)
+            elif key == "plant.model" and value in BUILTIN:
+                path = MODELS_DIR / value / f"{value}.xml"
+            else:
+                path = Path(value)
+            if path not in found:
+                found.append(path)
+    return found
+
+
+def _content_hash(path: Path) -> str | None:
+    try:
+        return "sha256:" + hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def count(grid: Sequence[tuple[str, Sequence[Any]]], vary: Sequence[Any], samples: int) -> int:
+    """How many samples `build` makes, computed without building any."""
+    points = math.prod(len(v) for _, v in grid) if grid else 1
+    n = points * (samples if vary else 1)
+    if len(vary) > 1 or (vary and grid):
+        n += len(vary) * samples
+    return n
 
 
 def build(
@@ -603,6 +672,8 @@ def plan_record(samples: Sequence[Sample], plan: "Plan | None" = None) -> dict[s
         digest.update(_canonical([s.index, s.group, s.settings, scenario]).encode())
         digest.update(b"\n")
     record: dict[str, Any] = {"format": PLAN_FORMAT, "hash": f"sha256:{digest.hexdigest()}", "count": len(samples)}
+    # The content of every file the samples read: a resume after the MJCF or the law changed would mix two plants.
+    record["files"] = {str(path): _content_hash(path) for path in files_of(samples)}
     if plan is not None:
         record.update(plan.describe())
     return json.loads(_canonical(record))  # as it reads back from the file
@@ -656,6 +727,11 @@ def _resume(out: Path, samples: Sequence[Sample], header: Sequence[str], record:
         raise InputError(str(planfile), "", f"cannot read the plan ({exc}); {refuse}") from None
     if not isinstance(stored, dict) or stored.get("format") != PLAN_FORMAT:
         raise InputError(str(planfile), "", f"not a plan written by ffbench sweep; {refuse}")
+    for path, digest in (stored.get("files") or {}).items() if isinstance(stored.get("files"), dict) else ():
+        now = (record.get("files") or {}).get(path, _content_hash(Path(path)))
+        if now != digest:
+            what = "is gone" if now is None else "changed since the sweep started (its content is not the one plan.json records)"
+            raise InputError("--resume", str(out), f"{path} {what}: the finished samples ran with the old one; {refuse}")
     if stored.get("hash") != record["hash"]:
         diffs = _differences(stored, record) or ["its samples differ from this sweep's" + (" (made by another version of ffbench?)" if "scenario" in stored and "scenario" in record else "")]
         more = f"; and {len(diffs) - 4} more" if len(diffs) > 4 else ""
@@ -1053,6 +1129,9 @@ def plan(base: Scenario, grid_args: Sequence[str] = (), vary_args: Sequence[str]
     for text in grid_args:
         key, values = parse_grid(text)
         grid[key] = values
+    for key in grid:
+        if key in PATH_KEYS:  # a sample's file is the scenario file's neighbour, not its label's
+            grid[key] = [_absolute(key, v, src) for v in grid[key]]
     vary: dict[str, Variation] = {}
     for key, spec in (base.sweep.vary or {}).items():
         vary[key] = parse_vary(f"{key}={spec}", source=f"{src}: sweep.vary")
@@ -1065,6 +1144,15 @@ def plan(base: Scenario, grid_args: Sequence[str] = (), vary_args: Sequence[str]
     seed = base.sweep.seed if seed is None else seed
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise InputError("--seed", str(seed), "must be a whole number >= 0")
+    if draws > MAX_SAMPLES:
+        raise InputError("--samples" if samples is not None else src, "" if samples is not None else "sweep.samples",
+                         f"{draws} draws per grid point: at most {MAX_SAMPLES:,} samples in one sweep")
+    total = count(list(grid.items()), list(vary.values()), draws)
+    if total > MAX_SAMPLES:
+        sizes = " x ".join(f"{len(v)} ({k})" for k, v in grid.items())
+        what = (f"the grid {sizes}" if grid else "") + (f"{' with ' if grid else ''}{draws} draws per point" if vary else "")
+        raise InputError("--grid" if grid_args else src, "" if grid_args else ("sweep.grid" if grid else "sweep.samples"),
+                         f"{what} makes {total:,} samples: at most {MAX_SAMPLES:,} in one sweep")
     resolved = base if robot.actuator_count(base) > 1 else base.replace(plant=plant_mod.build(base).params)
     nominal = resolved.to_dict()
     if resolved is base and robot.actuator_count(base) > 1:  # a robot: its error motions are nominally zero
@@ -1073,6 +1161,10 @@ def plan(base: Scenario, grid_args: Sequence[str] = (), vary_args: Sequence[str]
     model = nominal["plant"]["model"]
     if model not in plant_mod.BUILTIN:  # a path relative to the scenario file: a worker may run elsewhere
         nominal["plant"]["model"] = str(plant_mod.model_path(model, src).resolve())
+    for key in PATH_KEYS:  # the law, the feedforward function, the setpoint's CSV: likewise
+        value = _get(nominal, key)
+        if value is not None:
+            _set(nominal, key, _absolute(key, value, src))
     for key in vary:
         value = _get(nominal, key)
         if value is None:

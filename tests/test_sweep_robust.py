@@ -1,0 +1,118 @@
+"""Sweeps over files and sizes (issue 18): path-valued grid keys are the scenario file's neighbours, a sweep too
+large to build is refused before anything is built, and --resume refuses a plan whose files changed."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+import ffbench
+from ffbench import sweeps
+from reference import ROOT, SCENARIOS
+
+LAW = """class Law:
+    '''PD, kp {kp} and kv 2, written out.'''
+
+    def __call__(self, k, r):
+        return {kp} * (r.setpoint - r.position) + 2.0 * (r.setpoint_velocity - r.velocity)
+"""
+
+
+@pytest.fixture
+def study(tmp_path) -> Path:
+    """A scenario in study/ with two laws in study/laws/ and a setpoint CSV in study/data/; run from elsewhere."""
+    folder = tmp_path / "study"
+    (folder / "laws").mkdir(parents=True)
+    (folder / "data").mkdir()
+    for name, kp in (("a", 40.0), ("b", 60.0)):
+        (folder / "laws" / f"{name}.py").write_text(LAW.format(kp=kp))
+    text = (SCENARIOS / "notes-pd-order1.toml").read_text().replace("duration = 12.0", 'name = "study"\nduration = 3.0')
+    (folder / "study.toml").write_text(text)
+    (tmp_path / "elsewhere").mkdir()
+    return folder / "study.toml"
+
+
+def ffbench_cli(cwd: Path, *args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "ffbench", *map(str, args)], cwd=cwd, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
+def test_a_grid_over_laws_finds_them_beside_the_scenario_file(study):
+    # The law's file is relative to the scenario's folder, as the scenario's own controller.law would be.
+    s = ffbench.load(study)
+    p = sweeps.plan(s, ["controller.law=laws/a.py:Law,laws/b.py:Law"])
+    laws = [smp.scenario["controller"]["law"] for smp in p.samples]
+    assert laws == [f"{study.parent.resolve() / 'laws' / n}.py:Law" for n in "ab"], laws
+    rows = sweeps.run_sweep(p.samples, None, workers=1, progress=False)
+    # law a is the built-in PD of the scenario (kp 40, kv 2): its row is the plain run's
+    assert rows[0]["max_abs_error"] == ffbench.run(s).metrics["max_abs_error"]
+    assert rows[1]["max_abs_error"] < rows[0]["max_abs_error"], "kp 60 follows the ramp more closely than kp 40"
+    proc = ffbench_cli(study.parent.parent / "elsewhere", "sweep", study, "--grid", "controller.law=laws/a.py:Law,laws/b.py:Law",
+                       "--workers", "1", "--worst", "0", "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_a_grid_over_setpoint_files_and_models_finds_them_beside_the_scenario_file(study):
+    folder = study.parent
+    t = [i / 100 for i in range(301)]
+    for name, end in (("slow", 0.2), ("fast", 0.4)):
+        rows = ["t,position"] + [f"{x:.2f},{end * min(1.0, x / 3.0) ** 2 * (3 - 2 * min(1.0, x / 3.0)):.12g}" for x in t]
+        (folder / "data" / f"{name}.csv").write_text("\n".join(rows) + "\n")
+    (folder / "data" / "mass.xml").write_text((ROOT / "models" / "sliding_mass" / "sliding_mass.xml").read_text())
+    text = study.read_text()
+    start, end = text.index("[trajectory]"), text.index("[controller]")
+    (folder / "csv.toml").write_text(text[:start] + '[trajectory]\nkind = "file"\npath = "data/slow.csv"\n\n' + text[end:])
+    s = ffbench.load(folder / "csv.toml")
+    p = sweeps.plan(s, ["trajectory.path=data/slow.csv,data/fast.csv", "plant.model=data/mass.xml"])
+    assert [smp.scenario["trajectory"]["path"] for smp in p.samples] == [str(folder.resolve() / "data" / f"{n}.csv") for n in ("slow", "fast")]
+    rows = sweeps.run_sweep(p.samples, None, workers=1, progress=False)
+    assert rows[1]["max_abs_error"] > rows[0]["max_abs_error"], "twice the distance in the same time: a larger error"
+
+
+@pytest.mark.parametrize("args, needles", [
+    (dict(samples=10 ** 12, vary=["plant.mass=5%"]), ["--samples", "1000000000000 draws per grid point", "at most 100,000"]),
+    (dict(grid=["controller.kp=" + ",".join(str(i + 1) for i in range(1000)), "controller.kv=" + ",".join(str(i + 1) for i in range(1000))]),
+     ["--grid", "1000 (controller.kp) x 1000 (controller.kv) makes 1,000,000 samples", "at most 100,000"]),
+])
+def test_a_sweep_too_large_to_build_is_refused_before_building(study, args, needles):
+    s = ffbench.load(study)
+    t0 = time.monotonic()
+    with pytest.raises(ffbench.InputError) as info:
+        sweeps.plan(s, args.get("grid", ()), args.get("vary", ()), args.get("samples"))
+    assert time.monotonic() - t0 < 2.0, "refused before building any sample"
+    assert all(n in str(info.value) for n in needles), str(info.value)
+    with pytest.raises(ffbench.InputError):  # and from the Python API
+        ffbench.sweep(s, grid=args.get("grid", ()), vary=args.get("vary", ()), samples=args.get("samples"))
+
+
+def test_a_sweep_section_too_large_is_refused_naming_the_file_and_key(study):
+    text = study.read_text() + '\n[sweep]\nsamples = 200000\nvary = {"plant.mass" = "5%"}\n'
+    study.write_text(text)
+    proc = ffbench_cli(study.parent, "sweep", study)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"{study}: sweep.samples: 200000 draws per grid point: at most 100,000" in lines[0], proc.stderr
+
+
+@pytest.mark.parametrize("changed", ["law", "model"])
+def test_resume_after_a_file_of_the_plan_changed_is_refused_naming_it(study, changed):
+    folder = study.parent
+    (folder / "data" / "mass.xml").write_text((ROOT / "models" / "sliding_mass" / "sliding_mass.xml").read_text())
+    args = ["sweep", study, "--grid", "controller.law=laws/a.py:Law,laws/b.py:Law", "--set", "plant.model=data/mass.xml",
+            "--workers", "1", "--worst", "0", "--no-progress", "--out", "out"]
+    proc = ffbench_cli(folder, *args)
+    assert proc.returncode == 0, proc.stderr
+    assert ffbench_cli(folder, *args, "--resume").returncode == 0, "an unchanged plan resumes"
+    table = (folder / "out" / "samples.csv").read_bytes()
+    target = folder / "laws" / "b.py" if changed == "law" else folder / "data" / "mass.xml"
+    target.write_text(target.read_text().replace("60.0", "61.0") if changed == "law" else target.read_text().replace('mass="1"', 'mass="1.5"') + "\n<!-- changed -->\n")
+    proc = ffbench_cli(folder, *args, "--resume")
+    assert proc.returncode == 2, proc.stderr
+    line = proc.stderr.strip().splitlines()[-1]
+    assert f"{target.resolve()} changed since the sweep started" in line and "Traceback" not in proc.stderr, proc.stderr
+    assert (folder / "out" / "samples.csv").read_bytes() == table, "the table is left as it was"
