@@ -33,6 +33,44 @@ def _scenario(s: Any, what: str) -> Scenario:
     raise TypeError(f"ffbench.{what} expects a Scenario (ffbench.load(path) makes one), got {type(s).__name__}")
 
 
+def _whole(call: str, name: str, value: Any, minimum: int | None = None, optional: bool = False) -> None:
+    """A whole-number argument of the API: a TypeError that names it for another type, an InputError below `minimum`."""
+    if value is None and optional:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"ffbench.{call}: {name} must be a whole number (int), got {type(value).__name__} {value!r:.40}")
+    if minimum is not None and value < minimum:
+        raise InputError(f"ffbench.{call}", name, f"must be at least {minimum} (got {value})")
+
+
+def _real(call: str, name: str, value: Any, optional: bool = False) -> None:
+    """A real-number argument of the API: a TypeError that names it for another type (range checks are the callee's)."""
+    if value is None and optional:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"ffbench.{call}: {name} must be a number (float), got {type(value).__name__} {value!r:.40}")
+
+
+def _measurement_options(call: str, options: dict[str, Any]) -> None:
+    """The types of `ffbench.frequency.Options` given as keywords (their ranges: `frequency.check_options`)."""
+    for name, value in options.items():
+        if name in ("amplitude", "period"):
+            _real(call, name, value)
+        elif name in ("periods", "realisations", "seed"):
+            _whole(call, name, value)
+        elif name == "transient":
+            _whole(call, name, value, optional=True)
+        elif name == "kind" and not isinstance(value, str):
+            raise TypeError(f"ffbench.{call}: kind must be a string (multisine, noise or sweep), got {type(value).__name__} {value!r:.40}")
+        elif name == "move" and not isinstance(value, bool):
+            raise TypeError(f"ffbench.{call}: move must be True or False, got {type(value).__name__} {value!r:.40}")
+        elif name == "band" and value is not None:
+            if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
+                raise TypeError(f"ffbench.{call}: band must be (low, high) in Hz, got {type(value).__name__} {value!r:.40}")
+            for v in value:
+                _real(call, "band", v)
+
+
 def check(result_or_scenario: Any, sweeps: bool = True) -> list:
     """Every `[expect]` bound of a run, plus "did not diverge": a list of `ffbench.checks.Check`.
 
@@ -93,14 +131,23 @@ def tune(s: Scenario, max_runs: int = 10):
     """The course notes' tuning experiment on the scenario's loop: `ffbench.tuning.Tuning` (gains, scores, verdict)."""
     from . import tuning
 
-    return tuning.tune(_scenario(s, "tune"), max_runs=max_runs)
+    s = _scenario(s, "tune")
+    _whole("tune", "max_runs", max_runs, 1)
+    return tuning.tune(s, max_runs=max_runs)
 
 
 def learn(s: Scenario, trials: int = 10, **options: Any):
     """Iterative learning control on the scenario's move: `ffbench.learning.Learning` (options as `ffbench.learning.learn`)."""
     from . import learning
 
-    return learning.learn(_scenario(s, "learn"), trials=trials, **options)
+    s = _scenario(s, "learn")
+    _whole("learn", "trials", trials, 1)
+    for name in ("gain", "cutoff", "model_error"):
+        if name in options:
+            _real("learn", name, options[name], optional=name == "cutoff")
+    if "lead" in options:
+        _whole("learn", "lead", options["lead"], optional=True)
+    return learning.learn(s, trials=trials, **options)
 
 
 @dataclass(frozen=True)
@@ -138,6 +185,11 @@ def sweep(s: Scenario, grid: Sequence[str] = (), vary: Sequence[str] = (), sampl
     from . import sweeps as sweep_mod
 
     s = _scenario(s, "sweep")
+    _whole("sweep", "samples", samples, 1, optional=True)
+    _whole("sweep", "seed", seed, 0, optional=True)
+    _whole("sweep", "workers", workers, 1, optional=True)
+    if executor not in ("local", "ray"):
+        raise InputError("ffbench.sweep", "executor", f"'local' or 'ray', got {executor!r:.40}")
     for name, value in (("grid", grid), ("vary", vary)):
         if isinstance(value, str) or not all(isinstance(v, str) for v in value):
             raise TypeError(f"{name} is a list of 'KEY=...' strings, e.g. ['controller.kp=20,40'], got {value!r:.80}")
@@ -197,6 +249,7 @@ def frf(s: Scenario, **options: Any):
     from . import frequency
 
     s = _scenario(s, "frf")
+    _measurement_options("frf", options)
     try:
         opts = frequency.Options(**options)
     except TypeError as exc:
@@ -218,6 +271,11 @@ def shaper_selection(s: Scenario, source: str = "frf", threshold: float = 0.05, 
     from . import selection
 
     s = _scenario(s, "shaper_selection")
+    _real("shaper_selection", "threshold", threshold)
+    _real("shaper_selection", "frequency_error", frequency_error)
+    if not isinstance(source, str):
+        raise TypeError(f"ffbench.shaper_selection: source must be 'frf' or 'modes', got {type(source).__name__} {source!r:.40}")
+    _measurement_options("shaper_selection", options)
     try:
         opts = dataclasses.replace(selection.SHAPER_MEASUREMENT, **options)
     except TypeError as exc:

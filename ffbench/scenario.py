@@ -19,7 +19,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from .errors import InputError
 from .metrics import METRIC_NAMES, SWEEP_METRIC_NAMES, is_metric, is_sweep_metric
@@ -665,6 +665,16 @@ def _check_consistency(s: Scenario) -> None:
                          'kind = "file" needs trajectory.path = "profile.csv"' if tr.path is None else f'trajectory.path is set, so kind must be "file" (got {tr.kind!r})')
     if tr.moves is not None:
         move_trajectories(s)  # each move's keys checked like [trajectory]'s
+    if tr.kind == "sequence" and tr.back_and_forth:
+        raise InputError(src, "trajectory.back_and_forth", 'not used with kind = "sequence" (each move goes to its target): '
+                         "add the way back as the last [[trajectory.moves]] entry")
+    nyquist = s.controller.rate / 2
+    for i, d in enumerate(s.disturbance):
+        if d.kind == "noise" and d.force < 0:
+            raise InputError(src, f"disturbance[{i}].force", f"{d.force:g}: a noise's force is its standard deviation, >= 0")
+        if d.kind == "sine" and d.frequency > nyquist:
+            raise InputError(src, f"disturbance[{i}].frequency", f"{d.frequency:g} Hz is above the Nyquist frequency of the control rate, "
+                             f"controller.rate / 2 = {nyquist:g} Hz: the force is applied per tick, so the sine would alias")
     if (tr.kind == "sequence") != (tr.moves is not None):
         raise InputError(src, "trajectory.moves" if tr.moves is None else "trajectory.kind",
                          'kind = "sequence" needs [[trajectory.moves]]' if tr.moves is None else f'trajectory.moves is set, so kind must be "sequence" (got {tr.kind!r})')
@@ -837,7 +847,11 @@ def load(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:
     """Load and validate a scenario file, with ``--set`` style overrides (``"controller.kp=200"``)."""
     if not isinstance(path, (str, os.PathLike)):
         raise TypeError(f"ffbench.load expects a path (str or pathlib.Path), got {type(path).__name__}")
-    if isinstance(overrides, (str, bytes)) or not all(isinstance(o, str) for o in overrides):
+    if overrides is None:
+        overrides = ()
+    if not isinstance(overrides, (str, bytes)) and isinstance(overrides, Iterable):
+        overrides = list(overrides)
+    if not isinstance(overrides, list) or not all(isinstance(o, str) for o in overrides):
         raise TypeError(f"overrides must be a list of 'KEY=VALUE' strings, e.g. ['controller.kp=200'], got {overrides!r:.80}")
     if "\0" in str(path):
         raise InputError(repr(str(path)), "", "not a usable path (NUL character)")

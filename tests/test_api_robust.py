@@ -1,0 +1,107 @@
+"""The Python API and the scenario's validation under wrong input (issue 18): one clear error, never a raw one."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import pytest
+
+import ffbench
+from reference import SCENARIOS
+
+
+@pytest.fixture(scope="module")
+def s():
+    return ffbench.load("notes-pd-order1")
+
+
+@pytest.mark.parametrize("call, needle", [
+    (lambda s: ffbench.frf(s, amplitude="1"), "ffbench.frf: amplitude must be a number (float), got str '1'"),
+    (lambda s: ffbench.frf(s, periods=2.5), "ffbench.frf: periods must be a whole number (int), got float 2.5"),
+    (lambda s: ffbench.frf(s, band="1,10"), "ffbench.frf: band must be (low, high) in Hz"),
+    (lambda s: ffbench.tune(s, max_runs="3"), "ffbench.tune: max_runs must be a whole number (int), got str '3'"),
+    (lambda s: ffbench.learn(s, trials="3"), "ffbench.learn: trials must be a whole number (int), got str '3'"),
+    (lambda s: ffbench.learn(s, trials=2, gain="1"), "ffbench.learn: gain must be a number (float), got str '1'"),
+    (lambda s: ffbench.sweep(s, vary=["plant.mass=5%"], samples="10"), "ffbench.sweep: samples must be a whole number (int), got str '10'"),
+    (lambda s: ffbench.sweep(s, vary=["plant.mass=5%"], samples=2, workers="2"), "ffbench.sweep: workers must be a whole number (int)"),
+    (lambda s: ffbench.shaper_selection(s, threshold="0.1"), "ffbench.shaper_selection: threshold must be a number (float), got str '0.1'"),
+])
+def test_wrong_python_types_are_a_clear_type_error(s, call, needle):
+    t0 = time.monotonic()
+    with pytest.raises(TypeError) as info:
+        call(s)
+    assert needle in str(info.value), str(info.value)
+    assert time.monotonic() - t0 < 5.0, "refused before any run"
+
+
+@pytest.mark.parametrize("call, needle", [
+    (lambda s: ffbench.tune(s, max_runs=0), "ffbench.tune: max_runs: must be at least 1 (got 0)"),
+    (lambda s: ffbench.learn(s, trials=0), "ffbench.learn: trials: must be at least 1 (got 0)"),
+    (lambda s: ffbench.sweep(s, vary=["plant.mass=5%"], samples=10 ** 12), "at most 100,000 samples in one sweep"),
+    (lambda s: ffbench.sweep(s, vary=["plant.mass=5%"], samples=2, executor="dask"), "ffbench.sweep: executor: 'local' or 'ray', got 'dask'"),
+])
+def test_bad_values_are_one_input_error(s, call, needle):
+    t0 = time.monotonic()
+    with pytest.raises(ffbench.InputError) as info:
+        call(s)
+    assert needle in str(info.value) and "\n" not in str(info.value), str(info.value)
+    assert time.monotonic() - t0 < 5.0, "refused before any run (and before building 10**12 samples)"
+
+
+def test_load_takes_none_or_any_iterable_for_no_overrides():
+    path = SCENARIOS / "notes-pd-order1.toml"
+    assert ffbench.load(path, None) == ffbench.load(path)
+    assert ffbench.load(path, (o for o in ["controller.kp=50"])).controller.kp == 50.0
+    with pytest.raises(TypeError, match="overrides must be a list of 'KEY=VALUE' strings"):
+        ffbench.load(path, 3)
+
+
+SEQUENCE = """
+duration = 4.0
+[trajectory]
+kind = "sequence"
+order = 2
+max_velocity = 0.5
+max_acceleration = 2.0
+{extra}
+[[trajectory.moves]]
+distance = 0.2
+{move}
+[controller]
+kp = 40.0
+kv = 8.0
+"""
+
+DISTURBED = """
+duration = 1.0
+[controller]
+rate = 1000.0
+kp = 40.0
+kv = 8.0
+[[disturbance]]
+{entry}
+"""
+
+
+@pytest.mark.parametrize("text, key, words", [
+    (SEQUENCE.format(extra="back_and_forth = true", move=""), "trajectory.back_and_forth", 'not used with kind = "sequence"'),
+    (DISTURBED.format(entry='kind = "noise"\nforce = -0.5'), "disturbance[0].force", "-0.5: a noise's force is its standard deviation, >= 0"),
+    (DISTURBED.format(entry='kind = "sine"\nforce = 1.0\nfrequency = 1e9'), "disturbance[0].frequency",
+     "1e+09 Hz is above the Nyquist frequency of the control rate, controller.rate / 2 = 500 Hz"),
+])
+def test_scenario_values_that_would_be_ignored_or_alias_are_refused(tmp_path, text, key, words):
+    path = tmp_path / "odd.toml"
+    path.write_text(text)
+    with pytest.raises(ffbench.InputError) as info:
+        ffbench.load(path)
+    assert str(info.value) == f"{path}: {key}: {words}" or (str(info.value).startswith(f"{path}: {key}: {words}")), str(info.value)
+    proc = subprocess.run([sys.executable, "-m", "ffbench", "run", str(path), "--no-rrd"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and f"{key}: " in proc.stderr, proc.stderr
+
+
+def test_a_sine_at_the_nyquist_frequency_and_a_zero_noise_still_run(tmp_path):
+    path = tmp_path / "edge.toml"
+    path.write_text(DISTURBED.format(entry='kind = "sine"\nforce = 0.1\nfrequency = 500.0') + '\n[[disturbance]]\nkind = "noise"\nforce = 0.0\n')
+    assert ffbench.run(ffbench.load(path)).trace.interrupted_at is None
