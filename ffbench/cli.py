@@ -83,10 +83,61 @@ def _units(s: Scenario, *units: str) -> list[str]:
     return [rotary_unit(u) if rotary else u for u in units]
 
 
+#: Output flags whose paths are made absolute when the command line is parsed (a law that changes the working
+#: folder must not move or lose them), and the text the user typed for each, for messages.
+OUTPUT_FLAGS = ("json", "plot", "trace", "rrd", "write", "out")
+_TYPED: dict[str, str] = {}
+
+
+def _absolute(path: str | Path) -> Path:
+    """`path` made absolute against the working folder now, remembered so that messages show it as typed."""
+    text = str(path)
+    full = os.path.abspath(text)
+    _TYPED.setdefault(full, text)
+    return Path(full)
+
+
+def _absolute_outputs(args: argparse.Namespace) -> None:
+    for flag in OUTPUT_FLAGS:
+        value = getattr(args, flag, None)
+        if isinstance(value, str) and value and "\0" not in value:
+            setattr(args, flag, str(_absolute(value)))
+
+
+def _shown(path: str | Path | None) -> str:
+    """A path as the user typed it (or under a folder they typed, e.g. a --trace directory)."""
+    text = str(path)
+    if text in _TYPED:
+        return _TYPED[text]
+    for full, typed in _TYPED.items():
+        if text.startswith(full + os.sep):
+            return os.path.join(typed, text[len(full) + 1:])
+    return text
+
+
+def _as_typed(text: str) -> str:
+    """A message with every output path the CLI made absolute written back as the user typed it."""
+    for full in sorted(_TYPED, key=len, reverse=True):
+        if full != _TYPED[full]:
+            text = text.replace(full, _TYPED[full])
+    return text
+
+
+def _size(path: Path) -> str:
+    try:
+        n = Path(path).stat().st_size
+    except OSError:
+        return "size unknown"
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.3g} {unit}"
+    return f"{n} bytes"
+
+
 def _not_the_input(flag: str, out: str | None, path: Path) -> None:
     """An output must not replace the scenario file it was made from (its comments and [expect] would be lost)."""
     if out and Path(out).resolve() == Path(path).resolve():
-        raise InputError(flag, out, "is the scenario file being read: write the new scenario to another file")
+        raise InputError(flag, _shown(out), "is the scenario file being read: write the new scenario to another file")
 
 
 def _delays(s: Scenario) -> str:
@@ -125,7 +176,8 @@ def summary(result: runner.Result, failed: bool = False) -> str:
     unfinished = failed or cut is not None
     info = (
         f"   plant {s.plant.model}, {s.duration:g} s, control {s.controller.rate:g} Hz "
-        f"({s.steps_per_tick} physics steps of {s.timestep:g} s, {s.physics.integrator}), delay {_delays(s)} ticks: {status}"
+        f"({s.steps_per_tick} physics step{'s' if s.steps_per_tick != 1 else ''} of {s.timestep:g} s, {s.physics.integrator}), "
+        f"delay {_delays(s)} tick{'s' if _delays(s) != '1' else ''}: {status}"
         + (f"\n   joints: {', '.join(f'{j} [{u}]' for j, u in zip(result.trace.joints, result.trace.units))}" if result.trace.joints else "")
     )
     rows = []
@@ -172,8 +224,15 @@ def _scenario_files(paths: Sequence[str]) -> list[Path]:
             files.append(p)
         elif (shipped := resources.shipped_scenario(text)) is not None:
             files.append(shipped)
+            # Messages about it name the scenario, not where the package happens to be installed (site-packages/...).
+            _TYPED.setdefault(str(shipped), f"{shipped.stem} (shipped scenario)")
         else:
-            raise InputError(str(p), "", "no such file or directory, and no shipped scenario of that name (see ffbench list)")
+            import difflib
+
+            names = [f.stem for f in resources.shipped_scenarios()]
+            close = difflib.get_close_matches(p.stem if p.suffix == ".toml" else text, names, n=3, cutoff=0.6)
+            hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close and "/" not in text else " (see ffbench list)"
+            raise InputError(str(p), "", f"no such file or directory, and no shipped scenario of that name{hint}")
     return files
 
 
@@ -216,7 +275,7 @@ def _check_outputs(args: argparse.Namespace, paths: dict[str, Sequence[Path]]) -
             try:
                 check_writable(target)
             except OSError as exc:
-                raise InputError(flag, str(exc.filename or target), f"cannot write there: {exc.strerror}") from None
+                raise InputError(flag, _shown(exc.filename or target), f"cannot write there: {exc.strerror}") from None
     for flag in ("grpc_port", "web_port"):
         port = getattr(args, flag, None)
         if port is not None and not 1 <= port <= 65535:
@@ -280,13 +339,13 @@ def cmd_run(args: argparse.Namespace) -> int:
             trace_paths[scenarios[0].name] = target
         else:
             if target.exists() and not target.is_dir():
-                raise InputError("--trace", "", f"{target} is a file; with several scenarios give a directory")
+                raise InputError("--trace", "", f"{_shown(target)} is a file; with several scenarios give a directory")
             trace_paths = {s.name: target / f"{s.name}.csv" for s in scenarios}
-    rrd = None if args.no_rrd else Path(args.rrd) if args.rrd else default_rrd(scenarios)
+    rrd = None if args.no_rrd else Path(args.rrd) if args.rrd else _absolute(default_rrd(scenarios))
     if args.plot and Path(args.plot).suffix.lower() != ".png":
-        raise InputError("--plot", args.plot, "the figure is written as PNG: give a path ending in .png")
+        raise InputError("--plot", _shown(args.plot), "the figure is written as PNG: give a path ending in .png")
     if args.json and Path(args.json).suffix.lower() in (".png", ".csv", ".rrd", ".toml"):
-        raise InputError("--json", args.json, "the metrics are written as JSON: give a path that is not a .png, .csv, .rrd or .toml file")
+        raise InputError("--json", _shown(args.json), "the metrics are written as JSON: give a path that is not a .png, .csv, .rrd or .toml file")
     _check_outputs(args, {"--trace": list(trace_paths.values()), "--json": [Path(args.json)] if args.json else [],
                           "--plot": [Path(args.plot)] if args.plot else [], "--rrd": [rrd] if rrd is not None else []})
     # Everything that can fail (models, setpoints, shapers, designs) fails here, before anything runs or is written.
@@ -306,7 +365,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     connect = args.connect
     if connect and not _viewer_reachable(connect):
         # Said here, where it is known whether a file is written at all (with --no-rrd and no other sink: nothing is recorded).
-        also = ([f"recording to {rrd} only"] if rrd is not None else []) + (["streaming to the spawned viewer"] if args.spawn else []) \
+        also = ([f"recording to {_shown(rrd)} only"] if rrd is not None else []) + (["streaming to the spawned viewer"] if args.spawn else []) \
             + (["serving the web viewer"] if args.serve else [])
         print(f"ffbench: warning: no rerun viewer reachable at {connect}; "
               + (", ".join(also) if also else "with --no-rrd nothing is recorded (start the viewer first, or drop --no-rrd)"), file=sys.stderr, flush=True)
@@ -369,14 +428,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise
     for name in trace_paths:
         if any(r.name == name for r in results):
-            print(f"trace: {trace_paths[name]}")
+            print(f"trace: {_shown(trace_paths[name])}")
     if args.json:
-        print(f"metrics: {args.json}")
+        print(f"metrics: {_shown(args.json)}")
     if args.plot:
-        print(f"plot: {args.plot}")
+        print(f"plot: {_shown(args.plot)}")
     if recorder:
         if rrd is not None:
-            print(f"recording: {rrd}   (open it with: rerun {rrd})")
+            print(f"recording: {_shown(rrd)}, {_size(rrd)}   (open it with: rerun {_shown(rrd)})")
         if args.serve:
             _wait_for_interrupt(recorder.web_url)
             recorder.shutdown()
@@ -474,6 +533,8 @@ def cmd_modes(args: argparse.Namespace) -> int:
 
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
+    _json_path(args.json)
+    _check_outputs(args, {"--json": [Path(args.json)] if args.json else []})
     plant = plant_mod.build(s)
     c = s.controller
     try:
@@ -516,6 +577,7 @@ def cmd_modes(args: argparse.Namespace) -> int:
         data = {"name": s.name, "plant_modes": as_json(pm), "closed_loop": as_json(cl), "max_abs_z": rho, "stable": stable,
                 "least_damped": None if least is None else {"frequency": least.frequency, "damping": least.damping}}
         write_atomic(Path(args.json), json.dumps(json_safe(data), indent=2) + "\n")
+        print(f"\nmodes: {_shown(args.json)}")
     return 0
 
 
@@ -539,8 +601,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if args.runs < 1:
         raise InputError("--runs", str(args.runs), "must be at least 1")
     if args.write and Path(args.write).suffix != ".toml":
-        raise InputError("--write", args.write, "the tuned scenario is TOML: give a path ending in .toml")
+        raise InputError("--write", _shown(args.write), "the tuned scenario is TOML: give a path ending in .toml")
     _not_the_input("--write", args.write, path)
+    _check_outputs(args, {"--write": [Path(args.write)] if args.write else []})  # before the first run, not after all of them
     t = _unless_interrupted(lambda: tune_mod.tune(s, max_runs=args.runs))
     if t is None:
         print(_interrupted_line("ffbench tune did not finish: no gains (a run cut short identifies nothing)"), file=sys.stderr)
@@ -595,7 +658,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         change = first.advice[0] if first.advice else "see the verdicts above"
         print(f"\nunreliable: {reason[0] if reason else 'no method gives gains to trust'}; {change}")
         if args.write:
-            print(f"nothing written to {args.write}: there are no gains to trust")
+            print(f"nothing written to {_shown(args.write)}: there are no gains to trust")
         return 1
     gains = chosen.result
     extra = {k: getattr(e_ff, k) for k in ("lookahead", "hold_compensation") if getattr(e_ff, k) != getattr(s.feedforward, k)}
@@ -613,7 +676,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
                                + (f" Not determined by the move (set to 0): {', '.join(chosen.undetermined)}." if chosen.undetermined else ""))
         data.pop("expect", None)  # the source's bounds are for its own feedforward; bounds for this one are measured, not assumed
         write_atomic(Path(args.write), tomli_w.dumps(data))
-        print(f"tuned scenario: {args.write}")
+        print(f"tuned scenario: {_shown(args.write)}")
     else:
         print(f"the {chosen.name} gains, to paste into the scenario:\n" + _tuning_section(gains, chosen.undetermined, extra))
     return 0
@@ -627,10 +690,15 @@ def cmd_learn(args: argparse.Namespace) -> int:
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
     if args.plot and Path(args.plot).suffix.lower() != ".png":
-        raise InputError("--plot", args.plot, "the figure is written as PNG: give a path ending in .png")
+        raise InputError("--plot", _shown(args.plot), "the figure is written as PNG: give a path ending in .png")
     if args.write and Path(args.write).suffix != ".toml":
-        raise InputError("--write", args.write, "the scenario is TOML: give a path ending in .toml")
+        raise InputError("--write", _shown(args.write), "the scenario is TOML: give a path ending in .toml")
     _not_the_input("--write", args.write, path)
+    _json_path(args.json)
+    rrd = None if args.no_rrd else Path(args.rrd) if args.rrd else _absolute(Path("runs") / f"{s.name}-learn.rrd")
+    # Every output can be written, checked before the first trial (the trials take a while; a bad path after them loses them).
+    _check_outputs(args, {"--json": [Path(args.json)] if args.json else [], "--plot": [Path(args.plot)] if args.plot else [],
+                          "--rrd": [rrd] if rrd is not None else [], "--write": [Path(args.write)] if args.write else []})
     result = _unless_interrupted(lambda: learn_mod.learn(s, trials=args.trials, gain=args.gain, lead=args.lead, cutoff=args.cutoff,
                                                           model_error=args.model_error))
     if result is None:
@@ -654,18 +722,17 @@ def cmd_learn(args: argparse.Namespace) -> int:
         print("  " + ", ".join(f"{k} = {v:.5g}" for k, v in result.gains.items()))
     if args.json:
         write_atomic(Path(args.json), json.dumps(result.to_json(), indent=2) + "\n")
-        print(f"learning: {args.json}")
+        print(f"learning: {_shown(args.json)}")
     if args.plot:
         from . import plots
 
         plots.save_learning(result, Path(args.plot))
-        print(f"plot: {args.plot}")
-    if not args.no_rrd:
+        print(f"plot: {_shown(args.plot)}")
+    if rrd is not None:
         from .recording import record_learning
 
-        rrd = Path(args.rrd) if args.rrd else Path("runs") / f"{s.name}-learn.rrd"
         record_learning(result, rrd)
-        print(f"recording: {rrd}   (open it with: rerun {rrd})")
+        print(f"recording: {_shown(rrd)}, {_size(rrd)}   (open it with: rerun {_shown(rrd)})")
     if args.write and result.gains:
         data = s.to_dict()
         timing = {"lookahead": s.delay_ticks / s.controller.rate, "hold_compensation": True}
@@ -676,7 +743,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
                                f"max error {first:.3g} -> {best.max_abs_error:.3g} {m_} with the learned force.")
         data.pop("expect", None)  # the source's bounds are for its own feedforward
         write_atomic(Path(args.write), tomli_w.dumps(data))
-        print(f"scenario with the fitted gains: {args.write}")
+        print(f"scenario with the fitted gains: {_shown(args.write)}")
     return 1 if result.diverged else 0
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -703,7 +770,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         table = out / sweep.TABLE if out else None
         if table is None or not table.exists():
             return ""
-        return f"; {len(sweep.read_table(table))} finished samples kept in {table} (continue with --resume)"
+        return f"; {len(sweep.read_table(table))} finished samples kept in {_shown(table)} (continue with --resume)"
 
     try:
         rows = sweep.run_sweep(p.samples, out, args.executor, args.workers, args.address, args.resume,
@@ -713,7 +780,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"ffbench: {'terminated' if term else 'interrupted'}{kept()}", file=sys.stderr)
         return 143 if term else 130
     except sweep.SampleError as exc:
-        print(f"ffbench: error: {exc}{kept()}", file=sys.stderr)
+        print(f"ffbench: error: {_as_typed(str(exc))}{kept()}", file=sys.stderr)
         return 3
     summary = sweep.summarise(rows, p.grid, p.vary)
     shown = [m for m in ("max_abs_error", "max_abs_error_b", "rms_error", "residual_vibration", "max_abs_force", "max_tip_error", "rms_tip_error", "final_tip_error")
@@ -769,7 +836,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                 raise
             rec.close()
             written.append(out / "worst.rrd")
-        print("\nwritten: " + ", ".join(str(w) for w in written))
+        print("\nwritten: " + ", ".join(_shown(w) for w in written))
     if failed:
         print(f"\n{len(failed)} [expect] bound{'s' if len(failed) > 1 else ''} failed: {', '.join(failed)}")
     return 1 if failed else 0
@@ -894,7 +961,7 @@ def cmd_frf(args: argparse.Namespace) -> int:
     _figure_path("--plot", args.plot)
     _json_path(args.json)
     if args.trace and Path(args.trace).suffix.lower() != ".csv":
-        raise InputError("--trace", args.trace, "the time series is CSV: give a path ending in .csv")
+        raise InputError("--trace", _shown(args.trace), "the time series is CSV: give a path ending in .csv")
     _check_outputs(args, {"--json": [Path(args.json)] if args.json else [], "--plot": [Path(args.plot)] if args.plot else [],
                           "--trace": [Path(args.trace)] if args.trace else [], "--rrd": [Path(args.rrd)] if args.rrd else []})
     m = _interruptible(lambda: frequency.measure(s, _frf_options(args, frequency.Options())))
@@ -923,7 +990,7 @@ def cmd_frf(args: argparse.Namespace) -> int:
         outputs.commit()
     for flag, what in (("json", "frf"), ("plot", "plot"), ("trace", "trace"), ("rrd", "recording")):
         if getattr(args, flag):
-            print(f"{what}: {getattr(args, flag)}")
+            print(f"{what}: {_shown(getattr(args, flag))}")
     return 0
 
 
@@ -938,7 +1005,7 @@ def cmd_shaper(args: argparse.Namespace) -> int:
     _figure_path("--plot", args.plot)
     _json_path(args.json)
     if args.write and Path(args.write).suffix != ".toml":
-        raise InputError("--write", args.write, "the scenario is TOML: give a path ending in .toml")
+        raise InputError("--write", _shown(args.write), "the scenario is TOML: give a path ending in .toml")
     _not_the_input("--write", args.write, path)
     _check_outputs(args, {"--json": [Path(args.json)] if args.json else [], "--plot": [Path(args.plot)] if args.plot else [],
                           "--write": [Path(args.write)] if args.write else []})
@@ -989,17 +1056,24 @@ def cmd_shaper(args: argparse.Namespace) -> int:
         outputs.commit()
     for flag, what in (("json", "selection"), ("plot", "plot")):
         if getattr(args, flag):
-            print(f"{what}: {getattr(args, flag)}")
+            print(f"{what}: {_shown(getattr(args, flag))}")
     if args.write:
-        print(f"scenario with the {chosen.kind} shaper: {args.write}" if chosen is not None else f"nothing written to {args.write}: no shaper to recommend")
+        print(f"scenario with the {chosen.kind} shaper: {_shown(args.write)}" if chosen is not None else f"nothing written to {_shown(args.write)}: no shaper to recommend")
     return 0 if chosen is not None else 1
+
+
+def _natural(path: Path) -> list:
+    """Sort key: numbers in a name compare as numbers (k1, k3, k7; error5 before error10; off20 beside off-20)."""
+    import re
+
+    return [(0, int(part), "") if part.isdigit() else (1, 0, part.strip("-")) for part in re.split(r"(\d+)", path.stem)]
 
 
 def cmd_list(args: argparse.Namespace) -> int:
     import shutil
     import textwrap
 
-    files = _scenario_files([args.dir or str(SCENARIOS_DIR)])
+    files = sorted(_scenario_files([args.dir or str(SCENARIOS_DIR)]), key=_natural)
     width = shutil.get_terminal_size((100, 24)).columns
     name_w = max(len(f.stem) for f in files)
     print(f"scenarios in {files[0].parent}" + ("" if args.dir else " (shipped: run them by name, e.g. ffbench run " + files[0].stem + ")"))
@@ -1174,6 +1248,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = None
     try:
         args = build_parser().parse_args(argv)
+        _TYPED.clear()
+        _absolute_outputs(args)  # before any user code runs: a law that changes the working folder moves no output
         try:
             return args.func(args)
         except SystemExit as exc:  # only user code calls sys.exit() inside a command: its failure, never a pass
@@ -1182,24 +1258,24 @@ def main(argv: Sequence[str] | None = None) -> int:
                   "the command did not finish", file=sys.stderr)
             return 1
     except InputError as exc:
-        print(f"ffbench: error: {exc}", file=sys.stderr)
+        print(f"ffbench: error: {_as_typed(str(exc))}", file=sys.stderr)
         return 2
     except UserCodeError as exc:  # the user's own code failed: one line, theirs; the traceback if asked for
         if getattr(args, "traceback", False) and exc.original is not None:
             print(exc.formatted_traceback(), file=sys.stderr, end="")
-        print(f"ffbench: error: {exc}", file=sys.stderr)
+        print(f"ffbench: error: {_as_typed(str(exc))}", file=sys.stderr)
         return 1
     except BrokenPipeError:  # output piped into e.g. `head`, which has what it wanted
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     except OSError as exc:
-        where = f"{exc.filename}: " if exc.filename else ""
+        where = f"{_shown(exc.filename)}: " if exc.filename else ""
         print(f"ffbench: error: {where}cannot write: {exc.strerror or exc}", file=sys.stderr)
         return 2
     except Exception as exc:  # last: a sweep's sample that could not run
         if type(exc).__name__ != "SampleError" or type(exc).__module__ != "ffbench.sweeps":
             raise
-        print(f"ffbench: error: {exc}", file=sys.stderr)  # a sweep's sample could not run (not bad input)
+        print(f"ffbench: error: {_as_typed(str(exc))}", file=sys.stderr)  # a sweep's sample could not run (not bad input)
         return 3
     except KeyboardInterrupt as exc:
         term = isinstance(exc, Terminated) or _TERMINATED

@@ -78,3 +78,87 @@ def test_connect_to_no_viewer_says_what_is_recorded(tmp_path):
     proc = ffbench(tmp_path, "run", "notes-pd-order1", "--set", "duration=2", "--connect", url, "--rrd", "r.rrd")
     assert proc.returncode == 0, proc.stderr
     assert "recording to r.rrd only" in proc.stderr and (tmp_path / "r.rrd").stat().st_size > 0, proc.stderr
+
+
+CHDIR_LAW = textwrap.dedent("""\
+    import os
+
+
+    class Wanders:
+        '''PD (kp 40, kv 2) that moves the process to another folder at its first tick.'''
+
+        def __init__(self, to):
+            self.to = to
+
+        def __call__(self, k, r):
+            if k == 0:
+                os.chdir(self.to)
+            return 40.0 * (r.setpoint - r.position) + 2.0 * (r.setpoint_velocity - r.velocity)
+    """)
+
+
+def test_a_law_that_changes_the_working_folder_moves_no_output(tmp_path):
+    work, away = tmp_path / "work", tmp_path / "away"
+    work.mkdir()
+    away.mkdir()
+    (work / "wander.py").write_text(CHDIR_LAW)
+    text = (SCENARIOS / "notes-pd-order1.toml").read_text().replace("duration = 12.0", "duration = 2.0")
+    text = text.replace("kv = 2.0 ", f'law = "wander.py:Wanders"\nparams = {{ to = "{away}" }}\nkv = 2.0 ')
+    (work / "w.toml").write_text(text)
+    proc = ffbench(work, "run", "w.toml", "--json", "m.json", "--trace", "t.csv", "--plot", "p.png", "--rrd", "r.rrd")
+    assert proc.returncode == 0, proc.stderr
+    for name in ("m.json", "t.csv", "p.png", "r.rrd"):
+        assert (work / name).stat().st_size > 0, name
+    assert sorted(p.name for p in away.iterdir()) == [], "nothing written where the law went"
+    assert "metrics: m.json" in proc.stdout and "recording: r.rrd, " in proc.stdout, "paths shown as typed"
+    size = (work / "r.rrd").stat().st_size
+    assert f"recording: r.rrd, {size / 1e6:.3g} MB" in proc.stdout or f"recording: r.rrd, {size / 1e3:.3g} kB" in proc.stdout, proc.stdout
+
+
+@pytest.mark.parametrize("command, flag", [
+    (["learn", "notes-friction-no-ff", "--no-rrd"], "--json"),
+    (["learn", "notes-friction-no-ff", "--no-rrd"], "--plot"),
+    (["learn", "notes-friction-no-ff", "--no-rrd"], "--write"),
+    (["learn", "notes-friction-no-ff"], "--rrd"),
+    (["tune", "notes-friction-no-ff"], "--write"),
+    (["modes", "notes-friction-no-ff"], "--json"),
+])
+def test_learn_tune_modes_check_their_outputs_before_the_first_trial(tmp_path, command, flag):
+    (tmp_path / "file").write_text("a file, not a folder")
+    ext = {"--json": "json", "--plot": "png", "--write": "toml", "--rrd": "rrd"}[flag]
+    proc = ffbench(tmp_path, *command, flag, f"file/out.{ext}", timeout=60)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert one_line(proc).startswith(f"ffbench: error: {flag}: file/out.{ext}: cannot write there"), proc.stderr
+    assert "==" not in proc.stdout, "refused before the first trial"
+
+
+def test_modes_json_says_where_it_wrote(tmp_path):
+    proc = ffbench(tmp_path, "modes", "notes-pd-order1", "--json", "modes.json")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.rstrip().endswith("modes: modes.json") and json.loads((tmp_path / "modes.json").read_text())["stable"] is True
+
+
+def test_messages_about_a_shipped_scenario_name_it_not_its_install_path(tmp_path):
+    proc = ffbench(tmp_path, "run", "notes-pd-order1", "--set", "plant.mass=-1", "--no-rrd")
+    assert proc.returncode == 2
+    assert one_line(proc) == "ffbench: error: notes-pd-order1 (shipped scenario): plant.mass: must be > 0 (got -1.0)"
+
+
+def test_a_misspelt_scenario_name_gets_a_suggestion(tmp_path):
+    proc = ffbench(tmp_path, "run", "notes-pd-ordr1", "--no-rrd")
+    assert proc.returncode == 2
+    assert "no shipped scenario of that name; did you mean 'notes-pd-order1'" in one_line(proc)
+
+
+def test_one_physics_step_is_singular(tmp_path):
+    proc = ffbench(tmp_path, "run", "notes-pd-order1", "--set", "duration=1", "--no-rrd")
+    assert proc.returncode == 0, proc.stderr
+    assert "(1 physics step of 0.001 s, RK4), delay 0 ticks: ok" in proc.stdout and "1 physics steps" not in proc.stdout
+
+
+def test_list_orders_numbers_as_numbers(tmp_path):
+    proc = ffbench(tmp_path, "list")
+    names = [line.split()[0] for line in proc.stdout.splitlines()[2:] if line and not line.startswith(" ")]
+    assert names.index("handbook-delay-k1-sampled-error5") < names.index("handbook-delay-k1-sampled-error10")
+    assert names.index("handbook-two-mass-k1") < names.index("handbook-two-mass-k20")
+    assert sorted(names) == sorted(p.stem for p in SCENARIOS.glob("*.toml")), "every shipped scenario, once"
