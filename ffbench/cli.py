@@ -83,10 +83,61 @@ def _units(s: Scenario, *units: str) -> list[str]:
     return [rotary_unit(u) if rotary else u for u in units]
 
 
+#: Output flags whose paths are made absolute when the command line is parsed (a law that changes the working
+#: folder must not move or lose them), and the text the user typed for each, for messages.
+OUTPUT_FLAGS = ("json", "plot", "trace", "rrd", "write", "out")
+_TYPED: dict[str, str] = {}
+
+
+def _absolute(path: str | Path) -> Path:
+    """`path` made absolute against the working folder now, remembered so that messages show it as typed."""
+    text = str(path)
+    full = os.path.abspath(text)
+    _TYPED.setdefault(full, text)
+    return Path(full)
+
+
+def _absolute_outputs(args: argparse.Namespace) -> None:
+    for flag in OUTPUT_FLAGS:
+        value = getattr(args, flag, None)
+        if isinstance(value, str) and value and "\0" not in value:
+            setattr(args, flag, str(_absolute(value)))
+
+
+def _shown(path: str | Path | None) -> str:
+    """A path as the user typed it (or under a folder they typed, e.g. a --trace directory)."""
+    text = str(path)
+    if text in _TYPED:
+        return _TYPED[text]
+    for full, typed in _TYPED.items():
+        if text.startswith(full + os.sep):
+            return os.path.join(typed, text[len(full) + 1:])
+    return text
+
+
+def _as_typed(text: str) -> str:
+    """A message with every output path the CLI made absolute written back as the user typed it."""
+    for full in sorted(_TYPED, key=len, reverse=True):
+        if full != _TYPED[full]:
+            text = text.replace(full, _TYPED[full])
+    return text
+
+
+def _size(path: Path) -> str:
+    try:
+        n = Path(path).stat().st_size
+    except OSError:
+        return "size unknown"
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.3g} {unit}"
+    return f"{n} bytes"
+
+
 def _not_the_input(flag: str, out: str | None, path: Path) -> None:
     """An output must not replace the scenario file it was made from (its comments and [expect] would be lost)."""
     if out and Path(out).resolve() == Path(path).resolve():
-        raise InputError(flag, out, "is the scenario file being read: write the new scenario to another file")
+        raise InputError(flag, _shown(out), "is the scenario file being read: write the new scenario to another file")
 
 
 def _g(value) -> str:
@@ -102,14 +153,36 @@ def _delays(s: Scenario) -> str:
     return str(ticks[0]) if len(ticks) == 1 else "[" + ", ".join(map(str, ticks)) + "]"
 
 
-def summary(result: runner.Result) -> str:
-    """A readable table of one run's metrics, with the bounds of ``[expect]`` (in rad and N m for a rotary plant)."""
+def _nan_metrics(result: runner.Result) -> list[str]:
+    return [name for name, value in result.metrics.items() if isinstance(value, float) and math.isnan(value)]
+
+
+def summary(result: runner.Result, failed: bool = False) -> str:
+    """A readable table of one run's metrics, with the bounds of ``[expect]`` (in rad and N m for a rotary plant).
+
+    A run that did not reach its end (interrupted, or `failed`: the user's law failed) is judged
+    against no bound: its bounds column shows "not checked", never "pass". A metric that is not a
+    number is never "ok" and fails its bound.
+    """
     s = result.scenario
     head = f"== {s.name}" + (f": {s.description}" if s.description else "")
-    status = (f"DIVERGED at t = {result.diverged_at:.4g} s" + (f" ({result.trace.divergence})" if result.trace.divergence else "")) if result.diverged else "ok"
+    cut = result.trace.interrupted_at
+    nan = _nan_metrics(result)
+    if result.diverged:
+        status = f"DIVERGED at t = {result.diverged_at:.4g} s" + (f" ({result.trace.divergence})" if result.trace.divergence else "")
+    elif failed:
+        status = "FAILED (your code, see below): the metrics are of the run up to there"
+    elif cut is not None:
+        status = f"INTERRUPTED at t = {cut:.4g} s: the metrics are of the run up to there"
+    elif nan:
+        status = f"NOT A NUMBER: {', '.join(nan)}"
+    else:
+        status = "ok"
+    unfinished = failed or cut is not None
     info = (
         f"   plant {s.plant.model}, {s.duration:g} s, control {s.controller.rate:g} Hz "
-        f"({s.steps_per_tick} physics steps of {s.timestep:g} s, {s.physics.integrator}), delay {_delays(s)} ticks: {status}"
+        f"({s.steps_per_tick} physics step{'s' if s.steps_per_tick != 1 else ''} of {s.timestep:g} s, {s.physics.integrator}), "
+        f"delay {_delays(s)} tick{'s' if _delays(s) != '1' else ''}: {status}"
         + (f"\n   joints: {', '.join(f'{j} [{u}]' for j, u in zip(result.trace.joints, result.trace.units))}" if result.trace.joints else "")
     )
     rows = []
@@ -117,7 +190,14 @@ def summary(result: runner.Result) -> str:
         if value is None:
             continue
         bound = s.expect.get(name)
-        verdict = "" if bound is None else ("pass" if value <= bound else "FAIL")
+        if bound is None:
+            verdict = ""
+        elif isinstance(value, float) and math.isnan(value):
+            verdict = "FAIL: not a number"
+        elif unfinished:
+            verdict = "not checked"
+        else:
+            verdict = "pass" if value <= bound else "FAIL"
         rows.append([name, _fmt(value), metric_unit_of(name, result.trace, s.plant.rotary), _fmt(bound) if bound is not None else "", verdict])
     lines = [head, info, _table(rows, ["metric", "value", "unit", "bound", ""])]
     if result.metrics.get("max_abs_force_feedforward") and len(result.trace):
@@ -149,8 +229,15 @@ def _scenario_files(paths: Sequence[str]) -> list[Path]:
             files.append(p)
         elif (shipped := resources.shipped_scenario(text)) is not None:
             files.append(shipped)
+            # Messages about it name the scenario, not where the package happens to be installed (site-packages/...).
+            _TYPED.setdefault(str(shipped), f"{shipped.stem} (shipped scenario)")
         else:
-            raise InputError(str(p), "", "no such file or directory, and no shipped scenario of that name (see ffbench list)")
+            import difflib
+
+            names = [f.stem for f in resources.shipped_scenarios()]
+            close = difflib.get_close_matches(p.stem if p.suffix == ".toml" else text, names, n=3, cutoff=0.6)
+            hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close and "/" not in text else " (see ffbench list)"
+            raise InputError(str(p), "", f"no such file or directory, and no shipped scenario of that name{hint}")
     return files
 
 
@@ -193,7 +280,7 @@ def _check_outputs(args: argparse.Namespace, paths: dict[str, Sequence[Path]]) -
             try:
                 check_writable(target)
             except OSError as exc:
-                raise InputError(flag, str(exc.filename or target), f"cannot write there: {exc.strerror}") from None
+                raise InputError(flag, _shown(exc.filename or target), f"cannot write there: {exc.strerror}") from None
     for flag in ("grpc_port", "web_port"):
         port = getattr(args, flag, None)
         if port is not None and not 1 <= port <= 65535:
@@ -208,6 +295,19 @@ def _check_outputs(args: argparse.Namespace, paths: dict[str, Sequence[Path]]) -
             port = -1
         if url.scheme not in ("rerun+http", "rerun+https", "rerun", "http", "https") or not url.hostname or port == -1:
             raise InputError("--connect", args.connect, "expected a viewer URL like rerun+http://127.0.0.1:9876/proxy")
+
+
+def _viewer_reachable(url: str, timeout: float = 1.0) -> bool:
+    """Whether something listens at a viewer URL's host and port (as the recorder tests it before streaming)."""
+    import socket
+    from urllib.parse import urlparse
+
+    parsed = urlparse(url)
+    try:
+        with socket.create_connection((parsed.hostname or "127.0.0.1", parsed.port or 9876), timeout=timeout):
+            return True
+    except OSError:
+        return False
 
 
 def _convergence(result, fine) -> dict[str, dict[str, float]]:
@@ -244,17 +344,21 @@ def cmd_run(args: argparse.Namespace) -> int:
             trace_paths[scenarios[0].name] = target
         else:
             if target.exists() and not target.is_dir():
-                raise InputError("--trace", "", f"{target} is a file; with several scenarios give a directory")
+                raise InputError("--trace", "", f"{_shown(target)} is a file; with several scenarios give a directory")
             trace_paths = {s.name: target / f"{s.name}.csv" for s in scenarios}
-    rrd = None if args.no_rrd else Path(args.rrd) if args.rrd else default_rrd(scenarios)
+    rrd = None if args.no_rrd else Path(args.rrd) if args.rrd else _absolute(default_rrd(scenarios))
     if args.plot and Path(args.plot).suffix.lower() != ".png":
-        raise InputError("--plot", args.plot, "the figure is written as PNG: give a path ending in .png")
+        raise InputError("--plot", _shown(args.plot), "the figure is written as PNG: give a path ending in .png")
     if args.json and Path(args.json).suffix.lower() in (".png", ".csv", ".rrd", ".toml"):
-        raise InputError("--json", args.json, "the metrics are written as JSON: give a path that is not a .png, .csv, .rrd or .toml file")
+        raise InputError("--json", _shown(args.json), "the metrics are written as JSON: give a path that is not a .png, .csv, .rrd or .toml file")
     _check_outputs(args, {"--trace": list(trace_paths.values()), "--json": [Path(args.json)] if args.json else [],
                           "--plot": [Path(args.plot)] if args.plot else [], "--rrd": [rrd] if rrd is not None else []})
     # Everything that can fail (models, setpoints, shapers, designs) fails here, before anything runs or is written.
-    prepared = [runner.prepare(s) for s in scenarios]
+    from .usercode import guard_prepared
+
+    prepared = [guard_prepared(runner.prepare(s)) for s in scenarios]
+    if args.plot:
+        _one_figure(scenarios, prepared, args.plot)
     fine = []
     if args.converge:
         fine = [s.replace(physics=dataclasses.replace(s.physics, timestep=s.timestep / 10)) for s in scenarios]
@@ -263,10 +367,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     # a run that fails halfway (a full disk, Ctrl-C before the end) leaves every existing output as it was.
     outputs = files.Outputs()
     recorder = None
-    if rrd is not None or args.spawn or args.connect or args.serve:
+    connect = args.connect
+    if connect and not _viewer_reachable(connect):
+        # Said here, where it is known whether a file is written at all (with --no-rrd and no other sink: nothing is recorded).
+        also = ([f"recording to {_shown(rrd)} only"] if rrd is not None else []) + (["streaming to the spawned viewer"] if args.spawn else []) \
+            + (["serving the web viewer"] if args.serve else [])
+        print(f"ffbench: warning: no rerun viewer reachable at {connect}; "
+              + (", ".join(also) if also else "with --no-rrd nothing is recorded (start the viewer first, or drop --no-rrd)"), file=sys.stderr, flush=True)
+        connect = None
+    if rrd is not None or args.spawn or connect or args.serve:
         from .recording import Recorder  # rerun is imported only by the writer process
 
-        recorder = Recorder(scenarios, path=outputs.stage(rrd) if rrd is not None else None, staged_for=rrd, spawn=args.spawn, connect=args.connect,
+        recorder = Recorder(scenarios, path=outputs.stage(rrd) if rrd is not None else None, staged_for=rrd, spawn=args.spawn, connect=connect,
                             serve=args.serve, grpc_port=args.grpc_port, web_port=args.web_port, writer=writer)
         if recorder.web_url:
             print(f"web viewer: {recorder.web_url}", flush=True)
@@ -287,7 +399,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             if recorder:
                 recorder.finish(result)
             results.append(result)
-            print(summary(result), flush=True)
+            print(summary(result, failed=failed is not None), flush=True)
             notes[s.name] = ready.notes
             for note in ready.notes:
                 print(f"   note: {note}")
@@ -321,14 +433,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise
     for name in trace_paths:
         if any(r.name == name for r in results):
-            print(f"trace: {trace_paths[name]}")
+            print(f"trace: {_shown(trace_paths[name])}")
     if args.json:
-        print(f"metrics: {args.json}")
+        print(f"metrics: {_shown(args.json)}")
     if args.plot:
-        print(f"plot: {args.plot}")
+        print(f"plot: {_shown(args.plot)}")
     if recorder:
         if rrd is not None:
-            print(f"recording: {rrd}   (open it with: rerun {rrd})")
+            print(f"recording: {_shown(rrd)}, {_size(rrd)}   (open it with: rerun {_shown(rrd)})")
         if args.serve:
             _wait_for_interrupt(recorder.web_url)
             recorder.shutdown()
@@ -337,6 +449,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     if interrupted:
         return 143 if _TERMINATED else 130
     return 0
+
+
+def _one_figure(scenarios: Sequence[Scenario], prepared: Sequence, plot: str) -> None:
+    """One figure overlays runs of plants with one joint, or of plants with several, not both: refused before any runs."""
+    several = [s.name for s, ready in zip(scenarios, prepared) if isinstance(ready, runner.PreparedJoints)]
+    one = [s.name for s, ready in zip(scenarios, prepared) if not isinstance(ready, runner.PreparedJoints)]
+    if several and one:
+        raise InputError("--plot", plot, f"one figure overlays plants with one joint or plants with several, not both: {several[0]} has several joints, "
+                         f"{one[0]} one; plot them in separate runs (--json, --trace and the recording take the mix)")
 
 
 def _stage_run_outputs(args, outputs, results, failed, notes, convergence) -> None:
@@ -360,9 +481,19 @@ def _stage_run_outputs(args, outputs, results, failed, notes, convergence) -> No
             plots.save(results, tmp, staged_for=Path(args.plot))
 
 
+def _verdict(r: "Check") -> str:
+    if r.passed:
+        return "pass"
+    if r.not_a_number:
+        return "FAIL: not a number"
+    if r.metric == "interrupted":
+        return "FAIL: the run did not finish"
+    return "FAIL"
+
+
 def check_table(rows: Sequence["Check"]) -> str:
     body = [
-        [r.scenario, r.metric, _fmt(r.value), "" if r.bound is None else _fmt(r.bound), "pass" if r.passed else "FAIL"]
+        [r.scenario, r.metric, _fmt(r.value), "" if r.bound is None else _fmt(r.bound), _verdict(r)]
         for r in rows
     ]
     return _table(body, ["scenario", "metric", "value", "bound", "result"])
@@ -371,14 +502,31 @@ def check_table(rows: Sequence["Check"]) -> str:
 def cmd_check(args: argparse.Namespace) -> int:
     from .checks import check as check_result, check_sweep
 
+    from .usercode import guard_prepared
+
     scenarios = _load_all(_scenario_files(args.paths or [str(SCENARIOS_DIR)]), args.set)
-    prepared = [runner.prepare(s) for s in scenarios]  # everything that can fail, before anything runs
+    prepared = [guard_prepared(runner.prepare(s)) for s in scenarios]  # everything that can fail, before anything runs
     rows: list["Check"] = []
-    for s, ready in zip(scenarios, prepared):
-        result_rows = check_result(runner.run(ready)) + check_sweep(s)
+    for i, (s, ready) in enumerate(zip(scenarios, prepared)):
+        start = time.monotonic()
+        result = runner.run(ready)
+        prepared[i] = None  # its plan is no longer needed
+        cut = result.trace.interrupted_at
+        if cut is not None or _SIGNALLED:
+            # Ctrl-C, SIGTERM (a CI timeout) or a law that raised KeyboardInterrupt: the run stopped early, and
+            # a bound that holds on part of a run says nothing about the whole. No verdict, nothing passed.
+            at = f" at t = {cut:.4g} s of {s.duration:g} s" if cut is not None else ""
+            print(f"INTERRUPTED: {s.name}{at}: its run did not finish; no verdict on any scenario "
+                  f"({i} of {len(scenarios)} had finished)", flush=True)
+            print(_interrupted_line("ffbench check did not finish"), file=sys.stderr)
+            return _interrupt_code()
+        result_rows = check_result(result) + check_sweep(s)
         if len(result_rows) == 1 and not args.quiet:
             print(f"note: {s.name} has no [expect] bounds", file=sys.stderr)
         rows += result_rows
+        bad = sum(not r.passed for r in result_rows)
+        print(f"[{i + 1}/{len(scenarios)}] {s.name}: " + (f"{bad} check{'s' if bad > 1 else ''} FAILED" if bad else "within its bounds")
+              + f" ({time.monotonic() - start:.1f} s)", file=sys.stderr, flush=True)
     print(check_table(rows))
     failed = sorted({r.scenario for r in rows if not r.passed})
     print(f"\n{len(scenarios) - len(failed)} passed, {len(failed)} failed" + (f": {', '.join(failed)}" if failed else ""))
@@ -390,6 +538,8 @@ def cmd_modes(args: argparse.Namespace) -> int:
 
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
+    _json_path(args.json)
+    _check_outputs(args, {"--json": [Path(args.json)] if args.json else []})
     plant = plant_mod.build(s)
     c = s.controller
     try:
@@ -433,6 +583,7 @@ def cmd_modes(args: argparse.Namespace) -> int:
         data = {"name": s.name, "plant_modes": as_json(pm), "closed_loop": as_json(cl), "max_abs_z": rho, "stable": stable,
                 "least_damped": None if least is None else {"frequency": least.frequency, "damping": least.damping}}
         write_atomic(Path(args.json), json.dumps(json_safe(data), indent=2) + "\n")
+        print(f"\nmodes: {_shown(args.json)}")
     return 0
 
 
@@ -456,9 +607,13 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if args.runs < 1:
         raise InputError("--runs", str(args.runs), "must be at least 1")
     if args.write and Path(args.write).suffix != ".toml":
-        raise InputError("--write", args.write, "the tuned scenario is TOML: give a path ending in .toml")
+        raise InputError("--write", _shown(args.write), "the tuned scenario is TOML: give a path ending in .toml")
     _not_the_input("--write", args.write, path)
-    t = tune_mod.tune(s, max_runs=args.runs)
+    _check_outputs(args, {"--write": [Path(args.write)] if args.write else []})  # before the first run, not after all of them
+    t = _unless_interrupted(lambda: tune_mod.tune(s, max_runs=args.runs))
+    if t is None:
+        print(_interrupted_line("ffbench tune did not finish: no gains (a run cut short identifies nothing)"), file=sys.stderr)
+        return _interrupt_code()
     m_, ms_, mss_ = _units(s, "m", "m/s", "m/s^2")  # rad, rad/s, rad/s^2 on a rotary plant
     exp, e_ff = t.experiment.trajectory, t.experiment.feedforward
     how = "the scenario's own tuning move" if t.own_move else "built from the scenario's limits"
@@ -509,7 +664,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         change = first.advice[0] if first.advice else "see the verdicts above"
         print(f"\nunreliable: {reason[0] if reason else 'no method gives gains to trust'}; {change}")
         if args.write:
-            print(f"nothing written to {args.write}: there are no gains to trust")
+            print(f"nothing written to {_shown(args.write)}: there are no gains to trust")
         return 1
     gains = chosen.result
     extra = {k: getattr(e_ff, k) for k in ("lookahead", "hold_compensation") if getattr(e_ff, k) != getattr(s.feedforward, k)}
@@ -527,7 +682,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
                                + (f" Not determined by the move (set to 0): {', '.join(chosen.undetermined)}." if chosen.undetermined else ""))
         data.pop("expect", None)  # the source's bounds are for its own feedforward; bounds for this one are measured, not assumed
         write_atomic(Path(args.write), tomli_w.dumps(data))
-        print(f"tuned scenario: {args.write}")
+        print(f"tuned scenario: {_shown(args.write)}")
     else:
         print(f"the {chosen.name} gains, to paste into the scenario:\n" + _tuning_section(gains, chosen.undetermined, extra))
     return 0
@@ -541,11 +696,20 @@ def cmd_learn(args: argparse.Namespace) -> int:
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
     if args.plot and Path(args.plot).suffix.lower() != ".png":
-        raise InputError("--plot", args.plot, "the figure is written as PNG: give a path ending in .png")
+        raise InputError("--plot", _shown(args.plot), "the figure is written as PNG: give a path ending in .png")
     if args.write and Path(args.write).suffix != ".toml":
-        raise InputError("--write", args.write, "the scenario is TOML: give a path ending in .toml")
+        raise InputError("--write", _shown(args.write), "the scenario is TOML: give a path ending in .toml")
     _not_the_input("--write", args.write, path)
-    result = learn_mod.learn(s, trials=args.trials, gain=args.gain, lead=args.lead, cutoff=args.cutoff, model_error=args.model_error)
+    _json_path(args.json)
+    rrd = None if args.no_rrd else Path(args.rrd) if args.rrd else _absolute(Path("runs") / f"{s.name}-learn.rrd")
+    # Every output can be written, checked before the first trial (the trials take a while; a bad path after them loses them).
+    _check_outputs(args, {"--json": [Path(args.json)] if args.json else [], "--plot": [Path(args.plot)] if args.plot else [],
+                          "--rrd": [rrd] if rrd is not None else [], "--write": [Path(args.write)] if args.write else []})
+    result = _unless_interrupted(lambda: learn_mod.learn(s, trials=args.trials, gain=args.gain, lead=args.lead, cutoff=args.cutoff,
+                                                          model_error=args.model_error))
+    if result is None:
+        print(_interrupted_line("ffbench learn did not finish: no gains, nothing written (a trial cut short learns nothing)"), file=sys.stderr)
+        return _interrupt_code()
     how = f"gain {args.gain:g}, lead {args.lead} samples" if args.lead is not None else f"model-based L (model error {args.model_error:g}), gain {args.gain:g}"
     print(f"== learning {s.name}: {how}, Q cut-off {result.settings['cutoff']:g} Hz")
     first = result.trials[0].max_abs_error
@@ -564,18 +728,17 @@ def cmd_learn(args: argparse.Namespace) -> int:
         print("  " + ", ".join(f"{k} = {v:.5g}" for k, v in result.gains.items()))
     if args.json:
         write_atomic(Path(args.json), json.dumps(result.to_json(), indent=2) + "\n")
-        print(f"learning: {args.json}")
+        print(f"learning: {_shown(args.json)}")
     if args.plot:
         from . import plots
 
         plots.save_learning(result, Path(args.plot))
-        print(f"plot: {args.plot}")
-    if not args.no_rrd:
+        print(f"plot: {_shown(args.plot)}")
+    if rrd is not None:
         from .recording import record_learning
 
-        rrd = Path(args.rrd) if args.rrd else Path("runs") / f"{s.name}-learn.rrd"
         record_learning(result, rrd)
-        print(f"recording: {rrd}   (open it with: rerun {rrd})")
+        print(f"recording: {_shown(rrd)}, {_size(rrd)}   (open it with: rerun {_shown(rrd)})")
     if args.write and result.gains:
         data = s.to_dict()
         timing = {"lookahead": s.delay_ticks / s.controller.rate, "hold_compensation": True}
@@ -586,7 +749,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
                                f"max error {first:.3g} -> {best.max_abs_error:.3g} {m_} with the learned force.")
         data.pop("expect", None)  # the source's bounds are for its own feedforward
         write_atomic(Path(args.write), tomli_w.dumps(data))
-        print(f"scenario with the fitted gains: {args.write}")
+        print(f"scenario with the fitted gains: {_shown(args.write)}")
     return 1 if result.diverged else 0
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -613,17 +776,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         table = out / sweep.TABLE if out else None
         if table is None or not table.exists():
             return ""
-        return f"; {len(sweep.read_table(table))} finished samples kept in {table} (continue with --resume)"
+        return f"; {len(sweep.read_table(table))} finished samples kept in {_shown(table)} (continue with --resume)"
 
     try:
         rows = sweep.run_sweep(p.samples, out, args.executor, args.workers, args.address, args.resume,
                                progress=not args.no_progress, plan=p)
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (main() raises Terminated for it)
-        term = isinstance(exc, Terminated)
+        term = isinstance(exc, Terminated) or _TERMINATED  # the loop may have turned SIGTERM's Terminated into a cut run
         print(f"ffbench: {'terminated' if term else 'interrupted'}{kept()}", file=sys.stderr)
         return 143 if term else 130
     except sweep.SampleError as exc:
-        print(f"ffbench: error: {exc}{kept()}", file=sys.stderr)
+        print(f"ffbench: error: {_as_typed(str(exc))}{kept()}", file=sys.stderr)
         return 3
     summary = sweep.summarise(rows, p.grid, p.vary)
     shown = [m for m in ("max_abs_error", "max_abs_error_b", "rms_error", "residual_vibration", "max_abs_force", "max_tip_error", "rms_tip_error", "final_tip_error")
@@ -679,7 +842,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                 raise
             rec.close()
             written.append(out / "worst.rrd")
-        print("\nwritten: " + ", ".join(str(w) for w in written))
+        print("\nwritten: " + ", ".join(_shown(w) for w in written))
     if failed:
         print(f"\n{len(failed)} [expect] bound{'s' if len(failed) > 1 else ''} failed: {', '.join(failed)}")
     return 1 if failed else 0
@@ -717,11 +880,29 @@ def _json_path(value: str | None) -> None:
 def _interruptible(measure):
     """A measurement that Ctrl-C or SIGTERM stopped ends the command as interrupted (130) or terminated (143)."""
     try:
-        return measure()
+        out = measure()
     except KeyboardInterrupt:
         if _TERMINATED:
             raise Terminated() from None
         raise
+    except Exception:
+        if _SIGNALLED:  # what failed was computed from a run cut short by the signal
+            raise (Terminated() if _TERMINATED else KeyboardInterrupt()) from None
+        raise
+    if _SIGNALLED:  # the loop stopped a run at the signal and kept what ran: the measurement is of part of it
+        raise Terminated() if _TERMINATED else KeyboardInterrupt()
+    return out
+
+
+def _unless_interrupted(work):
+    """`work()`, or None when Ctrl-C or SIGTERM arrived while it ran (its runs were cut short: nothing it computed holds)."""
+    try:
+        out = work()
+    except Exception:
+        if _SIGNALLED:
+            return None
+        raise
+    return None if _SIGNALLED else out
 
 
 def frf_summary(m) -> str:
@@ -786,7 +967,7 @@ def cmd_frf(args: argparse.Namespace) -> int:
     _figure_path("--plot", args.plot)
     _json_path(args.json)
     if args.trace and Path(args.trace).suffix.lower() != ".csv":
-        raise InputError("--trace", args.trace, "the time series is CSV: give a path ending in .csv")
+        raise InputError("--trace", _shown(args.trace), "the time series is CSV: give a path ending in .csv")
     _check_outputs(args, {"--json": [Path(args.json)] if args.json else [], "--plot": [Path(args.plot)] if args.plot else [],
                           "--trace": [Path(args.trace)] if args.trace else [], "--rrd": [Path(args.rrd)] if args.rrd else []})
     m = _interruptible(lambda: frequency.measure(s, _frf_options(args, frequency.Options())))
@@ -815,7 +996,7 @@ def cmd_frf(args: argparse.Namespace) -> int:
         outputs.commit()
     for flag, what in (("json", "frf"), ("plot", "plot"), ("trace", "trace"), ("rrd", "recording")):
         if getattr(args, flag):
-            print(f"{what}: {getattr(args, flag)}")
+            print(f"{what}: {_shown(getattr(args, flag))}")
     return 0
 
 
@@ -830,7 +1011,7 @@ def cmd_shaper(args: argparse.Namespace) -> int:
     _figure_path("--plot", args.plot)
     _json_path(args.json)
     if args.write and Path(args.write).suffix != ".toml":
-        raise InputError("--write", args.write, "the scenario is TOML: give a path ending in .toml")
+        raise InputError("--write", _shown(args.write), "the scenario is TOML: give a path ending in .toml")
     _not_the_input("--write", args.write, path)
     _check_outputs(args, {"--json": [Path(args.json)] if args.json else [], "--plot": [Path(args.plot)] if args.plot else [],
                           "--write": [Path(args.write)] if args.write else []})
@@ -881,17 +1062,24 @@ def cmd_shaper(args: argparse.Namespace) -> int:
         outputs.commit()
     for flag, what in (("json", "selection"), ("plot", "plot")):
         if getattr(args, flag):
-            print(f"{what}: {getattr(args, flag)}")
+            print(f"{what}: {_shown(getattr(args, flag))}")
     if args.write:
-        print(f"scenario with the {chosen.kind} shaper: {args.write}" if chosen is not None else f"nothing written to {args.write}: no shaper to recommend")
+        print(f"scenario with the {chosen.kind} shaper: {_shown(args.write)}" if chosen is not None else f"nothing written to {_shown(args.write)}: no shaper to recommend")
     return 0 if chosen is not None else 1
+
+
+def _natural(path: Path) -> list:
+    """Sort key: numbers in a name compare as numbers (k1, k3, k7; error5 before error10; off20 beside off-20)."""
+    import re
+
+    return [(0, int(part), "") if part.isdigit() else (1, 0, part.strip("-")) for part in re.split(r"(\d+)", path.stem)]
 
 
 def cmd_list(args: argparse.Namespace) -> int:
     import shutil
     import textwrap
 
-    files = _scenario_files([args.dir or str(SCENARIOS_DIR)])
+    files = sorted(_scenario_files([args.dir or str(SCENARIOS_DIR)]), key=_natural)
     width = shutil.get_terminal_size((100, 24)).columns
     name_w = max(len(f.stem) for f in files)
     print(f"scenarios in {files[0].parent}" + ("" if args.dir else " (shipped: run them by name, e.g. ffbench run " + files[0].stem + ")"))
@@ -1025,12 +1213,31 @@ class Terminated(KeyboardInterrupt):
 
 
 _TERMINATED = False
+#: Ctrl-C or SIGTERM arrived during this command. The loop stops a run at the interrupt and keeps
+#: what ran (`Trace.interrupted_at`); a command that runs several (tune, learn, check) reads this
+#: to know that what it computed from them is not a finished result.
+_SIGNALLED = False
 
 
 def _on_sigterm(signum, frame) -> None:
-    global _TERMINATED
-    _TERMINATED = True
+    global _TERMINATED, _SIGNALLED
+    _TERMINATED = _SIGNALLED = True
     raise Terminated()
+
+
+def _on_sigint(signum, frame) -> None:
+    global _SIGNALLED
+    _SIGNALLED = True
+    raise KeyboardInterrupt()
+
+
+def _interrupt_code() -> int:
+    """The exit code of an interrupted command: 143 for SIGTERM, 130 for Ctrl-C (or a law that raised KeyboardInterrupt)."""
+    return 143 if _TERMINATED else 130
+
+
+def _interrupted_line(what: str) -> str:
+    return f"ffbench: {'terminated' if _TERMINATED else 'interrupted'}: {what}"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -1038,37 +1245,53 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from . import files
 
+    global _TERMINATED, _SIGNALLED
+    _TERMINATED = _SIGNALLED = False
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    previous_int = signal.getsignal(signal.SIGINT)
+    if previous_int is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _on_sigint)
     args = None
     try:
         args = build_parser().parse_args(argv)
-        return args.func(args)
+        _TYPED.clear()
+        _absolute_outputs(args)  # before any user code runs: a law that changes the working folder moves no output
+        try:
+            return args.func(args)
+        except SystemExit as exc:  # only user code calls sys.exit() inside a command: its failure, never a pass
+            code = "" if exc.code is None else repr(exc.code)
+            print(f"ffbench: error: your code (controller.law, feedforward.function) called sys.exit({code}) while ffbench ran it: "
+                  "the command did not finish", file=sys.stderr)
+            return 1
     except InputError as exc:
-        print(f"ffbench: error: {exc}", file=sys.stderr)
+        print(f"ffbench: error: {_as_typed(str(exc))}", file=sys.stderr)
         return 2
     except UserCodeError as exc:  # the user's own code failed: one line, theirs; the traceback if asked for
         if getattr(args, "traceback", False) and exc.original is not None:
             print(exc.formatted_traceback(), file=sys.stderr, end="")
-        print(f"ffbench: error: {exc}", file=sys.stderr)
+        print(f"ffbench: error: {_as_typed(str(exc))}", file=sys.stderr)
         return 1
     except BrokenPipeError:  # output piped into e.g. `head`, which has what it wanted
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     except OSError as exc:
-        where = f"{exc.filename}: " if exc.filename else ""
+        where = f"{_shown(exc.filename)}: " if exc.filename else ""
         print(f"ffbench: error: {where}cannot write: {exc.strerror or exc}", file=sys.stderr)
         return 2
     except Exception as exc:  # last: a sweep's sample that could not run
         if type(exc).__name__ != "SampleError" or type(exc).__module__ != "ffbench.sweeps":
             raise
-        print(f"ffbench: error: {exc}", file=sys.stderr)  # a sweep's sample could not run (not bad input)
+        print(f"ffbench: error: {_as_typed(str(exc))}", file=sys.stderr)  # a sweep's sample could not run (not bad input)
         return 3
     except KeyboardInterrupt as exc:
-        print("ffbench: terminated" if isinstance(exc, Terminated) else "ffbench: interrupted", file=sys.stderr)
-        return 143 if isinstance(exc, Terminated) else 130
+        term = isinstance(exc, Terminated) or _TERMINATED
+        print("ffbench: terminated" if term else "ffbench: interrupted", file=sys.stderr)
+        return 143 if term else 130
     finally:
         files.cleanup()
         signal.signal(signal.SIGTERM, previous)
+        if previous_int is signal.default_int_handler:
+            signal.signal(signal.SIGINT, previous_int)
 
 
 if __name__ == "__main__":
