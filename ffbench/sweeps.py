@@ -934,69 +934,10 @@ def write_outputs(out: Path, rows: Sequence[dict], summary: Summary, base: Scena
     return written
 
 
-def _save(fig, path: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    try:
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, dpi=110, format="png")
-    finally:
-        plt.close(fig)
-
-
 def _plots(out: Path, rows, summary: Summary, base: Scenario, grid) -> list[Path]:
-    import matplotlib
+    from . import plots  # matplotlib is imported only when a sweep draws its figures
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    written = []
-    combined = [r for r in rows if r["group"] == "combined"]
-    main = headline(combined)
-    label = main.replace("_", " ")
-    vals = _values(combined, main)
-    finite = vals[np.isfinite(vals)]
-    if len(finite):
-        fig, ax = plt.subplots(figsize=(7, 4), constrained_layout=True)
-        ax.hist(finite, bins=min(40, max(5, len(finite) // 5)), color="tab:blue", alpha=0.8)
-        for key, style in ((main, "--"), (f"p95_{main}", ":")):
-            if key in base.expect:
-                ax.axvline(base.expect[key], color="tab:red", ls=style, label=f"[expect] {key} {base.expect[key]:.3g}")
-        p = summary.metrics.get(main, {})
-        if p:
-            ax.axvline(p["p95"], color="0.3", lw=1, label=f"p95 {p['p95']:.3g}")
-        ax.set_xlabel(f"{label} [m]")
-        ax.set_ylabel("samples")
-        ax.set_title(f"{base.name}: {len(vals)} samples" + (f", {len(vals) - len(finite)} diverged" if len(vals) > len(finite) else ""), fontsize=9)
-        ax.legend(fontsize=8)
-        _save(fig, out / "histogram.png")
-        written.append(out / "histogram.png")
-    b = summary.budget.get(main)
-    if b:
-        fig, ax = plt.subplots(figsize=(7, 0.5 + 0.45 * len(b)), constrained_layout=True)
-        keys = sorted(b, key=lambda k: b[k]["share"])
-        ax.barh(keys, [100 * b[k]["share"] for k in keys], color="tab:orange")
-        ax.set_xlabel(f"share of the variance of {label} [%]")
-        _save(fig, out / "sensitivity.png")
-        written.append(out / "sensitivity.png")
-    if grid:
-        key, values = grid[0]
-        xs = [float(v) for v in values] if all(isinstance(v, (int, float)) for v in values) else list(range(len(values)))
-        fig, ax = plt.subplots(figsize=(7, 4), constrained_layout=True)
-        for q in ("p50", "p95", "pmax"):
-            ys = []
-            for v in values:
-                members = [r for r in combined if r.get(key) == (float(v) if isinstance(v, (int, float)) else v)]
-                p = percentiles(members, main)
-                ys.append(p[q] if p else math.nan)
-            ax.plot(xs, ys, marker="o", label=q)
-        ax.set_xlabel(key)
-        ax.set_ylabel(f"{label} [m]")
-        ax.set_yscale("log")
-        ax.legend(fontsize=8)
-        _save(fig, out / "grid.png")
-        written.append(out / "grid.png")
-    return written
+    return plots.sweep_figures(out, rows, summary, base, grid)
 
 
 @dataclass
