@@ -133,6 +133,20 @@ def joint_series_of(chunk, joints: Sequence[str], units: Sequence[str]) -> list[
     return out + [s for s in TIP_SERIES if s.column in chunk]
 
 
+def joint_column(base: str, joint: str = "") -> str:
+    """A trace column's name: `base` on a plant with one joint (the N = 1 case), ``<base>_<joint>`` for one of several."""
+    return f"{base}_{joint}" if joint else base
+
+
+def channels(trace: Trace, rotary: bool = False) -> list[tuple[str, str]]:
+    """(joint, position unit: "m" or "rad") of each joint of a trace; ``[("", "m")]`` (or "rad") for a plant with one joint."""
+    if trace.joints:
+        return list(zip(trace.joints, trace.units))
+    return [("", "rad" if rotary else "m")]
+
+
+#: Colours of the joints of a plant with several (each joint its own, in plots and recordings alike).
+JOINT_PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (148, 103, 189), (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207))
 #: Colours of the variants in the overlay plots of a multi-scenario recording.
 PALETTE = ((214, 39, 40), (31, 119, 180), (44, 160, 44), (148, 103, 189), (255, 127, 14), (140, 86, 75), (227, 119, 194), (23, 190, 207), (188, 189, 34), (127, 127, 127))
 BOUND_COLOR = (120, 120, 120)

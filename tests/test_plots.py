@@ -11,6 +11,7 @@ import subprocess
 import sys
 import threading
 
+import matplotlib.colors
 import matplotlib.image
 import numpy as np
 import pytest
@@ -157,7 +158,7 @@ def test_overlay_of_target_b_variants_shows_their_loads():
     assert holds(err, results[1].trace["error"])  # rigid-body gains: about the fed-back mass A
 
 
-@pytest.mark.parametrize("names", [["handbook-two-mass-k20-model"], ["shaping-none", "shaping-zv", "shaping-zvd"],
+@pytest.mark.parametrize("names", [["handbook-two-mass-k20-model"], ["shaping-none", "shaping-zv", "shaping-zvd"], ["scara-pd"],
                                    ["notes-friction-no-ff", "notes-friction-kfc", "notes-friction-kfc-kfv", "notes-friction-full-ff"]])
 def test_legends_do_not_cover_the_data(names):
     fig = plots.figure([run(n) for n in names])
@@ -210,3 +211,89 @@ def test_cli_plot(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "ffbench", "run", SCENARIOS / "notes-friction-no-ff.toml", "--no-rrd", "--plot", tmp_path / "f.jpg"],
                           capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert proc.returncode == 2 and "--plot" in proc.stderr
+
+
+def test_overlay_draws_the_load_of_every_two_body_run():
+    results = [run("shaping-none"), run("shaping-zvd")]
+    assert "max_abs_error_b" in results[0].scenario.expect and "max_abs_error_b" not in results[1].scenario.expect
+    fig = plots.figure(results)
+    other = axes_by_label(fig)["error, other mass [m]"]
+    for res, color in zip(results, plots.PALETTE):
+        line = next((ln for ln in other.get_lines() if np.array_equal(ln.get_ydata(), res.trace["error_b"])), None)
+        assert line is not None, f"{res.name}: B's error is drawn, bounded or not"
+        assert matplotlib.colors.to_rgb(line.get_color()) == pytest.approx(tuple(c / 255 for c in color)), f"{res.name}: the variant's colour"
+    assert other.get_title(loc="left"), "the panel says what it shows"
+
+
+def test_run_figure_shows_the_disturbance():
+    from ffbench.scenario import Disturbance
+
+    s = ffbench.load(SCENARIOS / "notes-pd-order2.toml")
+    res = ffbench.run(s.replace(disturbance=(Disturbance(kind="step", force=0.3, start=1.0),)))
+    d = res.trace["force_disturbance"]
+    assert np.any(d != 0)
+    force = axes_by_label(plots.figure([res]))["force [N]"]
+    assert holds(force, d), "the disturbance force is drawn with the forces"
+    assert any(ln.get_label() == "disturbance" for ln in force.get_lines())
+    plain = axes_by_label(plots.figure([run("notes-pd-order2")]))["force [N]"]
+    assert not any(ln.get_label() == "disturbance" for ln in plain.get_lines())
+
+
+def test_robot_figure_one_axis_per_unit_and_a_colour_per_joint():
+    res = run("scara-pd")
+    tr = res.trace
+    units = dict(zip(tr.joints, tr.units))
+    assert set(units.values()) == {"rad", "m"}
+    fig = plots.figure([res])
+    ax = axes_by_label(fig)
+    assert {"tool point error [m]", "angle [rad]", "position [m]", "error [rad]", "error [m]", "torque [N m]", "force [N]"} <= set(ax), sorted(ax)
+    for label, base in (("angle [rad]", "position"), ("error [rad]", "error"), ("torque [N m]", "force")):
+        other = label.replace("angle [rad]", "position [m]").replace("[rad]", "[m]").replace("torque [N m]", "force [N]")
+        for j, u in units.items():
+            on, off = (ax[label], ax[other]) if u == "rad" else (ax[other], ax[label])
+            assert holds(on, tr[f"{base}_{j}"]), f"{j}'s {base} is drawn on its unit's axis"
+            assert not holds(off, tr[f"{base}_{j}"]), f"{j}'s {base} is not drawn on the other unit's axis"
+    errors = {j: next(ln for a in (ax["error [rad]"], ax["error [m]"]) for ln in a.get_lines() if np.array_equal(ln.get_ydata(), tr[f"error_{j}"]))
+              for j in tr.joints}
+    colors = {j: matplotlib.colors.to_rgb(ln.get_color()) for j, ln in errors.items()}
+    assert len(set(colors.values())) == len(tr.joints), f"a colour per joint: {colors}"
+    assert holds(ax["tool point error [m]"], tr["tip_error"])
+    # Every bounded metric of the run has its line.
+    bounded = {m for m in res.scenario.expect if res.metrics.get(m) is not None}
+    assert {gid.split(":", 1)[1] for gid in bound_lines(fig)} == bounded
+    for j in tr.joints:
+        m = f"max_abs_error_{j}"
+        if m in bounded:
+            ln = bound_lines(fig)[f"bound:{m}"]
+            assert np.nanmax(ln.get_ydata()) == res.scenario.expect[m] and f"{units[j]}" in ln.get_label()
+            assert matplotlib.colors.to_rgb(ln.get_color()) == colors[j], "a joint's bound in the joint's colour"
+
+
+def test_robot_overlay_a_colour_per_run_and_a_style_per_joint():
+    results = [run("scara-pd"), run("scara-decentralised")]
+    fig = plots.figure(results)
+    err = axes_by_label(fig)["error [rad]"]
+    seen = {}
+    for res in results:
+        for j in ("shoulder", "elbow"):
+            ln = next(ln for ln in err.get_lines() if np.array_equal(ln.get_ydata(), res.trace[f"error_{j}"]))
+            seen[(res.name, j)] = (matplotlib.colors.to_rgb(ln.get_color()), ln.get_linestyle())
+    assert seen[("scara-pd", "shoulder")][0] == seen[("scara-pd", "elbow")][0] != seen[("scara-decentralised", "shoulder")][0]
+    assert seen[("scara-pd", "shoulder")][1] != seen[("scara-pd", "elbow")][1]
+    assert seen[("scara-pd", "shoulder")][1] == seen[("scara-decentralised", "shoulder")][1]
+
+
+def test_frf_figure_labels_every_frequency_axis():
+    from ffbench import frequency
+
+    m = frequency.measure(ffbench.load(SCENARIOS / "frf-pd-delay.toml"), frequency.Options(period=1.0, periods=2, realisations=1))
+    fig = plots.frf_figure(m)
+    bode = [ax for ax in fig.axes if ax.get_xscale() == "log"]
+    assert len(bode) == 6
+    columns = {}
+    for ax in bode:
+        columns.setdefault(round(ax.get_position().x0, 2), []).append(ax)
+    assert len(columns) == 2
+    for axes in columns.values():
+        lowest = min(axes, key=lambda a: a.get_position().y0)
+        assert lowest.get_xlabel() == "frequency [Hz]", "each column of Bode plots names its frequency axis"
