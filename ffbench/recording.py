@@ -8,10 +8,14 @@ go to rerun in columns (`send_columns`), so a live viewer can watch a long
 run while it runs.
 
 Entity paths (under ``<name>/`` when one recording holds several scenarios):
-``signals/...`` for the series in `SERIES`, ``signals/error_bound/upper`` and
-``.../lower`` for the ``[expect]`` bound on ``max_abs_error``, ``world/...`` for
-the 3D scene, ``scenario`` and ``metrics`` for the documents. Timeline:
-``sim_time`` (a duration).
+``signals/...`` for the series in `SERIES` (one joint is the N = 1 case: a plant
+with several joints has them under ``signals/<joint>/...``, `series_of`),
+``signals/error_bound/upper`` and ``.../lower`` for the ``[expect]`` bound of the
+body the scenario is about (``signals/<joint>/error_bound/...`` and
+``signals/tip/error_bound/upper`` on several joints: `error_bounds`), ``world/...``
+for the 3D scene, ``scenario`` and ``metrics`` for the documents. Timeline:
+``sim_time`` (a duration). Every series' name says its unit, each joint has its
+own colour, and the blueprint has one plot per quantity and unit, named with it.
 
 The file is written atomically (`ffbench.files.atomic_path`): the writer
 fills a unique temporary file beside the target, which replaces the target
@@ -26,6 +30,7 @@ from __future__ import annotations
 import atexit
 import contextlib
 import errno
+import math
 import os
 import pickle
 import signal
@@ -98,39 +103,48 @@ COLUMNS: tuple[str, ...] = ("t", *(s.column for s in SERIES))
 USER_PREFIX = "user_"
 
 
-def series_of(chunk) -> list[Series]:
-    """The series a stretch of trace has: those of `SERIES`, then a user's controller's signals (signals/user/<name>)."""
-    return [s for s in SERIES if s.column in chunk] + [
-        Series(c, f"signals/user/{c[len(USER_PREFIX):]}", c[len(USER_PREFIX):], (100, 100, 100)) for c in chunk if c.startswith(USER_PREFIX)]
-
-#: Per-joint series of a plant with several joints: trace column base -> (path under signals/<joint>/, label).
-JOINT_SERIES: tuple[tuple[str, str, str, tuple[int, int, int]], ...] = (
-    ("setpoint", "position/setpoint", "setpoint", (140, 140, 140)),
-    ("position", "position/measured", "measured", (31, 119, 180)),
-    ("setpoint_velocity", "velocity/setpoint", "setpoint velocity", (140, 140, 140)),
-    ("velocity", "velocity/measured", "measured velocity", (31, 119, 180)),
-    ("error", "error", "error", (214, 39, 40)),
-    ("force_feedback", "force/feedback", "feedback", (148, 103, 189)),
-    ("force_feedforward", "force/feedforward", "feedforward", (44, 160, 44)),
-    ("force", "force/applied", "applied", (40, 40, 40)),
-)
 TIP_SERIES: tuple[Series, ...] = (
     Series("tip_error", "signals/tip/error", "tool point error", (214, 39, 40)),
     *(Series(f"tip_{a}", f"signals/tip/{a}", f"tool point {a}", c) for a, c in zip("xyz", ((31, 119, 180), (44, 160, 44), (255, 127, 14)))),
     *(Series(f"tip_setpoint_{a}", f"signals/tip/setpoint_{a}", f"commanded {a}", (140, 140, 140)) for a in "xyz"),
 )
 
+#: How a joint's series of one role shade the joint's colour (+: towards white, -: towards black), so that a
+#: joint's setpoint, feedback and feedforward stay told apart from its measured, error and applied lines.
+_SHADES = {"setpoint": 0.55, "setpoint_velocity": 0.55, "force_feedback": -0.4, "force_feedforward": 0.35, "force_command": -0.2}
 
-def joint_series_of(chunk, joints: Sequence[str], units: Sequence[str]) -> list[Series]:
-    """The series of a robot's stretch of trace: signals/<joint>/... per joint (labels with units), then the tool point's."""
-    from .trace import unit_of
+
+def _shade(color: tuple[int, int, int], amount: float) -> tuple[int, int, int]:
+    target = 255 if amount > 0 else 0
+    return tuple(int(round(c + abs(amount) * (target - c))) for c in color)
+
+
+def series_of(chunk, joints: Sequence[str] = (), units: Sequence[str] = (), rotary: bool = False) -> list[Series]:
+    """The series a stretch of trace has, each label naming its unit: those of `SERIES` for each joint (a plant with one
+    joint is the N = 1 case: its paths ``signals/...``, a joint's of several ``signals/<joint>/...`` in the joint's
+    colour), the tool point's, then a user's controller's signals (signals/user/<name>).
+
+    Args:
+        chunk: the columns (any mapping with ``in``).
+        joints, units: the joints of a plant with several and their position units (empty: one joint).
+        rotary: a plant with one joint that is a hinge (rad, N m).
+    """
+    from .trace import column_unit, unit_of
 
     out = []
-    for j, u in zip(joints, units):
-        for base, path, label, color in JOINT_SERIES:
-            if f"{base}_{j}" in chunk:
-                out.append(Series(f"{base}_{j}", f"signals/{j}/{path}", f"{j} {label} [{unit_of(base, u)}]", color))
-    return out + [s for s in TIP_SERIES if s.column in chunk]
+    for k, (j, u) in enumerate(zip(joints, units) if joints else [("", "rad" if rotary else "m")]):
+        for s in SERIES:
+            column = joint_column(s.column, j)
+            if column not in chunk:
+                continue
+            if j:
+                color = JOINT_PALETTE[k % len(JOINT_PALETTE)]
+                out.append(Series(column, f"signals/{j}/{s.path[len('signals/'):]}", f"{j} {s.label} [{unit_of(s.column, u)}]",
+                                  _shade(color, _SHADES[s.column]) if s.column in _SHADES else color))
+            else:
+                out.append(Series(column, s.path, f"{s.label} [{column_unit(column, rotary)}]", s.color))
+    out += [Series(s.column, s.path, f"{s.label} [m]", s.color) for s in TIP_SERIES if s.column in chunk]
+    return out + [Series(c, f"signals/user/{c[len(USER_PREFIX):]}", c[len(USER_PREFIX):], (100, 100, 100)) for c in chunk if c.startswith(USER_PREFIX)]
 
 
 def joint_column(base: str, joint: str = "") -> str:
@@ -189,68 +203,104 @@ def prefix_of(name: str, several: bool) -> str:
     return f"{name}/" if several else ""
 
 
-def blueprint(names: Sequence[str], load: Sequence[bool] = (), robots: Sequence[Sequence[str]] = ()) -> rrb.Blueprint:
-    """The default layout: the 3D scene beside stacked plots; several scenarios add an overlay tab.
+def _force_unit(unit: str) -> str:
+    return "N m" if unit == "rad" else "N"
+
+
+def blueprint(names: Sequence[str], load: Sequence[bool] = (), robots: Sequence[Sequence[str]] = (), layouts: Sequence[dict] = ()) -> rrb.Blueprint:
+    """The default layout: the 3D scene beside stacked plots, one plot per quantity and unit (each view's name says
+    its unit); several scenarios add a compare tab.
 
     Args:
         names: the scenarios, in order.
         load: per scenario, whether it is about the load B (see `target_is_b`):
             its variant's error and position in the compare tab are B's.
+        robots: per scenario, its joints when it has several (else empty).
+        layouts: per scenario, `_layout`'s: its joints with their units, the 3D view's eye, the error views' ranges.
     """
     import rerun.blueprint as rrb
 
     joints_of = list(robots) + [()] * (len(names) - len(robots))
+    lay = [dict(x) for x in layouts] + [{} for _ in range(len(names) - len(layouts))]
+    for i, (lt, joints) in enumerate(zip(lay, joints_of)):
+        lt.setdefault("channels", [(j, "m") for j in joints] or [("", "m")])
+        lt.setdefault("eye", None)
+        lt.setdefault("ranges", {})
 
-    def single(p: str, title: str, joints: Sequence[str] = ()) -> rrb.Container:
-        if joints:
-            return rrb.Horizontal(
-                rrb.Vertical(
-                    rrb.Spatial3DView(name="scene", origin=f"/{p}world"),
-                    rrb.Tabs(rrb.TextDocumentView(name="metrics", origin=f"/{p}metrics"),
-                             rrb.TextDocumentView(name="scenario", origin=f"/{p}scenario")),
-                    row_shares=[2, 1]),
-                rrb.Vertical(
-                    rrb.TimeSeriesView(name="tool point error", origin=f"/{p}signals/tip", contents=["+ $origin/error"]),
-                    rrb.TimeSeriesView(name="joint errors", origin=f"/{p}signals", contents=[f"+ $origin/{j}/error" for j in joints]),
-                    rrb.TimeSeriesView(name="joint positions", origin=f"/{p}signals", contents=[f"+ $origin/{j}/position/**" for j in joints]),
-                    rrb.TimeSeriesView(name="joint forces", origin=f"/{p}signals", contents=[f"+ $origin/{j}/force/**" for j in joints])),
-                column_shares=[1, 2], name=title)
+    def axis(lt: dict, unit: str):
+        bound = lt["ranges"].get(unit)
+        return rrb.ScalarAxis(range=(-bound, bound)) if bound else None
+
+    def scene(p: str, lt: dict) -> rrb.Spatial3DView:
+        eye = lt["eye"]
+        controls = None if eye is None else rrb.EyeControls3D(position=eye[0], look_target=eye[1], eye_up=(0.0, 0.0, 1.0))
+        return rrb.Spatial3DView(name="scene", origin=f"/{p}world", eye_controls=controls)
+
+    def side(p: str, lt: dict) -> rrb.Container:
+        return rrb.Vertical(
+            scene(p, lt),
+            rrb.Tabs(rrb.TextDocumentView(name="metrics", origin=f"/{p}metrics"),
+                     rrb.TextDocumentView(name="scenario", origin=f"/{p}scenario")),
+            row_shares=[2, 1])
+
+    def single(p: str, title: str, lt: dict) -> rrb.Container:
+        chans = lt["channels"]
+        if chans[0][0]:  # several joints: a view per quantity and unit, the units side by side
+            units = list(dict.fromkeys(u for _, u in chans))
+
+            def row(make) -> rrb.Container:
+                views = [make(u, [j for j, ju in chans if ju == u]) for u in units]
+                return views[0] if len(views) == 1 else rrb.Horizontal(*views)
+
+            plots = rrb.Vertical(
+                rrb.TimeSeriesView(name="tool point error [m]", origin=f"/{p}signals/tip", contents=["+ $origin/error", "+ $origin/error_bound/**"]),
+                row(lambda u, js: rrb.TimeSeriesView(name=f"joint errors [{u}]", origin=f"/{p}signals", axis_y=axis(lt, u),
+                                                     contents=[q for j in js for q in (f"+ $origin/{j}/error", f"+ $origin/{j}/error_bound/**")])),
+                row(lambda u, js: rrb.TimeSeriesView(name=f"joint {'angles' if u == 'rad' else 'positions'} [{u}]", origin=f"/{p}signals",
+                                                     contents=[f"+ $origin/{j}/position/**" for j in js])),
+                row(lambda u, js: rrb.TimeSeriesView(name=f"joint {'torques' if u == 'rad' else 'forces'} [{_force_unit(u)}]", origin=f"/{p}signals",
+                                                     contents=[f"+ $origin/{j}/force/**" for j in js])))
+            return rrb.Horizontal(side(p, lt), plots, column_shares=[1, 2], name=title)
+        u = chans[0][1]
+        f = _force_unit(u)
         plots = rrb.Vertical(
-            rrb.TimeSeriesView(name="position", origin=f"/{p}signals/position"),
+            rrb.TimeSeriesView(name=f"{'angle' if u == 'rad' else 'position'} [{u}]", origin=f"/{p}signals/position"),
             rrb.TimeSeriesView(
-                name="error",
+                name=f"error [{u}]",
                 origin=f"/{p}signals",
                 contents=["+ $origin/error", "+ $origin/error_b", "+ $origin/error_bound/**"],
+                axis_y=axis(lt, u),
             ),
             rrb.TimeSeriesView(
-                name="forces",
+                name=f"{'torques' if u == 'rad' else 'forces'} [{f}]",
                 origin=f"/{p}signals/force",
-                contents=["+ $origin/feedback", "+ $origin/feedforward", "+ $origin/applied"],
+                contents=["+ $origin/feedback", "+ $origin/feedforward", "+ $origin/applied", "+ $origin/disturbance"],
             ),
-            rrb.TimeSeriesView(name="force parts", origin=f"/{p}signals/force", contents=["+ $origin/ff/**", "+ $origin/fb/**"]),
+            rrb.TimeSeriesView(name=f"{'torque' if u == 'rad' else 'force'} parts [{f}]", origin=f"/{p}signals/force",
+                               contents=["+ $origin/ff/**", "+ $origin/fb/**"]),
         )
-        side = rrb.Vertical(
-            rrb.Spatial3DView(name="scene", origin=f"/{p}world"),
-            rrb.Tabs(
-                rrb.TextDocumentView(name="metrics", origin=f"/{p}metrics"),
-                rrb.TextDocumentView(name="scenario", origin=f"/{p}scenario"),
-            ),
-            row_shares=[2, 1],
-        )
-        return rrb.Horizontal(side, plots, column_shares=[1, 2], name=title)
+        return rrb.Horizontal(side(p, lt), plots, column_shares=[1, 2], name=title)
 
     if len(names) == 1:
-        return rrb.Blueprint(single("", names[0], joints_of[0]), collapse_panels=True)
+        return rrb.Blueprint(single("", names[0], lay[0]), collapse_panels=True)
     on_b = list(load) + [False] * (len(names) - len(load))
-    overlay = rrb.Vertical(
-        rrb.TimeSeriesView(name="error, all variants", origin="/",
-                           contents=[f"+ /{n}/signals/{'tip/error' if j else 'error_b' if b else 'error'}" for n, b, j in zip(names, on_b, joints_of)]),
-        rrb.TimeSeriesView(name="applied force, all variants", origin="/", contents=[f"+ /{n}/signals/force/applied" for n in names]),
-        rrb.TimeSeriesView(name="position, all variants", origin="/",
-                           contents=[f"+ /{n}/signals/position/{'b' if b else 'measured'}" for n, b in zip(names, on_b)]),
-        name="compare",
-    )
-    return rrb.Blueprint(rrb.Tabs(overlay, *(single(f"{n}/", n, j) for n, j in zip(names, joints_of))), collapse_panels=True)
+    # The compare tab: one view per quantity and unit (a robot is compared by its tool point's error, in m).
+    errors: dict[str, list[str]] = {}
+    forces: dict[str, list[str]] = {}
+    positions: dict[str, list[str]] = {}
+    for n, b, lt in zip(names, on_b, lay):
+        j, u = lt["channels"][0]
+        if j:
+            errors.setdefault("m", []).append(f"+ /{n}/signals/tip/error")
+            continue
+        errors.setdefault(u, []).append(f"+ /{n}/signals/{'error_b' if b else 'error'}")
+        forces.setdefault(_force_unit(u), []).append(f"+ /{n}/signals/force/applied")
+        positions.setdefault(u, []).append(f"+ /{n}/signals/position/{'b' if b else 'measured'}")
+    views = [rrb.TimeSeriesView(name=f"error, all variants [{u}]", origin="/", contents=c) for u, c in errors.items()]
+    views += [rrb.TimeSeriesView(name=f"applied {'torque' if f == 'N m' else 'force'}, all variants [{f}]", origin="/", contents=c) for f, c in forces.items()]
+    views += [rrb.TimeSeriesView(name=f"{'angle' if u == 'rad' else 'position'}, all variants [{u}]", origin="/", contents=c) for u, c in positions.items()]
+    overlay = rrb.Vertical(*views, name="compare")
+    return rrb.Blueprint(rrb.Tabs(overlay, *(single(f"{n}/", n, lt) for n, lt in zip(names, lay))), collapse_panels=True)
 
 
 def metrics_markdown(result: Result) -> str:
@@ -489,8 +539,10 @@ class Recorder:
         self._zero: dict[str, frozenset] = {}
         robots = [tuple(c[len("position_"):] for _, c in sc.joints) if sc is not None and sc.robot else () for sc in self._scenes.values()]
         load = [False if robots[i] else target_is_b(s) for i, s in enumerate(self.scenarios)]
-        runs = [(s.name, prefix_of(s.name, several), PALETTE[i % len(PALETTE)] if several else None, s.controller.measure == "b", b)
-                for i, (s, b) in enumerate(zip(self.scenarios, load))]
+        rotary = [sc is not None and not sc.robot for sc in self._scenes.values()]
+        layouts = [_layout(s, self._scenes[s.name], b) for s, b in zip(self.scenarios, load)]
+        runs = [(s.name, prefix_of(s.name, several), PALETTE[i % len(PALETTE)] if several else None, s.controller.measure == "b", b, r)
+                for i, (s, b, r) in enumerate(zip(self.scenarios, load, rotary))]
         try:
             tmp = None
             if self._staged:
@@ -504,7 +556,8 @@ class Recorder:
             writer.used = True
             self._writer = writer
             writer.send(("open", dict(tmp=tmp, path=None if self._shown is None else str(self._shown), spawn=spawn, connect=connect,
-                                      serve=serve, grpc_port=grpc_port, web_port=web_port, names=names, load=load, runs=runs, robots=robots)))
+                                      serve=serve, grpc_port=grpc_port, web_port=web_port, names=names, load=load, runs=runs, robots=robots,
+                                      layouts=layouts)))
         except BaseException:
             self._release(False)
             if writer is not None:
@@ -536,10 +589,9 @@ class Recorder:
         self._writer.send(("chunk", name, chunk.rate, {c: chunk[c] for c in chunk if (c in COLUMNS or c.startswith(USER_PREFIX)) and c not in zero}))
 
     def finish(self, result: Result) -> None:
-        """The documents of a finished run and its error bound."""
-        bound = result.scenario.expect.get("max_abs_error")
+        """The documents of a finished run and the bounds of its errors (`error_bounds`)."""
         ends = (float(result.trace.t[0]), float(result.trace.t[-1])) if len(result.trace) else None
-        self._writer.send(("finish", result.name, scenario_toml(result.scenario), metrics_markdown(result), bound, ends))
+        self._writer.send(("finish", result.name, scenario_toml(result.scenario), metrics_markdown(result), error_bounds(result), ends))
 
     def _release(self, complete: bool) -> None:
         """Move the file into place (complete) or remove the temporary file."""
@@ -608,6 +660,7 @@ class _Scene:
     joints: list
     shapes: list
     robot: bool
+    units: tuple = ()  # each joint's position unit ("rad" or "m")
     started: bool = False
 
     def message(self, chunk: Trace) -> dict:
@@ -641,12 +694,76 @@ def _scene_of(s: Scenario) -> _Scene | None:
         return None
     if robot.actuator_count(s) > 1:
         r = robot.build(s)
-        return _Scene(r.model, r.home, [(a, f"position_{j}") for a, j in zip(r.qpos, r.joints)], robot.shapes(r.model), True)
+        return _Scene(r.model, r.home, [(a, f"position_{j}") for a, j in zip(r.qpos, r.joints)], robot.shapes(r.model), True, tuple(r.units))
     p = plant_mod.build(s)
     if not p.rotary:
         return None
     joints = [(p.qpos_a, "position_a"), (p.qpos_b, "position_b")] if p.two_mass else [(p.qpos_a, "position")]
-    return _Scene(p.model, p.model.qpos0, joints, robot.shapes(p.model), False)
+    return _Scene(p.model, p.model.qpos0, joints, robot.shapes(p.model), False, ("rad",))
+
+
+def error_bounds(result: Result) -> list[tuple[str, float, bool, str]]:
+    """The ``[expect]`` bounds a recording draws on its error plots, as (entity path, bound, two-sided, metric).
+
+    On a plant with one joint, the bound of the body the scenario is about (`target_is_b`) on ``signals/error_bound``:
+    max_abs_error_b where the target is the load B (max_abs_error with feedback on B too, which is B's), else
+    max_abs_error; none when only the other body's error is bounded. On several joints, each joint's
+    max_abs_error_<joint> on ``signals/<joint>/error_bound`` and max_tip_error (a distance: upper only) on
+    ``signals/tip/error_bound``.
+    """
+    s, tr = result.scenario, result.trace
+    out = []
+    if tr.joints:
+        for j in tr.joints:
+            if f"max_abs_error_{j}" in s.expect:
+                out.append((f"signals/{j}/error_bound", float(s.expect[f"max_abs_error_{j}"]), True, f"max_abs_error_{j}"))
+        if "max_tip_error" in s.expect and "tip_error" in tr:
+            out.append(("signals/tip/error_bound", float(s.expect["max_tip_error"]), False, "max_tip_error"))
+        return out
+    metric = _target_metric(s, "error_b" in tr and target_is_b(s, two_mass=True))
+    return [] if metric is None else [("signals/error_bound", float(s.expect[metric]), True, metric)]
+
+
+def _target_metric(s: Scenario, on_b: bool) -> str | None:
+    """The bounded max error of the body a one-joint scenario is about (None: only the other body's is bounded)."""
+    candidates = ("max_abs_error_b", "max_abs_error") if s.controller.measure == "b" else ("max_abs_error_b",) if on_b else ("max_abs_error",)
+    return next((m for m in candidates if m in s.expect), None)
+
+
+def _eye(scene: _Scene | None) -> tuple[list[float], list[float]] | None:
+    """Where the 3D view looks from and at, so that the whole plant is in view at every pose: a sphere about the
+    base's vertical axis that holds every drawn geom at the start pose (its joints turn about it), seen from 3 radii."""
+    if scene is None or not scene.shapes:
+        return None
+    import mujoco
+    import numpy as np
+
+    m = scene.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = scene.home
+    mujoco.mj_forward(m, d)
+    ids = [g[4] for g in scene.shapes]
+    pos, r = d.geom_xpos[ids], m.geom_rbound[ids]
+    axis = m.body_pos[1] if m.nbody > 1 else np.zeros(3)
+    centre = np.array([axis[0], axis[1], 0.5 * (float(np.min(pos[:, 2] - r)) + float(np.max(pos[:, 2] + r)))])
+    radius = 1.1 * float(np.max(np.linalg.norm(pos - centre, axis=1) + r))
+    direction = np.array([1.0, -1.3, 0.8]) / np.linalg.norm([1.0, -1.3, 0.8])
+    return [float(x) for x in centre + 3.0 * radius * direction], [float(x) for x in centre]
+
+
+def _layout(s: Scenario, scene: _Scene | None, load: bool) -> dict:
+    """What the blueprint needs of a scenario: its joints and their units, the 3D view's eye, its error views' ranges."""
+    if scene is not None and scene.robot:
+        chans = [(c[len("position_"):], u) for (_, c), u in zip(scene.joints, scene.units)]
+    else:
+        chans = [("", "rad" if scene is not None else "m")]
+    ranges: dict[str, float] = {}
+    for j, u in chans:
+        metric = f"max_abs_error_{j}" if j else _target_metric(s, load)
+        bound = s.expect.get(metric) if metric is not None else None
+        if bound is not None and math.isfinite(bound) and bound > 0:
+            ranges[u] = max(ranges.get(u, 0.0), 1.15 * float(bound))
+    return {"channels": chans, "eye": _eye(scene), "ranges": ranges}
 
 
 class _Dropped(Exception):
@@ -690,6 +807,7 @@ class _Run:
     color: tuple[int, int, int] | None  # the variant's colour in a multi-scenario recording
     measure_b: bool
     load: bool  # the run is about the load B: B's error and position take the variant's colour
+    rotary: bool = False  # a plant with one joint that is a hinge (rad, N m)
     two_mass: bool | None = None  # known from the first chunk
     shapes: list | None = None  # a robot's geoms (entity names under world/robot/)
     path: tuple | None = None  # a robot's commanded and actual tool points at the scene's frames
@@ -699,7 +817,8 @@ class _Rerun:
     """The recording stream and its sinks; logs what `Recorder` hands over."""
 
     def __init__(self, tmp: str | None, spawn: bool, connect: str | None, serve: bool, grpc_port: int, web_port: int,
-                 names: list[str], load: list[bool], runs: list[tuple], path: str | None = None, robots: list | None = None) -> None:
+                 names: list[str], load: list[bool], runs: list[tuple], path: str | None = None, robots: list | None = None,
+                 layouts: list | None = None) -> None:
         import rerun as rr
 
         self.serve, self.tmp = serve, tmp
@@ -729,20 +848,25 @@ class _Rerun:
             rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=grpc_url)
         self.enabled = bool(sinks)
         if self.enabled:
-            self.rec.set_sinks(*sinks, default_blueprint=blueprint(names, load, robots or ()))
+            self.rec.set_sinks(*sinks, default_blueprint=blueprint(names, load, robots or (), layouts or ()))
 
-    def _start(self, run: _Run, name: str, chunk: dict) -> None:
-        """Static parts, logged with the first chunk: series styles, the rail, the boxes."""
+    def _start(self, run: _Run, name: str, chunk: dict, series: list[Series]) -> None:
+        """Static parts, logged with the first chunk: series styles, the world's up axis, the rail and the boxes (or the tool points)."""
         import rerun as rr
 
         two = "position_b" in chunk
         run.two_mass = two
         p, rec = run.prefix, self.rec
-        own = ("error_b", "force", "position_b") if run.load else ("error", "force", "position")
-        for s in series_of(chunk):
+        own = ("error_b", "force", "position_b") if run.load else ("error", "force", "position", "tip_error")
+        for s in series:
             color = run.color if run.color and s.column in own else s.color
             label = f"{name}: {s.label}" if run.color else s.label
             rec.log(p + s.path, rr.SeriesLines(colors=[color], names=[label], widths=[1.5]), static=True)
+        rec.log(p + "world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)  # MuJoCo's frame: z up
+        if "_joints" in chunk:
+            rec.log(p + "world/tool/commanded", rr.Points3D.from_fields(colors=[(140, 140, 140)], radii=[0.012]), static=True)
+            rec.log(p + "world/tool/actual", rr.Points3D.from_fields(colors=[(214, 39, 40)], radii=[0.01]), static=True)
+            run.path = ([], [])
         if "_shapes" in chunk:  # drawn from the model's geoms (`_geoms`)
             return
         rec.log(p + "world/rail", rr.Boxes3D(centers=[[0.5, 0, 0.005]], half_sizes=[[1.5, 0.01, 0.005]], colors=[(150, 150, 150)]), static=True)
@@ -755,28 +879,35 @@ class _Rerun:
         rec.log(p + "world/setpoint", rr.Points3D.from_fields(colors=[(214, 39, 40)], radii=[0.015]), static=True)
 
     def chunk(self, name: str, rate: float, chunk: dict) -> None:
-        """Log one stretch of a trace: every series, and the 3D scene at `WORLD_FPS`."""
+        """Log one stretch of a trace: every series (one joint's or several's: `series_of`), and the 3D scene at `WORLD_FPS`."""
         import numpy as np
         import rerun as rr
 
         if not self.enabled:
             return
         run = self.runs[name]
-        if "_joints" in chunk:
-            self._robot_chunk(run, name, rate, chunk)
-            return
+        joints = chunk.get("_joints", ())
+        series = series_of(chunk, joints, chunk.get("_units", ()), run.rotary)
         if run.two_mass is None:
-            self._start(run, name, chunk)
+            self._start(run, name, chunk, series)
         p, rec = run.prefix, self.rec
         t = chunk["t"]
         times = _time_column(t)
         scalars = rr.Scalars.descriptor_scalars()
-        for s in series_of(chunk):
+        for s in series:
             # The column rr.Scalars.columns(scalars=...) builds (one scalar per row), without its per-call overhead.
             column = rr.ComponentColumn(scalars, rr.components.ScalarBatch(chunk[s.column]))
             rec.send_columns(p + s.path, indexes=[times], columns=[column])
-        if "_scene" in chunk:  # a rotary plant: its own geoms, turning
-            self._geoms(run, chunk, "plant")
+        if "_scene" in chunk:  # drawn from the model's geoms: a robot, or a rotary plant turning
+            idx = self._geoms(run, chunk, "robot" if joints else "plant")
+            if joints and len(idx) and "tip_x" in chunk:
+                wt = _time_column(t[idx])
+                actual = np.c_[chunk["tip_x"][idx], chunk["tip_y"][idx], chunk["tip_z"][idx]]
+                wanted = np.c_[chunk["tip_setpoint_x"][idx], chunk["tip_setpoint_y"][idx], chunk["tip_setpoint_z"][idx]]
+                rec.send_columns(p + "world/tool/actual", indexes=[wt], columns=rr.Points3D.columns(positions=actual))
+                rec.send_columns(p + "world/tool/commanded", indexes=[wt], columns=rr.Points3D.columns(positions=wanted))
+                run.path[0].append(wanted)
+                run.path[1].append(actual)
             return
         # The scene: every `step`-th tick, on the same global grid whatever the chunking.
         step = max(1, round(rate / WORLD_FPS))
@@ -827,38 +958,8 @@ class _Rerun:
                                  columns=rr.Transform3D.columns(translation=scene["pos"][:, i], quaternion=scene["quat"][:, i]))
         return idx
 
-    def _robot_chunk(self, run: _Run, name: str, rate: float, chunk: dict) -> None:
-        """A robot's stretch: per-joint and tool-point series, the geoms posed at the scene's frames, the tool points."""
-        import numpy as np
-        import rerun as rr
-
-        p, rec = run.prefix, self.rec
-        series = joint_series_of(chunk, chunk["_joints"], chunk["_units"])
-        if "_shapes" in chunk:
-            run.two_mass = False
-            for sr in series:
-                rec.log(p + sr.path, rr.SeriesLines(colors=[sr.color], names=[f"{name}: {sr.label}" if run.color else sr.label], widths=[1.5]), static=True)
-            rec.log(p + "world/tool/commanded", rr.Points3D.from_fields(colors=[(140, 140, 140)], radii=[0.012]), static=True)
-            rec.log(p + "world/tool/actual", rr.Points3D.from_fields(colors=[(214, 39, 40)], radii=[0.01]), static=True)
-            run.path = ([], [])
-        times = _time_column(chunk["t"])
-        scalars = rr.Scalars.descriptor_scalars()
-        for sr in series:
-            column = rr.ComponentColumn(scalars, rr.components.ScalarBatch(chunk[sr.column]))
-            rec.send_columns(p + sr.path, indexes=[times], columns=[column])
-        idx = self._geoms(run, chunk, "robot")
-        if not len(idx):
-            return
-        wt = _time_column(chunk["t"][idx])
-        if "tip_x" in chunk:
-            actual = np.c_[chunk["tip_x"][idx], chunk["tip_y"][idx], chunk["tip_z"][idx]]
-            wanted = np.c_[chunk["tip_setpoint_x"][idx], chunk["tip_setpoint_y"][idx], chunk["tip_setpoint_z"][idx]]
-            rec.send_columns(p + "world/tool/actual", indexes=[wt], columns=rr.Points3D.columns(positions=actual))
-            rec.send_columns(p + "world/tool/commanded", indexes=[wt], columns=rr.Points3D.columns(positions=wanted))
-            run.path[0].append(wanted)
-            run.path[1].append(actual)
-
-    def finish(self, name: str, toml: str, markdown: str, bound: float | None, ends: tuple[float, float] | None) -> None:
+    def finish(self, name: str, toml: str, markdown: str, bounds: list, ends: tuple[float, float] | None) -> None:
+        """The documents, the tool point's paths, and the error bounds (`error_bounds`: path, bound, two-sided, metric)."""
         import numpy as np
         import rerun as rr
 
@@ -868,13 +969,17 @@ class _Rerun:
         if getattr(run, "path", None) and run.path[0]:  # the tool point's paths, whole
             self.rec.log(run.prefix + "world/tool/commanded_path", rr.LineStrips3D([np.concatenate(run.path[0])], colors=[(140, 140, 140)], radii=[0.003]), static=True)
             self.rec.log(run.prefix + "world/tool/actual_path", rr.LineStrips3D([np.concatenate(run.path[1])], colors=[(214, 39, 40)], radii=[0.002]), static=True)
-        p, rec = self.runs[name].prefix, self.rec
+        p, rec = run.prefix, self.rec
         rec.log(p + "scenario", rr.TextDocument(toml, media_type=rr.MediaType.TEXT), static=True)
         rec.log(p + "metrics", rr.TextDocument(markdown, media_type=rr.MediaType.MARKDOWN), static=True)
-        if bound is not None and ends is not None:
-            for side, sign in (("upper", 1.0), ("lower", -1.0)):
-                path = p + f"signals/error_bound/{side}"
-                rec.log(path, rr.SeriesLines(colors=[BOUND_COLOR], names=[f"bound {'+' if sign > 0 else '-'}{bound:.3g}"], widths=[1.0]), static=True)
+        if ends is None:
+            return
+        for entity, bound, two_sided, metric in bounds:
+            for side, sign in (("upper", 1.0), ("lower", -1.0))[: 2 if two_sided else 1]:
+                path = p + f"{entity}/{side}"
+                color = run.color or BOUND_COLOR
+                rec.log(path, rr.SeriesLines(colors=[color], names=[f"{name + ': ' if run.color else ''}{metric} bound {'+' if sign > 0 else '-'}{bound:.3g}"],
+                                             widths=[1.0]), static=True)
                 rec.send_columns(path, indexes=[_time_column(np.array(ends))], columns=rr.Scalars.columns(scalars=[sign * bound] * 2))
 
     def close(self) -> None:

@@ -114,3 +114,42 @@ def transforms(path: Path, entity: str) -> tuple[np.ndarray, np.ndarray]:
     t, q = np.concatenate(ts), np.concatenate(qs)
     order = np.argsort(t, kind="stable")
     return t[order], q[order]
+
+
+def view_properties(path: Path) -> dict[str, list[dict[str, object]]]:
+    """View name -> for every view of that name in the default blueprint, its properties (e.g. "ScalarAxis:range",
+    "EyeControls3D:position"), gathered from the view's property entities."""
+    reader = RrdReader(str(path))
+    (bp,) = reader.blueprints()
+    names: dict[str, str] = {}
+    props: dict[str, dict[str, object]] = defaultdict(dict)
+    for chunk in reader.stream(store=bp):
+        rb = chunk.to_record_batch()
+        entity = chunk.entity_path
+        if "ViewBlueprint:display_name" in rb.schema.names:
+            names[entity] = rb.column("ViewBlueprint:display_name").to_pylist()[0][0]
+        elif entity.startswith("/view/") and entity.count("/") == 3:
+            for n in rb.schema.names:
+                if ":" in n and not n.startswith(("log_", "rerun.")):
+                    value = rb.column(n).to_pylist()[0]
+                    props[entity.rsplit("/", 1)[0]][n] = value[0] if isinstance(value, list) and len(value) == 1 else value
+    out: dict[str, list[dict[str, object]]] = defaultdict(list)
+    for entity, name in names.items():
+        out[name].append(props.get(entity, {}))
+    return dict(out)
+
+
+def translations(path: Path, entity: str) -> tuple[np.ndarray, np.ndarray]:
+    """(sim_time in seconds, translations x y z) of an entity's time-varying Transform3D, sorted by time."""
+    ts, ps = [], []
+    for chunk in RrdReader(str(path)).stream():
+        if chunk.entity_path.lstrip("/") != entity or chunk.is_static or "sim_time" not in chunk.timeline_names:
+            continue
+        rb = chunk.to_record_batch()
+        if "Transform3D:translation" not in rb.schema.names:
+            continue
+        ts.append(rb.column("sim_time").cast("int64").to_numpy() / 1e9)
+        ps.append(np.array([row[0] for row in rb.column("Transform3D:translation").to_pylist()], dtype=float))
+    t, p = np.concatenate(ts), np.concatenate(ps)
+    order = np.argsort(t, kind="stable")
+    return t[order], p[order]

@@ -75,7 +75,7 @@ def test_world_documents_bound_and_blueprint(tmp_path):
     views = blueprint_views(path)
     classes = [v[0] for v in views]
     assert classes.count("3D") == 1 and classes.count("TimeSeries") >= 3
-    assert ("3D", "scene", "/world") in views and ("TimeSeries", "error", "/signals") in views
+    assert ("3D", "scene", "/world") in views and ("TimeSeries", "error [m]", "/signals") in views
 
 
 def test_several_scenarios_in_one_recording(tmp_path):
@@ -86,7 +86,7 @@ def test_several_scenarios_in_one_recording(tmp_path):
         t, v = got[f"{name}/signals/error"]
         np.testing.assert_array_equal(v, res.trace["error"])
     views = blueprint_views(path)
-    overlay = [v for v in views if v[1] == "error, all variants"]
+    overlay = [v for v in views if v[1] == "error, all variants [m]"]
     assert len(overlay) == 1
     assert sum(1 for v in views if v[0] == "3D") == len(names)
 
@@ -185,8 +185,8 @@ def test_compare_view_shows_the_load(tmp_path):
     names = ["handbook-two-mass-k20-model", "handbook-two-mass-k20-ff"]  # target b (model) / rigid-body gains on A
     path, results = record(tmp_path, *names)
     contents = blueprint_contents(path)
-    (errors,) = contents["error, all variants"]
-    (positions,) = contents["position, all variants"]
+    (errors,) = contents["error, all variants [m]"]
+    (positions,) = contents["position, all variants [m]"]
     assert errors == [f"+ /{names[0]}/signals/error_b", f"+ /{names[1]}/signals/error"]
     assert positions == [f"+ /{names[0]}/signals/position/b", f"+ /{names[1]}/signals/position/measured"]
     rgba = lambda c: (c[0] << 24) | (c[1] << 16) | (c[2] << 8) | 255  # noqa: E731
