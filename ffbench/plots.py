@@ -648,8 +648,16 @@ def sweep_metric(base: Any, rows: Sequence[dict]) -> str:
 
 
 def _sweep_unit(base: Any, metric: str) -> str:
-    from .metrics import unit
+    """A sweep metric's unit: a joint's (rad, m; N m, N) from the robot's model for a per-joint one."""
+    from .metrics import joint_of, unit
 
+    joint = joint_of(metric)
+    if joint is not None:
+        from . import robot
+
+        r = robot.build(base)
+        u = dict(zip(r.joints, r.units)).get(joint, "m")
+        return ("N m" if u == "rad" else "N") if metric.startswith("max_abs_force") else u
     return unit(metric, None, base.plant.rotary)
 
 

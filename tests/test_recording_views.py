@@ -3,15 +3,10 @@ quantity and unit, the target body's bounds, the whole plant in the 3D view (iss
 
 from __future__ import annotations
 
-import math
-
-import mujoco
 import numpy as np
 import pytest
 
-import ffbench
 from ffbench import robot
-from reference import SCENARIOS
 from rrd import blueprint_contents, scalars, static_component, translations, view_properties
 from test_recording import record
 
