@@ -58,7 +58,7 @@ _AFTER_METRICS = ("residual_vibration", "settling_time")
 _FORCES = (("force_feedback", "tab:purple", "--", "feedback"), ("force_feedforward", "tab:green", ":", "feedforward"),
            ("force", "0.15", "-", "applied"))
 _DISTURBANCE = ("force_disturbance", "tab:brown", "disturbance")
-_JOINT_STYLES = ("-", "--", "-.", ":")
+_JOINT_STYLES = ("-", "-.", (0, (3, 1, 1, 1, 1, 1)), (0, (6, 2)))  # joints in an overlay; bounds keep "--" and ":"
 _FLOOR = 1e-12  # m: the log panel's floor (a load held by friction has exactly zero vibration)
 
 
@@ -566,7 +566,7 @@ def frf_figure(m: Any):
     coh.set_ylabel("coherence")
     coh.set_xlabel("frequency [Hz]")
     l_ph.set_xlabel("frequency [Hz]")
-    p_mag.set_title("plant P: from the actuator's force to the measured position", fontsize=8, loc="left")
+    p_mag.set_title("plant P: from the actuator's command to the measured position", fontsize=8, loc="left")
     l_mag.set_title("open loop L: controller times plant, with its margins", fontsize=8, loc="left")
     sens.set_title("sensitivities S, T and PS", fontsize=8, loc="left")
     nyq.set_title("Nyquist plot of L", fontsize=8, loc="left")
