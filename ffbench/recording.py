@@ -228,8 +228,9 @@ def blueprint(names: Sequence[str], load: Sequence[bool] = (), robots: Sequence[
         lt.setdefault("ranges", {})
 
     def axis(lt: dict, unit: str):
+        """The error axis spans the bound (+15 %): the error's scale, not the view's guess of it."""
         bound = lt["ranges"].get(unit)
-        return rrb.ScalarAxis(range=(-bound, bound)) if bound else None
+        return rrb.ScalarAxis(range=(0.0 if unit == "tip" else -bound, bound)) if bound else None
 
     def scene(p: str, lt: dict) -> rrb.Spatial3DView:
         eye = lt["eye"]
@@ -253,7 +254,8 @@ def blueprint(names: Sequence[str], load: Sequence[bool] = (), robots: Sequence[
                 return views[0] if len(views) == 1 else rrb.Horizontal(*views)
 
             plots = rrb.Vertical(
-                rrb.TimeSeriesView(name="tool point error [m]", origin=f"/{p}signals/tip", contents=["+ $origin/error", "+ $origin/error_bound/**"]),
+                rrb.TimeSeriesView(name="tool point error [m]", origin=f"/{p}signals/tip", contents=["+ $origin/error", "+ $origin/error_bound/**"],
+                                   axis_y=axis(lt, "tip")),
                 row(lambda u, js: rrb.TimeSeriesView(name=f"joint errors [{u}]", origin=f"/{p}signals", axis_y=axis(lt, u),
                                                      contents=[q for j in js for q in (f"+ $origin/{j}/error", f"+ $origin/{j}/error_bound/**")])),
                 row(lambda u, js: rrb.TimeSeriesView(name=f"joint {'angles' if u == 'rad' else 'positions'} [{u}]", origin=f"/{p}signals",
@@ -763,6 +765,9 @@ def _layout(s: Scenario, scene: _Scene | None, load: bool) -> dict:
         bound = s.expect.get(metric) if metric is not None else None
         if bound is not None and math.isfinite(bound) and bound > 0:
             ranges[u] = max(ranges.get(u, 0.0), 1.15 * float(bound))
+    tip = s.expect.get("max_tip_error") if chans[0][0] else None
+    if tip is not None and math.isfinite(tip) and tip > 0:
+        ranges["tip"] = 1.15 * float(tip)
     return {"channels": chans, "eye": _eye(scene), "ranges": ranges}
 
 

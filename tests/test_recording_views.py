@@ -56,6 +56,8 @@ def test_one_view_per_quantity_and_unit(scara):
     (rad,) = views["joint errors [rad]"]
     bound = max(res.scenario.expect[f"max_abs_error_{j}"] for j, u in units.items() if u == "rad")
     np.testing.assert_allclose(rad["ScalarAxis:range"], [-1.15 * bound, 1.15 * bound], rtol=1e-12)
+    (tip,) = views["tool point error [m]"]
+    np.testing.assert_allclose(tip["ScalarAxis:range"], [0.0, 1.15 * res.scenario.expect["max_tip_error"]], rtol=1e-12)
 
 
 def test_each_joint_and_the_tool_point_has_its_bound(scara):
