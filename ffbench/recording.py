@@ -584,10 +584,10 @@ class Recorder:
     def send(self, name: str, chunk: Trace) -> None:
         """Hand one stretch of a trace to the writer (its columns, copied into the message)."""
         scene = self._scenes.get(name)
-        if scene is not None:
-            self._writer.send(("chunk", name, chunk.rate, scene.message(chunk)))
-            return
         zero = self._zero.get(name, ())
+        if scene is not None:
+            self._writer.send(("chunk", name, chunk.rate, scene.message(chunk, zero)))
+            return
         self._writer.send(("chunk", name, chunk.rate, {c: chunk[c] for c in chunk if (c in COLUMNS or c.startswith(USER_PREFIX)) and c not in zero}))
 
     def finish(self, result: Result) -> None:
@@ -664,18 +664,22 @@ class _Scene:
     robot: bool
     units: tuple = ()  # each joint's position unit ("rad" or "m")
     started: bool = False
+    recorded: frozenset | None = None  # a robot's columns that the recording logs (known from the first chunk)
 
-    def message(self, chunk: Trace) -> dict:
-        """The chunk for the writer: its columns, and the geoms' poses at the scene's frames."""
+    def message(self, chunk: Trace, zero: frozenset | Sequence[str] = ()) -> dict:
+        """The chunk for the writer: the columns it records (not those zero by construction), and the geoms' poses
+        at the scene's frames."""
         import numpy as np
 
         from .robot import geom_poses
 
         if self.robot:
-            out = {c: np.asarray(chunk[c]) for c in chunk}
+            if self.recorded is None:  # every joint's columns of `SERIES`, the tool point's (what `series_of` logs)
+                self.recorded = frozenset({"t", *(joint_column(s.column, j) for s in SERIES for j in chunk.joints), *(s.column for s in TIP_SERIES)})
+            out = {c: np.asarray(chunk[c]) for c in chunk if (c in self.recorded or c.startswith(USER_PREFIX)) and c not in zero}
             out["_joints"], out["_units"] = tuple(chunk.joints), tuple(chunk.units)
         else:
-            out = {c: chunk[c] for c in chunk if c in COLUMNS or c.startswith(USER_PREFIX)}
+            out = {c: chunk[c] for c in chunk if (c in COLUMNS or c.startswith(USER_PREFIX)) and c not in zero}
         t, rate = chunk.t, chunk.rate
         step = max(1, round(rate / WORLD_FPS))
         idx = np.flatnonzero((np.round(t[0] * rate) + np.arange(len(t))) % step == 0) if len(t) else np.zeros(0, dtype=int)

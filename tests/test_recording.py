@@ -40,10 +40,10 @@ def record(tmp_path, *names, overrides=()):
     return path, results
 
 
-@pytest.mark.parametrize("name", ["notes-friction-full-ff", "handbook-two-mass-k20-ff"])
+@pytest.mark.parametrize("name", ["notes-friction-full-ff", "handbook-two-mass-k20-ff", "rotary-pd"])
 def test_series_equal_the_trace(tmp_path, name):
-    # A long enough run that it is streamed in several chunks.
-    path, (res,) = record(tmp_path, name, overrides=["duration=60"])
+    # A long enough run that it is streamed in several chunks (a rotary plant's chunks carry its geoms' poses too).
+    path, (res,) = record(tmp_path, name, overrides=["duration=60" if name != "rotary-pd" else "duration=8"])
     got = scalars(path)
     tr = res.trace
     # Zero at every tick by construction (a feedforward part the design has none of; force_i without ki): not recorded.
@@ -57,7 +57,8 @@ def test_series_equal_the_trace(tmp_path, name):
         t, v = got[s.path]
         np.testing.assert_allclose(t, tr.t, atol=1e-9, rtol=0, err_msg=f"{s.path}: times")
         np.testing.assert_array_equal(v, tr[s.column], err_msg=f"{s.path}: values")
-    for required in ["signals/error", "signals/position/measured", "signals/force/applied", "signals/force/ff/coulomb", "signals/force/fb/d"]:
+    for required in ["signals/error", "signals/position/measured", "signals/force/applied", "signals/force/fb/d"] + \
+            (["signals/force/ff/coulomb"] if np.any(tr["ff_coulomb"]) else []):
         assert required in got
 
 
