@@ -40,10 +40,10 @@ def record(tmp_path, *names, overrides=()):
     return path, results
 
 
-@pytest.mark.parametrize("name", ["notes-friction-full-ff", "handbook-two-mass-k20-ff"])
+@pytest.mark.parametrize("name", ["notes-friction-full-ff", "handbook-two-mass-k20-ff", "rotary-pd"])
 def test_series_equal_the_trace(tmp_path, name):
-    # A long enough run that it is streamed in several chunks.
-    path, (res,) = record(tmp_path, name, overrides=["duration=60"])
+    # A long enough run that it is streamed in several chunks (a rotary plant's chunks carry its geoms' poses too).
+    path, (res,) = record(tmp_path, name, overrides=["duration=60" if name != "rotary-pd" else "duration=8"])
     got = scalars(path)
     tr = res.trace
     # Zero at every tick by construction (a feedforward part the design has none of; force_i without ki): not recorded.
@@ -57,7 +57,8 @@ def test_series_equal_the_trace(tmp_path, name):
         t, v = got[s.path]
         np.testing.assert_allclose(t, tr.t, atol=1e-9, rtol=0, err_msg=f"{s.path}: times")
         np.testing.assert_array_equal(v, tr[s.column], err_msg=f"{s.path}: values")
-    for required in ["signals/error", "signals/position/measured", "signals/force/applied", "signals/force/ff/coulomb", "signals/force/fb/d"]:
+    for required in ["signals/error", "signals/position/measured", "signals/force/applied", "signals/force/fb/d"] + \
+            (["signals/force/ff/coulomb"] if np.any(tr["ff_coulomb"]) else []):
         assert required in got
 
 
@@ -75,7 +76,7 @@ def test_world_documents_bound_and_blueprint(tmp_path):
     views = blueprint_views(path)
     classes = [v[0] for v in views]
     assert classes.count("3D") == 1 and classes.count("TimeSeries") >= 3
-    assert ("3D", "scene", "/world") in views and ("TimeSeries", "error", "/signals") in views
+    assert ("3D", "scene", "/world") in views and ("TimeSeries", "error [m]", "/signals") in views
 
 
 def test_several_scenarios_in_one_recording(tmp_path):
@@ -86,7 +87,7 @@ def test_several_scenarios_in_one_recording(tmp_path):
         t, v = got[f"{name}/signals/error"]
         np.testing.assert_array_equal(v, res.trace["error"])
     views = blueprint_views(path)
-    overlay = [v for v in views if v[1] == "error, all variants"]
+    overlay = [v for v in views if v[1] == "error, all variants [m]"]
     assert len(overlay) == 1
     assert sum(1 for v in views if v[0] == "3D") == len(names)
 
@@ -185,8 +186,8 @@ def test_compare_view_shows_the_load(tmp_path):
     names = ["handbook-two-mass-k20-model", "handbook-two-mass-k20-ff"]  # target b (model) / rigid-body gains on A
     path, results = record(tmp_path, *names)
     contents = blueprint_contents(path)
-    (errors,) = contents["error, all variants"]
-    (positions,) = contents["position, all variants"]
+    (errors,) = contents["error, all variants [m]"]
+    (positions,) = contents["position, all variants [m]"]
     assert errors == [f"+ /{names[0]}/signals/error_b", f"+ /{names[1]}/signals/error"]
     assert positions == [f"+ /{names[0]}/signals/position/b", f"+ /{names[1]}/signals/position/measured"]
     rgba = lambda c: (c[0] << 24) | (c[1] << 16) | (c[2] << 8) | 255  # noqa: E731
