@@ -113,6 +113,13 @@ def joint_column_table() -> str:
                                                    for name, (unit, meaning) in JOINT_COLUMNS.items()))
 
 
+def capability_table() -> str:
+    """What needs a lumped plant (`ffbench.plant.CAPABILITIES`): the table every refusal's reason comes from."""
+    from .plant import CAPABILITIES
+
+    return _table(("needs a lumped plant", "why"), ((f"`{name}`", why) for name, why in CAPABILITIES.items()))
+
+
 def _subcommands(parser: argparse.ArgumentParser) -> dict[str, tuple[str, argparse.ArgumentParser]]:
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
@@ -176,6 +183,7 @@ def generators() -> dict[str, Callable[[], str]]:
     out["metrics"] = metric_table
     out["columns"] = column_table
     out["columns.joint"] = joint_column_table
+    out["capabilities"] = capability_table
     out["cli.commands"] = command_table
     for name in _subcommands(build_parser()):
         out[f"cli.{name}"] = (lambda n=name: options_table(n))
