@@ -171,6 +171,7 @@ def _channel(trace: Trace, col, settle_band: float) -> dict[str, float | None]:
     out["final_error_b"] = _final(trace["error_b"]) if two else None
     load = trace["position_b"] if two else position
     out.update(_vibration(trace.t, trace["phase"], trace[col("setpoint")], load, settle_band))
+    out["shaper_duration"] = None  # the runner's, from the scenario (here for the order of the metrics)
     phase = trace["phase"]
     for code, name in enumerate(_PHASE_METRICS):
         out[name] = _max_abs(e[phase == code])
