@@ -109,6 +109,11 @@ TIP_SERIES: tuple[Series, ...] = (
     *(Series(f"tip_setpoint_{a}", f"signals/tip/setpoint_{a}", f"commanded {a}", (140, 140, 140)) for a in "xyz"),
 )
 
+#: The series each joint of a plant with several records (the parts of the forces and the feedback's reference are
+#: a one-joint plant's: on the SCARA they would add a quarter to the encoding of every run).
+JOINT_ROLES = frozenset({"setpoint", "position", "setpoint_velocity", "velocity", "error", "force_feedback", "force_feedforward", "force",
+                         "force_disturbance"})
+
 #: How a joint's series of one role shade the joint's colour (+: towards white, -: towards black), so that a
 #: joint's setpoint, feedback and feedforward stay told apart from its measured, error and applied lines.
 _SHADES = {"setpoint": 0.55, "setpoint_velocity": 0.55, "force_feedback": -0.4, "force_feedforward": 0.35, "force_command": -0.2}
@@ -135,7 +140,7 @@ def series_of(chunk, joints: Sequence[str] = (), units: Sequence[str] = (), rota
     for k, (j, u) in enumerate(zip(joints, units) if joints else [("", "rad" if rotary else "m")]):
         for s in SERIES:
             column = joint_column(s.column, j)
-            if column not in chunk:
+            if column not in chunk or (j and s.column not in JOINT_ROLES):
                 continue
             if j:
                 color = JOINT_PALETTE[k % len(JOINT_PALETTE)]
@@ -675,7 +680,7 @@ class _Scene:
 
         if self.robot:
             if self.recorded is None:  # every joint's columns of `SERIES`, the tool point's (what `series_of` logs)
-                self.recorded = frozenset({"t", *(joint_column(s.column, j) for s in SERIES for j in chunk.joints), *(s.column for s in TIP_SERIES)})
+                self.recorded = frozenset({"t", *(joint_column(b, j) for b in JOINT_ROLES for j in chunk.joints), *(s.column for s in TIP_SERIES)})
             out = {c: np.asarray(chunk[c]) for c in chunk if (c in self.recorded or c.startswith(USER_PREFIX)) and c not in zero}
             out["_joints"], out["_units"] = tuple(chunk.joints), tuple(chunk.units)
         else:

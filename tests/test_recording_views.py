@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from ffbench import robot
+from ffbench.recording import JOINT_ROLES, SERIES
 from rrd import blueprint_contents, scalars, static_component, translations, view_properties
 from test_recording import record
 
@@ -34,6 +35,11 @@ def test_each_joint_its_colour_and_every_series_its_unit(scara):
     assert len(set(colors.values())) == len(units), f"a colour per joint: {colors}"
     (name,) = static_component(path, "signals/tip/error", "SeriesLines:names")
     assert name.endswith("[m]")
+    # A joint records the roles of JOINT_ROLES only (the cost of a recording: see recording.JOINT_ROLES).
+    roles = {s.path[len("signals/"):] for s in SERIES if s.column in JOINT_ROLES}
+    for j in units:
+        recorded = {e[len(f"signals/{j}/"):] for e in scalars(path) if e.startswith(f"signals/{j}/") and "error_bound" not in e}
+        assert recorded and recorded <= roles, (j, sorted(recorded - roles))
 
 
 def test_one_view_per_quantity_and_unit(scara):
