@@ -245,7 +245,7 @@ def test_sigterm_during_tune_exits_143_with_no_gains(tmp_path):
     rc, out, err = run.signal(signal.SIGTERM, False)
     assert rc == 143, (out, err)
     assert "[feedforward]" not in out and "to paste" not in out and "reliable" not in out, out
-    assert "no gains" in err and "Traceback" not in err, err
+    assert "terminated" in err and "Traceback" not in err, err
 
 
 @pytest.mark.parametrize("signum, group, code", SIGNALS)
