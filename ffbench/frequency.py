@@ -641,7 +641,7 @@ def measure(s: Scenario, options: Options = Options()) -> Measurement:
     ms = s.replace(duration=(ex.ticks - 1) / rate)
     model = sampled_plant(ms, plant)
     ctrl = controller_of(ms)
-    result = runner.run(ms, setpoint=None if options.move else _Rest(), excitation=ex.force)
+    result = runner.whole(runner.run(ms, setpoint=None if options.move else _Rest(), excitation=ex.force))
     tr = result.trace
     if tr.interrupted_at is not None:  # Ctrl-C or SIGTERM during the run: no whole measurement to estimate from
         raise KeyboardInterrupt

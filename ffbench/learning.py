@@ -258,7 +258,7 @@ def learn(
     level = floor(s)
     state, reason = "stopped", f"the {trials} trials ran out while the error was still improving"
     for j in range(trials):
-        tr = runner.run(s, learned=f).trace
+        tr = runner.whole(runner.run(s, learned=f)).trace
         e = tr["setpoint"] - tr["sensor_position"]
         if len(e) < s.n_ticks:  # the trial diverged: nothing to learn from
             out.append(Trial(j, math.inf, math.inf, f.copy(), e, tr.t, tr["force_feedforward"]))

@@ -393,6 +393,13 @@ def run(s: Scenario | Prepared, on_chunk: OnChunk | None = None, learned: np.nda
     return result
 
 
+def whole(result: Result) -> Result:
+    """The result of a run that a study builds on (tune, learn, frf): a run cut by Ctrl-C or SIGTERM is no result, it is the interruption."""
+    if result.trace.interrupted_at is not None:
+        raise KeyboardInterrupt
+    return result
+
+
 def load(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:
     """Load a scenario file, or a shipped scenario by name (see `ffbench.scenario.load`)."""
     from . import resources

@@ -62,7 +62,7 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 import numpy as np
 
 from .errors import InputError
-from .files import atomic_path, check_writable, json_safe, write_atomic
+from .files import check_writable, json_safe, write_atomic
 from . import metrics as metrics_mod, robot
 from .metrics import METRIC_NAMES
 from .scenario import MODEL_PARAMETERS, Scenario, _coerce, parse_override, schema_keys

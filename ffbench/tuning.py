@@ -399,7 +399,7 @@ def _iterate(name: str, exp: Scenario, start: dict[str, float], update, max_runs
     history: list[Run] = []
     best: Run | None = None
     for _ in range(max_runs):
-        tr = runner.run(with_gains(exp, gains)).trace
+        tr = runner.whole(runner.run(with_gains(exp, gains))).trace
         err = float(np.max(np.abs(measured_error(tr)))) if len(tr) == exp.n_ticks else math.inf
         try:
             nxt, why = (update(tr, gains), None) if math.isfinite(err) else (None, "the run diverged")
@@ -720,7 +720,7 @@ def tune(s: Scenario, max_runs: int = 10) -> Tuning:
         return Tuning(s, exp, truth, empty("least squares"), empty("phase procedure"), math.inf, {"least squares": None, "phase procedure": None},
                       False, {"least squares": False, "phase procedure": False}, timing, shortest, own_move(s, two), problems, advice)
     ph_problems, ph_advice = _settling_problems(s, exp, two, timing, shortest, truth)
-    base = runner.run(exp)
+    base = runner.whole(runner.run(exp))
     before = float(np.max(np.abs(measured_error(base.trace))))
     sensor = max(s.sensor.noise, s.sensor.resolution)
     if sensor and before < MIN_ERROR_OVER_SENSOR * sensor:
@@ -741,7 +741,7 @@ def tune(s: Scenario, max_runs: int = 10) -> Tuning:
     def trace_of(g: dict[str, float]) -> Trace:
         key = tuple(sorted(g.items()))
         if key not in cache:
-            cache[key] = runner.run(with_gains(exp, g)).trace
+            cache[key] = runner.whole(runner.run(with_gains(exp, g))).trace
         return cache[key]
 
     for m in (ls, ph):
