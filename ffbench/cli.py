@@ -357,8 +357,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .usercode import guard_prepared
 
     prepared = [guard_prepared(runner.prepare(s)) for s in scenarios]
-    if args.plot:
-        _one_figure(scenarios, prepared, args.plot)
     fine = []
     if args.converge:
         fine = [s.replace(physics=dataclasses.replace(s.physics, timestep=s.timestep / 10)) for s in scenarios]
@@ -449,15 +447,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     if interrupted:
         return 143 if _TERMINATED else 130
     return 0
-
-
-def _one_figure(scenarios: Sequence[Scenario], prepared: Sequence, plot: str) -> None:
-    """One figure overlays runs of plants with one joint, or of plants with several, not both: refused before any runs."""
-    several = [s.name for s, ready in zip(scenarios, prepared) if isinstance(ready, runner.PreparedJoints)]
-    one = [s.name for s, ready in zip(scenarios, prepared) if not isinstance(ready, runner.PreparedJoints)]
-    if several and one:
-        raise InputError("--plot", plot, f"one figure overlays plants with one joint or plants with several, not both: {several[0]} has several joints, "
-                         f"{one[0]} one; plot them in separate runs (--json, --trace and the recording take the mix)")
 
 
 def _stage_run_outputs(args, outputs, results, failed, notes, convergence) -> None:

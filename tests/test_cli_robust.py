@@ -26,18 +26,19 @@ def one_line(proc: subprocess.CompletedProcess) -> str:
     return lines[0]
 
 
-def test_a_figure_of_one_joint_and_several_is_refused_before_running(tmp_path):
-    (tmp_path / "m.json").write_text("precious")
-    proc = ffbench(tmp_path, "run", "scara-pd", "notes-pd-order1", "--plot", "mix.png", "--json", "m.json", "--no-rrd")
-    assert proc.returncode == 2, proc.stdout + proc.stderr
-    line = one_line(proc)
-    assert line.startswith("ffbench: error: --plot: mix.png: ") and "scara-pd has several joints" in line and "notes-pd-order1 one" in line, line
-    assert "==" not in proc.stdout, "nothing ran"
-    assert (tmp_path / "m.json").read_text() == "precious" and not (tmp_path / "mix.png").exists()
-    # without the figure the mix runs, and every output holds both
-    proc = ffbench(tmp_path, "run", "scara-pd", "notes-pd-order1", "--json", "m.json", "--no-rrd", "--set", "duration=1.5")
+def test_a_figure_of_one_joint_and_several_draws_both(tmp_path):
+    """One engine, one figure: a robot and a one-joint plant in one overlay, one panel per quantity and unit (it was a traceback)."""
+    proc = ffbench(tmp_path, "run", "scara-pd", "notes-pd-order1", "--plot", "mix.png", "--json", "m.json", "--no-rrd", "--set", "duration=1.5")
     assert proc.returncode == 0, proc.stderr
     assert [d["name"] for d in json.loads((tmp_path / "m.json").read_text())] == ["scara-pd", "notes-pd-order1"]
+    assert (tmp_path / "mix.png").stat().st_size > 10_000
+    import ffbench as api
+
+    fig = api.plot([api.run(api.load(n, ["duration=1.5"])) for n in ("scara-pd", "notes-pd-order1")])
+    labels = [ax.get_ylabel() for ax in fig.axes]
+    assert "tool point error [m]" in labels and "angle [rad]" in labels and "error [m]" in labels, labels
+    legend = " ".join(t.get_text() for ax in fig.axes if ax.get_legend() for t in ax.get_legend().get_texts())
+    assert "scara-pd: shoulder error" in legend and "notes-pd-order1: error r - x" in legend, legend
 
 
 LAW = textwrap.dedent("""\

@@ -300,7 +300,6 @@ def test_summary_and_json_carry_joint_units(tmp_path):
     ("plant.mass=2", "plant.mass: does not apply to a model with several joints"),
     ("feedforward.model_error={arm3 = 0.1}", "no body 'arm3'"),
     ("shaper.kind='zv'", "shaper.frequency: the closed loop has no oscillatory mode that moves joint shoulder most to shape for"),
-    ("feedforward.mode='sampled'", "feedforward.mode: feedforward.mode = \"sampled\" needs a lumped plant"),
     ("controller.kp=[[1, 2], 3, 4]", "controller.kp[0]: expected a number (one per joint), got list"),
     ("plant.eps_z1=1e300", "plant.eps_z1: must be within +-1"),
     ("trajectory.distance=2", "trajectory.distance: is for one joint"),
@@ -311,6 +310,12 @@ def test_bad_lists_get_one_line_and_exit_2(override, needle):
     proc = cli("run", SCENARIOS / "scara-inverse-dynamics.toml", "--no-rrd", "--set", override)
     assert proc.returncode == 2 and needle in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_the_sampled_inverse_needs_a_lumped_plant():
+    proc = cli("run", SCENARIOS / "scara-pd.toml", "--no-rrd", "--set", "feedforward.mode='sampled'")
+    assert proc.returncode == 2 and 'feedforward.mode: feedforward.mode = "sampled" needs a lumped plant' in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
 
 
 def test_one_joint_plants_refuse_lists_and_joint_commands_refuse_robots():
