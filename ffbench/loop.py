@@ -303,10 +303,59 @@ def run(
                     return out
     next_progress = perf_counter() + progress_every
     k = 0
+    # One channel and the built-in law alone, the common case: the same kernel with the channel's values in plain
+    # locals (measured: the loop over channels costs about 2 us a tick more at N = 1, 6 % of bench_loop's throughput).
+    one_fast = nc == 1 and not extra and Q is None
     # MuJoCo's warnings come to us (they end the run), not to a MUJOCO_LOG.TXT in the user's folder.
     with mujoco_warnings() as messages:
         try:
-            for k in range(n):
+            if one_fast:
+                x_q, y_q, v_q, a0, load0 = iq[0], io[0], iv[0], act[0], load[0]
+                X0, XM0, V0, Y0, I0, U0, R0_, C0_, N0 = X[0], XM[0], V[0], Y[0], I[0], U[0], R[0], C[0], NS[0]
+                nd0, kp0, kv0, ki0, q0, diff0 = nd[0], kp[0], kv[0], kidt[0], qres[0], diff[0]
+                fl0, flm0, clips0, integral0, previous0 = fl[0], flm[0], clips[0], 0.0, 0.0
+            for k in range(n) if one_fast else ():
+                x = qpos[x_q]
+                if not -lim < x < lim:
+                    ticks, diverged, reason = k, True, f"the position left +-{lim:g} {units[0]} (physics.divergence_limit)"
+                    break
+                if load0:
+                    y = qpos[y_q]
+                    if not -lim < y < lim:
+                        ticks, diverged, reason = k, True, f"the position left +-{lim:g} {units[0]} (physics.divergence_limit)"
+                        break
+                    Y0[k] = y
+                xm = x + N0[k]
+                if q0:
+                    xm = floor(xm / q0 + 0.5) * q0
+                if diff0:
+                    v = (xm - previous0) * rate if k else 0.0
+                    previous0 = xm
+                else:
+                    v = qvel[v_q]
+                X0[k] = x
+                XM0[k] = xm
+                V0[k] = v
+                integral0 += R0_[k] - xm
+                I0[k] = integral0
+                U0[k + nd0] = C0_[k] - kp0 * xm - kv0 * v + ki0 * integral0
+                f = U0[k]
+                if not -flm0 < f < flm0:
+                    if clips0 and f == f:
+                        f = fl0 if f > 0 else -fl0
+                    else:
+                        ticks, diverged, reason = k, True, _force_reason(f, 1, names[0], units[0])
+                        break
+                ctrl[a0] = f
+                step(m, d, nstep)
+                if not k & mask:
+                    if any(w.number for w in warnings):
+                        ticks, diverged = k + 1, True
+                        break
+                    if progress is not None and perf_counter() >= next_progress:
+                        progress(data(k + 1, False))
+                        next_progress = perf_counter() + progress_every
+            for k in range(n) if not one_fast else ():
                 for j in J:
                     x = qpos[iq[j]]
                     # Comparisons with NaN are false, so a non-finite state lands here too
@@ -442,9 +491,8 @@ def run(
                     if progress is not None and perf_counter() >= next_progress:
                         progress(data(k + 1, False))
                         next_progress = perf_counter() + progress_every
-            else:
-                if any(w.number for w in warnings):
-                    diverged = True
+            if not diverged and failure is None and any(w.number for w in warnings):
+                diverged = True
         except KeyboardInterrupt:  # Ctrl-C or SIGTERM: stop here and keep what ran
             ticks, interrupted = min(k, n), True
     if diverged and not reason:
