@@ -297,19 +297,6 @@ def _check_outputs(args: argparse.Namespace, paths: dict[str, Sequence[Path]]) -
             raise InputError("--connect", args.connect, "expected a viewer URL like rerun+http://127.0.0.1:9876/proxy")
 
 
-def _viewer_reachable(url: str, timeout: float = 1.0) -> bool:
-    """Whether something listens at a viewer URL's host and port (as the recorder tests it before streaming)."""
-    import socket
-    from urllib.parse import urlparse
-
-    parsed = urlparse(url)
-    try:
-        with socket.create_connection((parsed.hostname or "127.0.0.1", parsed.port or 9876), timeout=timeout):
-            return True
-    except OSError:
-        return False
-
-
 def _convergence(result, fine) -> dict[str, dict[str, float]]:
     """Per metric: the value at a ten times finer physics step and the change (the run's numerical error)."""
     out = {}
@@ -366,7 +353,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     outputs = files.Outputs()
     recorder = None
     connect = args.connect
-    if connect and not _viewer_reachable(connect):
+    from .recording import reachable
+
+    if connect and not reachable(connect):
         # Said here, where it is known whether a file is written at all (with --no-rrd and no other sink: nothing is recorded).
         also = ([f"recording to {_shown(rrd)} only"] if rrd is not None else []) + (["streaming to the spawned viewer"] if args.spawn else []) \
             + (["serving the web viewer"] if args.serve else [])

@@ -804,7 +804,8 @@ def _time_column(t: np.ndarray) -> rr.TimeColumn:
     return rr.TimeColumn(TIMELINE, duration=np.round(t * 1e9).astype("timedelta64[ns]"))
 
 
-def _reachable(url: str, timeout: float = 1.0) -> bool:
+def reachable(url: str, timeout: float = 1.0) -> bool:
+    """Whether something listens at a viewer URL's host and port."""
     from urllib.parse import urlparse
 
     parsed = urlparse(url)
@@ -842,7 +843,7 @@ class _Rerun:
         if tmp is not None:
             sinks.append(rr.FileSink(tmp))
         if connect:
-            if _reachable(connect):
+            if reachable(connect):
                 sinks.append(rr.GrpcSink(connect))
             else:
                 warn(f"no rerun viewer reachable at {connect}; recording to the file only")
@@ -852,7 +853,7 @@ class _Rerun:
             else:
                 url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
                 self.rec.spawn(port=grpc_port, connect=False)
-                if _reachable(url, timeout=2.0):
+                if reachable(url, timeout=2.0):
                     sinks.append(rr.GrpcSink(url))
                 else:
                     warn("--spawn: the rerun viewer did not start; recording to the file only")
