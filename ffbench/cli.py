@@ -297,24 +297,39 @@ def _check_outputs(args: argparse.Namespace, paths: dict[str, Sequence[Path]]) -
             raise InputError("--connect", args.connect, "expected a viewer URL like rerun+http://127.0.0.1:9876/proxy")
 
 
-def _convergence(result, fine) -> dict[str, dict[str, float]]:
-    """Per metric: the value at a ten times finer physics step and the change (the run's numerical error)."""
+def _convergence(result, fine, tight) -> dict[str, dict[str, float]]:
+    """Per metric: the value at a ten times finer physics step and with a tighter friction solver, and the changes."""
     out = {}
     for name, value in result.metrics.items():
-        other = fine.metrics.get(name)
-        if value is None or other is None or not (math.isfinite(value) and math.isfinite(other)):
+        others = fine.metrics.get(name), tight.metrics.get(name)
+        if value is None or None in others or not all(math.isfinite(v) for v in (value, *others)):
             continue
-        change = abs(value - other)
-        out[name] = {"value": value, "fine": other, "change": change, "relative": change / abs(other) if other else (0.0 if not change else math.inf)}
+        row = {"value": value}
+        for prefix, other in zip(("", "friction_"), others):
+            change = abs(value - other)
+            row |= {prefix + "fine" if not prefix else "friction": other, prefix + "change": change,
+                    prefix + "relative": change / abs(other) if other else (0.0 if not change else math.inf)}
+        out[name] = row
     return out
 
 
+def _tighter_friction(s: Scenario) -> Scenario:
+    """The scenario with ten times the noslip passes (at least 200) run to the end (tolerance 0): how far stiction is converged."""
+    from .scenario import MAX_NOSLIP
+
+    passes = min(MAX_NOSLIP, max(200, 10 * s.physics.noslip_iterations))
+    return s.replace(physics=dataclasses.replace(s.physics, noslip_iterations=passes, noslip_tolerance=0.0))
+
+
 def _convergence_table(conv: dict[str, dict[str, float]], s: Scenario) -> str:
-    rows = [[name, _fmt(c["value"]), _fmt(c["fine"]), _fmt(c["change"]), _fmt(c["relative"])] for name, c in conv.items()]
-    worst = max((c["relative"] for name, c in conv.items() if name.startswith("max_abs_error") and c["fine"]), default=0.0)
-    head = (f"   numerical error: the same run with a physics step of {s.timestep / 10:g} s (ten times finer); "
-            f"max_abs_error* change by at most {worst:.2g} relative")
-    return head + "\n" + _table(rows, ["metric", "value", "at step / 10", "change", "relative"])
+    rows = [[name, _fmt(c["value"]), _fmt(c["fine"]), _fmt(c["relative"]), _fmt(c["friction"]), _fmt(c["friction_relative"])]
+            for name, c in conv.items()]
+    worst = {key: max((c[key] for name, c in conv.items() if name.startswith("max_abs_error") and c["fine"]), default=0.0)
+             for key in ("relative", "friction_relative")}
+    head = (f"   numerical error: the same run with a physics step of {s.timestep / 10:g} s (ten times finer), and with "
+            f"{_tighter_friction(s).physics.noslip_iterations} noslip passes to tolerance 0 (stiction converged); "
+            f"max_abs_error* change by at most {worst['relative']:.2g} and {worst['friction_relative']:.2g} relative")
+    return head + "\n" + _table(rows, ["metric", "value", "at step / 10", "relative", "friction solver", "relative"])
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -346,7 +361,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     prepared = [guard_prepared(runner.prepare(s)) for s in scenarios]
     fine = []
     if args.converge:
-        fine = [s.replace(physics=dataclasses.replace(s.physics, timestep=s.timestep / 10)) for s in scenarios]
+        fine = [(s.replace(physics=dataclasses.replace(s.physics, timestep=s.timestep / 10)), _tighter_friction(s)) for s in scenarios]
 
     # Every output is staged beside its target and all are renamed into place together at the end:
     # a run that fails halfway (a full disk, Ctrl-C before the end) leaves every existing output as it was.
@@ -396,7 +411,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             elif interrupted:
                 print(f"   INTERRUPTED at t = {result.trace.interrupted_at:.4g} s: the outputs hold the run up to there", flush=True)
             elif fine:
-                convergence[s.name] = _convergence(result, runner.run(fine[i]))
+                convergence[s.name] = _convergence(result, *(runner.run(f) for f in fine[i]))
                 print(_convergence_table(convergence[s.name], s))
             print()
             if s.name in trace_paths:
@@ -1082,7 +1097,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario files (.toml), directories, or names of shipped scenarios")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
     p.add_argument("--traceback", action="store_true", help="when your own controller or feedforward fails, print its traceback too")
-    p.add_argument("--converge", action="store_true", help="also run each scenario at a ten times finer physics step and report each metric's change (its numerical error)")
+    p.add_argument("--converge", action="store_true", help="also run each scenario at a ten times finer physics step, and with a tighter friction solver, and report each metric's change (its numerical error)")
     p.add_argument("--json", metavar="PATH", help="write name, resolved scenario, metrics, divergence as JSON")
     p.add_argument("--trace", metavar="PATH", help="write the time series as CSV (a directory for several scenarios)")
     p.add_argument("--plot", metavar="PATH.png", help="write a figure: position, error with its bound, forces (several scenarios: overlaid)")

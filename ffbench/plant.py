@@ -232,6 +232,16 @@ def mujoco_warnings():
         mujoco.set_mju_user_warning(previous)
 
 
+def physics_options(spec: mujoco.MjSpec, s: Scenario) -> None:
+    """The scenario's `[physics]` on a model's spec: step, integrator, the noslip solver that makes friction stick."""
+    spec.option.timestep = s.timestep
+    spec.option.integrator = getattr(mujoco.mjtIntegrator, f"mjINT_{s.physics.integrator.upper()}")
+    spec.option.noslip_iterations = s.physics.noslip_iterations
+    spec.option.noslip_tolerance = s.physics.noslip_tolerance
+    # A blow-up must be reported, not silently reset to the initial state.
+    spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
+
+
 def check_motor(model: mujoco.MjModel, i: int, path: Path, src: str) -> None:
     """Actuator i must be a plain motor on a joint, gear 1, unlimited, undelayed: its control is the force the trace reports."""
     name = model.actuator(i).name or f"#{i}"
@@ -360,11 +370,7 @@ def build(scenario: Scenario) -> Plant:
     elif p.inertia is not None:
         set_inertia(body_a, joint_a, p.inertia)
 
-    spec.option.timestep = scenario.timestep
-    spec.option.integrator = getattr(mujoco.mjtIntegrator, f"mjINT_{scenario.physics.integrator.upper()}")
-    spec.option.noslip_iterations = scenario.physics.noslip_iterations
-    # A blow-up must be reported, not silently reset to the initial state.
-    spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
+    physics_options(spec, scenario)
     try:
         model = spec.compile()
     except Exception as exc:

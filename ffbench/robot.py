@@ -30,7 +30,7 @@ import numpy as np
 
 from .errors import InputError
 from .metrics import JOINT_METRICS, METRICS
-from .plant import Channel, Plant, check_motor, model_path
+from .plant import Channel, Plant, check_motor, model_path, physics_options
 from .scenario import PER_JOINT, Scenario, joint_values
 
 #: The error motions of the SCARA (handbook Table 10.2), their unit and how they are applied.
@@ -149,10 +149,7 @@ def build(scenario: Scenario) -> Robot:
             spec = mujoco.MjSpec.from_file(str(path))
         except Exception as exc:
             raise InputError(src, "plant.model", f"cannot load {path}: {str(exc).strip().splitlines()[0]}") from None
-        spec.option.timestep = s.timestep
-        spec.option.integrator = getattr(mujoco.mjtIntegrator, f"mjINT_{s.physics.integrator.upper()}")
-        spec.option.noslip_iterations = s.physics.noslip_iterations
-        spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
+        physics_options(spec, s)
         return spec
 
     true_spec = load()

@@ -132,7 +132,8 @@ class Physics:
 
     timestep: float | None = param(None, float, "s", "physics timestep (default: the control period, split into whole steps of at most 1 ms; 0.25 ms for two_inertia)", _positive_finite, True)
     integrator: str = param("RK4", str, doc="MuJoCo integrator (RK4 at the default step is converged on the shipped plants: see the README)", check=_one_of("implicitfast", "implicit", "Euler", "RK4"))
-    noslip_iterations: int = param(3, int, doc="MuJoCo noslip passes; 3 makes Coulomb friction stick (0: MuJoCo's soft friction, which creeps)", check=lambda v: None if 0 <= v <= MAX_NOSLIP else f"must be in 0 .. {MAX_NOSLIP}")
+    noslip_iterations: int = param(20, int, doc="MuJoCo noslip passes, which make Coulomb friction stick (0: MuJoCo's soft friction, which creeps); a lumped plant's one friction needs two, the SCARA's coupled joints about 20", check=lambda v: None if 0 <= v <= MAX_NOSLIP else f"must be in 0 .. {MAX_NOSLIP}")
+    noslip_tolerance: float = param(1e-15, float, doc="noslip stops when a pass improves its cost by less than this (MuJoCo's default 1e-6 stops the SCARA's passes early: its shoulder then creeps 8e-6 rad/s at rest)", check=lambda v: None if 0 <= v < 1 and math.isfinite(v) else "must be in 0 .. 1")
     divergence_limit: float = param(1e3, float, "m", "a position beyond +-this counts as diverged (m or rad)", _positive_finite)
 
 

@@ -352,7 +352,7 @@ def validate(samples: Sequence[Sample]) -> None:
     built: set = set()
     for sample in samples:
         s = from_dict(sample.scenario, source=sample.label, default_name=sample.scenario.get("name", "sample"))
-        key = (dataclasses.astuple(s.plant), s.timestep, s.physics.integrator, s.physics.noslip_iterations, s.controller.measure)
+        key = (dataclasses.astuple(s.plant), s.timestep, s.physics.integrator, s.physics.noslip_iterations, s.physics.noslip_tolerance, s.controller.measure)
         if key not in built:  # the plant the sample changes: applicable keys, a model MuJoCo compiles
             build_plant(s)
             built.add(key)

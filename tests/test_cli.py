@@ -266,6 +266,27 @@ def test_converge_reports_each_metrics_change_at_a_finer_step(tmp_path):
     assert conv["relative"] < 1e-3, "the default step is converged on the friction case"
 
 
+def test_converge_also_tightens_the_friction_solver_and_finds_creep(tmp_path):
+    """On the SCARA (coupled joints with Coulomb friction) `--converge` reruns with 200 noslip passes to tolerance 0:
+    at the default solver the shoulder's error at rest does not move; with MuJoCo's own noslip settings (3 passes to
+    1e-6) the shoulder creeps and `--converge` shows it."""
+    import ffbench as fb
+
+    name = "scara-inverse-dynamics"
+    tight = fb.run(fb.load(name, ["physics.noslip_iterations=200", "physics.noslip_tolerance=0"])).metrics["final_error_shoulder"]
+    changes = []
+    for extra in ([], ["--set", "physics.noslip_iterations=3", "--set", "physics.noslip_tolerance=1e-6"]):
+        out = tmp_path / f"m{len(extra)}.json"
+        proc = ffbench("run", name, "--no-rrd", "--converge", "--json", out, *extra)
+        assert proc.returncode in (0, 1), proc.stderr
+        assert "noslip passes to tolerance 0" in proc.stdout
+        conv = json.loads(out.read_text())["convergence"]["final_error_shoulder"]
+        assert conv["friction"] == pytest.approx(tight, rel=1e-12), "the tighter solver's run, run directly"
+        changes.append(conv["friction_relative"])
+    assert changes[0] < 1e-3, f"stiction is converged at the default friction solver: {changes[0]:.3g}"
+    assert changes[1] > 10 * changes[0], f"MuJoCo's default noslip settings let the SCARA creep: {changes}"
+
+
 def test_version():
     proc = ffbench("--version")
     assert proc.returncode == 0 and proc.stdout.startswith("ffbench ")

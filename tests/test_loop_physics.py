@@ -249,3 +249,42 @@ def test_the_handbook_sampled_inverse_is_exact_under_the_default_physics():
     for k in (1, 3, 7):
         res = ffbench.run(ffbench.load(SCENARIOS / f"handbook-delay-k{k}-sampled.toml"))
         assert res.metrics["max_abs_error"] < 1e-9, (k, res.metrics["max_abs_error"])
+
+
+def _shipped_plants_with_friction():
+    from ffbench import plant as plant_mod, resources
+
+    seen, out = set(), []
+    for path in resources.shipped_scenarios():
+        s = ffbench.load(str(path))
+        p = plant_mod.build(s)
+        key = (s.plant, s.timestep)
+        if key in seen or not any(p.model.dof_frictionloss[c.dof_a] > 0 for c in p.channels):
+            continue
+        seen.add(key)
+        out.append(pytest.param(s, id=path.stem))
+    return out
+
+
+@pytest.mark.parametrize("s", _shipped_plants_with_friction())
+def test_stiction_holds_on_every_shipped_plant(s):
+    """Every shipped plant with Coulomb friction, at rest, each joint pushed at half its friction level
+    (alternating in sign, so coupled joints push against each other) and gravity held: no joint
+    creeps faster than 1e-9 per second (m/s or rad/s) over 2 s of the scenario's own physics."""
+    import mujoco
+
+    from ffbench import plant as plant_mod
+
+    p = plant_mod.build(s)
+    m, d = p.model, mujoco.MjData(p.model)
+    d.qpos[:] = p.home
+    mujoco.mj_forward(m, d)
+    for j, c in enumerate(p.channels):
+        push = 0.5 * m.dof_frictionloss[c.dof_a] * (1 if j % 2 == 0 else -1)
+        d.ctrl[c.actuator] = (d.qfrc_bias[c.dof_a] + push) / m.actuator_gear[c.actuator, 0]
+    steps = round(2.0 / m.opt.timestep)
+    mujoco.mj_step(m, d, steps)
+    moved = np.abs(d.qpos - p.home)
+    for c in p.channels:
+        for q in {c.qpos_a, c.qpos_b}:
+            assert moved[q] / 2.0 < 1e-9, f"{s.name}: qpos[{q}] crept {moved[q] / 2.0:.3g} per second at rest below its friction level"

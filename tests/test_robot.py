@@ -204,13 +204,20 @@ def test_inverse_dynamics_beats_pd_100x_and_decentralised_10x():
 
 
 def test_a_delay_made_up_by_lookahead_leaves_the_inverse_dynamics_result():
-    # With the whole feedforward shifted by the delay and the robot held before the run, the forces reach the
-    # plant when they would without the delay: the feedback sees the same tiny errors.
-    plain = ffbench.run(scara("scara-inverse-dynamics")).metrics["max_tip_error"]
-    delayed = ffbench.run(scara("scara-delay")).metrics["max_tip_error"]
-    assert delayed == pytest.approx(plain, rel=0.02)
+    # With the whole feedforward shifted by the delay and the robot held before the run, the feedforward reaches the
+    # plant when it would without the delay (exactly: its command leads by the delay's 2 ticks); what is left differs
+    # only in the feedback, which now acts 2 ms late on the residual: the tip error stays at the same few 1e-7 m
+    # (measured 9.1e-7 against 4.3e-7), while without the look-ahead it is 2.4e-3 m.
+    plain = ffbench.run(scara("scara-inverse-dynamics"))
+    delayed = ffbench.run(scara("scara-delay"))
+    n = 2
+    for j in plain.trace.joints:
+        ff, ff_delayed = plain.trace[f"force_feedforward_{j}"], delayed.trace[f"force_feedforward_{j}"]
+        assert np.max(np.abs(ff_delayed[:-n] - ff[n:])) <= 1e-12 * np.max(np.abs(ff)), j
+    tip, tip_delayed = plain.metrics["max_tip_error"], delayed.metrics["max_tip_error"]
+    assert tip_delayed < 3 * tip
     late = ffbench.run(scara("scara-delay", "feedforward.lookahead=0", "feedforward.hold_compensation=false")).metrics["max_tip_error"]
-    assert late > 10 * plain
+    assert late > 1000 * tip
 
 
 # -- the error budget --------------------------------------------------------------------------

@@ -9,15 +9,18 @@
      reflected rotor inertia of its drive (armature). Gravity acts on the
      quill only (the rotary axes are vertical). Masses and inertias: see
      README.md. Joint positions are 0 at the home pose: both arms along +x,
-     the tool point at (0.9, 0, 0.64) m. -->
+     the tool point at (0.9, 0, 0.64) m. Friction is a stiff constraint
+     (solreffriction at twice the step, solimpfriction at MuJoCo's largest
+     impedance) so that, with ffbench's noslip passes, the coupled arms stick
+     at rest: MuJoCo's soft default lets the shoulder creep 8e-6 rad/s. -->
 <mujoco model="scara">
   <compiler angle="radian"/>
 
-  <option timestep="1e-3" integrator="RK4" noslip_iterations="3" gravity="0 0 -9.81"/>
+  <option timestep="1e-3" integrator="RK4" noslip_iterations="20" gravity="0 0 -9.81"/>
 
   <default>
     <default class="scara">
-      <joint limited="false"/>
+      <joint limited="false" solreffriction="0.002 1" solimpfriction="0.9999 0.9999 0.001 0.5 2"/>
       <geom contype="0" conaffinity="0"/>
       <motor ctrllimited="false" gear="1"/>
     </default>
