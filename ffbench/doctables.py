@@ -25,7 +25,7 @@ import math
 import re
 import sys
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 BEGIN = "<!-- generated: {name} (python -m ffbench.doctables docs) -->"
 END = "<!-- end generated -->"

@@ -367,10 +367,33 @@ def from_file(path: Path, source: str = "<dict>", key: str = "trajectory.path", 
     return JointSpace(tuple(each), end=max(e.end for e in each)) if joints else each[0]
 
 
+def hermite(t: np.ndarray, values: np.ndarray):
+    """``scipy.interpolate.BPoly.from_derivatives(t, values)`` (values: (samples, derivatives)), built for all intervals at once.
+
+    The same Bernstein coefficients as scipy's ``_construct_from_derivatives``, which loops over the
+    intervals in Python (1.5 s for 12,001 samples against milliseconds here).
+    """
+    from scipy.interpolate import BPoly
+    from scipy.special import comb, poch
+
+    n = values.shape[1]
+    k = 2 * n  # scipy's n: the coefficients of a polynomial of degree 2 n - 1
+    h = np.diff(t)
+    ya, yb = values[:-1].T, values[1:].T
+    c = np.empty((2 * n, len(h)))
+    for q in range(n):
+        c[q] = ya[q] / poch(k - q, q) * h**q
+        for j in range(q):
+            c[q] -= (-1) ** (j + q) * comb(q, j) * c[j]
+    for q in range(n):
+        c[-q - 1] = yb[q] / poch(k - q, q) * (-1) ** q * h**q
+        for j in range(q):
+            c[-q - 1] -= (-1) ** (j + 1) * comb(q, j + 1) * c[-q + j]
+    return BPoly(c, t)
+
+
 def _sampled(t: np.ndarray, col: dict[str, np.ndarray], source: str, key: str, path: Path) -> Sampled:
     """One joint's setpoint from its CSV columns (position, and the derivatives given)."""
-    from scipy.interpolate import BPoly
-
     given = [name for name in ("velocity", "acceleration", "jerk") if name in col]
     if given:
         order = ("position", "velocity", "acceleration", "jerk")
@@ -379,7 +402,7 @@ def _sampled(t: np.ndarray, col: dict[str, np.ndarray], source: str, key: str, p
         if missing:
             raise InputError(source, key, f"{path}: {given[-1]} given without {', '.join(missing)}: give the derivatives in order")
         values = np.column_stack([col[order[i]] for i in range(n + 1)])
-        return Sampled(t_samples=t, interpolant=BPoly.from_derivatives(t, values), end=float(t[-1]), given=values)
+        return Sampled(t_samples=t, interpolant=hermite(t, values), end=float(t[-1]), given=values)
     return Sampled(t_samples=t, interpolant=_quintic_moves(t, col["position"], source, key, path), end=float(t[-1]), given=col["position"][:, None])
 
 

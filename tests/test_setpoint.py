@@ -136,3 +136,18 @@ def test_move_time_is_ruckigs_duration(order):
     expected = ruckig_profile(1.0, 0.2, 0.05, 0.05 if order >= 3 else math.inf).duration + (0.05 / 0.1 if order == 4 else 0.0)
     got = ffbench.run(s).metrics["move_time"]
     assert abs(got - expected) <= 0.5e-3 + 1e-12, f"move_time {got} vs ruckig {expected} (order {order})"
+
+
+@pytest.mark.parametrize("derivatives", [2, 3, 4])
+def test_the_csv_hermite_interpolant_is_scipys_from_derivatives(derivatives):
+    """`setpoint.hermite` builds all intervals at once; scipy's BPoly.from_derivatives (one interval at a time) is the reference."""
+    from scipy.interpolate import BPoly
+
+    from ffbench.setpoint import hermite
+
+    rng = np.random.default_rng(derivatives)
+    t = np.cumsum(rng.uniform(0.5, 1.5, 300)) * 1e-3
+    y = rng.normal(size=(300, derivatives))
+    ref, ours = BPoly.from_derivatives(t, y), hermite(t, y)
+    np.testing.assert_array_equal(ours.c, ref.c)
+    np.testing.assert_array_equal(ours.x, ref.x)
