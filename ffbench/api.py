@@ -197,7 +197,7 @@ def sweep(s: Scenario, grid: Sequence[str] = (), vary: Sequence[str] = (), sampl
     if not p.grid and not p.vary:
         raise InputError(s.source, "sweep", "nothing to sweep: give grid or vary (or a [sweep] section)")
     rows = sweep_mod.run_sweep(p.samples, Path(out) if out is not None else None, executor, workers, address, progress=False, plan=p)
-    return Study(p, rows, sweep_mod.summarise(rows, p.grid, p.vary))
+    return Study(p, rows, sweep_mod.summarise(rows, p.grid, p.vary, p.base))
 
 
 def record(results: Sequence[Any], path: str | Path) -> Path:

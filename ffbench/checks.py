@@ -51,7 +51,7 @@ def check_sweep(s, workers: int | None = None) -> list[Check]:
         return []
     p = sweep.plan(s)
     rows = sweep.run_sweep(p.samples, None, workers=workers, progress=False)
-    summary = sweep.summarise(rows, p.grid, p.vary)
+    summary = sweep.summarise(rows, p.grid, p.vary, p.base)
     out = []
     for key, bound in wanted.items():
         value = sweep.measured(summary, key)

@@ -781,10 +781,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     except sweep.SampleError as exc:
         print(f"ffbench: error: {_as_typed(str(exc))}{kept()}", file=sys.stderr)
         return 3
-    summary = sweep.summarise(rows, p.grid, p.vary)
+    summary = sweep.summarise(rows, p.grid, p.vary, p.base)
     shown = [m for m in ("max_abs_error", "max_abs_error_b", "rms_error", "residual_vibration", "max_abs_force", "max_tip_error", "rms_tip_error", "final_tip_error")
              if m in summary.metrics]
-    main = sweep.headline(rows)
+    main = sweep.headline(rows, p.base)
     shown += [k.split("_", 1)[1] for k in sweep.bounds(s) if k.split("_", 1)[1] not in shown]
     table = [[m, *(_fmt(summary.metrics[m][q]) for q in sweep.PERCENTILES)] for m in shown if m in summary.metrics]
     print(_table(table, ["metric (combined)", "p50", "p95", "p99", "max"]))

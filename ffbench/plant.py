@@ -232,6 +232,27 @@ def mujoco_warnings():
         mujoco.set_mju_user_warning(previous)
 
 
+def target_is_b(s: Scenario, two_mass: bool | None = None) -> bool:
+    """Whether a scenario is about the load B: feedback on B, or a two-mass inverse (model, sampled) whose target is B.
+
+    Args:
+        s: the scenario.
+        two_mass: whether its plant has two masses (default: from the model's name,
+            or by compiling the model when it is a file of the user's).
+    """
+    ff = s.feedforward
+    if s.controller.measure == "b":
+        return True
+    if ff.mode not in ("model", "sampled") or ff.target != "b":
+        return False
+    if two_mass is None:
+        if s.plant.model in ("two_mass", "sliding_mass", "two_inertia"):
+            two_mass = s.plant.model in ("two_mass", "two_inertia")
+        else:
+            two_mass = build(s).two_mass
+    return two_mass
+
+
 def physics_options(spec: mujoco.MjSpec, s: Scenario) -> None:
     """The scenario's `[physics]` on a model's spec: step, integrator, the noslip solver that makes friction stick."""
     spec.option.timestep = s.timestep

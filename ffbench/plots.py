@@ -636,17 +636,6 @@ def _legend_outside(ax, **kw) -> None:
         ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, frameon=False, **kw)
 
 
-def sweep_metric(base: Any, rows: Sequence[dict]) -> str:
-    """The metric a sweep's figures show: the sweep's headline (`ffbench.sweeps.headline`), the load's
-    (max_abs_error_b) where the scenario is about the load B (`ffbench.recording.target_is_b`)."""
-    from .sweeps import headline
-
-    main = headline(rows)
-    if main == "max_abs_error" and any(r.get("max_abs_error_b") is not None for r in rows) and target_is_b(base, two_mass=True):
-        return "max_abs_error_b"
-    return main
-
-
 def _sweep_unit(base: Any, metric: str) -> str:
     """A sweep metric's unit: a joint's (rad, m; N m, N) from the robot's model for a per-joint one."""
     from .metrics import joint_of, unit
@@ -676,12 +665,12 @@ _PERCENTILE_STYLES = {"p50": "-", "p95": "--", "p99": "-.", "pmax": ":"}
 
 
 def histogram_figure(rows: Sequence[dict], summary: Any, base: Any):
-    """The combined samples' distribution of the sweep's metric (`sweep_metric`), in its unit, with every [expect]
+    """The combined samples' distribution of the sweep's metric (`ffbench.sweeps.headline`), in its unit, with every [expect]
     bound on a percentile of that metric and the measured percentile beside it (None: no finite sample)."""
-    from .sweeps import _values
+    from .sweeps import _values, headline
 
     combined = [r for r in rows if r["group"] == "combined"]
-    main = sweep_metric(base, combined)
+    main = headline(combined, base)
     unit = _sweep_unit(base, main)
     vals = _values(combined, main)
     finite = vals[np.isfinite(vals)]
@@ -730,12 +719,12 @@ def grid_figure(rows: Sequence[dict], base: Any, grid: Sequence[tuple[str, list[
     Monte Carlo draws (solid, with markers), its worst sample dashed beside it when the point has several.
     Every [expect] bound on a percentile of the metric is drawn across all panels.
     """
-    from .sweeps import percentiles
+    from .sweeps import headline, percentiles
 
     if not grid:
         return None
     combined = [r for r in rows if r["group"] == "combined"]
-    main = sweep_metric(base, combined)
+    main = headline(combined, base)
     unit = _sweep_unit(base, main)
     (xkey, xvalues), rest = grid[0], list(grid[1:])
     ckey, cvalues = rest[0] if rest else (None, [None])
@@ -795,9 +784,11 @@ def sweep_figures(out: Path, rows: Sequence[dict], summary: Any, base: Any, grid
     Returns:
         the files written.
     """
+    from .sweeps import headline
+
     combined = [r for r in rows if r["group"] == "combined"]
     figures = (("histogram.png", lambda: histogram_figure(rows, summary, base)),
-               ("sensitivity.png", lambda: sensitivity_figure(summary, base, sweep_metric(base, combined))),
+               ("sensitivity.png", lambda: sensitivity_figure(summary, base, headline(combined, base))),
                ("grid.png", lambda: grid_figure(rows, base, grid)))
     written = []
     for name, make in figures:

@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
 from .files import atomic_path, check_writable
+from .plant import target_is_b  # noqa: F401  (the recording's and the figures' name for it)
 
 if TYPE_CHECKING:  # the calling process never imports rerun
     import numpy as np
@@ -179,29 +180,6 @@ _HEIGHT = 0.05
 
 def warn(message: str) -> None:
     print(f"ffbench: warning: {message}", file=sys.stderr, flush=True)
-
-
-def target_is_b(s: Scenario, two_mass: bool | None = None) -> bool:
-    """Whether a scenario is about the load B: feedback on B, or a two-mass inverse (model, sampled) whose target is B.
-
-    Args:
-        s: the scenario.
-        two_mass: whether its plant has two masses (default: from the model's name,
-            or by compiling the model when it is a file of the user's).
-    """
-    ff = s.feedforward
-    if s.controller.measure == "b":
-        return True
-    if ff.mode not in ("model", "sampled") or ff.target != "b":
-        return False
-    if two_mass is None:
-        if s.plant.model in ("two_mass", "sliding_mass", "two_inertia"):
-            two_mass = s.plant.model in ("two_mass", "two_inertia")
-        else:
-            from .plant import build
-
-            two_mass = build(s).two_mass
-    return two_mass
 
 
 def prefix_of(name: str, several: bool) -> str:

@@ -789,15 +789,20 @@ def percentiles(rows: Sequence[dict], metric: str) -> dict[str, float] | None:
     return out
 
 
-def headline(rows: Sequence[dict]) -> str:
+def headline(rows: Sequence[dict], base: Scenario | None = None) -> str:
     """The metric a sweep is judged by: the tool point's max error for a plant with several joints (without a tool
-    site, its first joint's), else max_abs_error."""
+    site, its first joint's); the load's (max_abs_error_b) where the scenario `base` is about the load B
+    (`ffbench.plant.target_is_b`); else max_abs_error."""
+    from .plant import target_is_b
+
     if any(r.get("max_tip_error") is not None for r in rows):
         return "max_tip_error"
     if rows and all(r.get("max_abs_error") is None for r in rows):
         joint = next((k for k in rows[0] if k.startswith("max_abs_error_") and metrics_mod.joint_of(k)), None)
         if joint is not None:
             return joint
+    if base is not None and any(r.get("max_abs_error_b") is not None for r in rows) and target_is_b(base, two_mass=True):
+        return "max_abs_error_b"
     return "max_abs_error"
 
 
@@ -844,7 +849,7 @@ def first_order(p: "Plan", rows: Sequence[dict]) -> dict[str, Any] | None:
     return robot.first_order(p.base, sigmas, drawn)
 
 
-def summarise(rows: Sequence[dict], grid: Sequence[tuple[str, list[Any]]], vary: Sequence[Variation]) -> Summary:
+def summarise(rows: Sequence[dict], grid: Sequence[tuple[str, list[Any]]], vary: Sequence[Variation], base: Scenario | None = None) -> Summary:
     combined = [r for r in rows if r["group"] == "combined"]
     metrics = {}
     budgets = {}
@@ -856,7 +861,7 @@ def summarise(rows: Sequence[dict], grid: Sequence[tuple[str, list[Any]]], vary:
             if b:
                 budgets[m] = b
     per_point = []
-    main = headline(combined)
+    main = headline(combined, base)
     if grid:
         keys = [k for k, _ in grid]
         for combo in itertools.product(*[v for _, v in grid]):

@@ -154,3 +154,20 @@ def test_sweep_figures_written_and_sensitivity_titled(tmp_path):
     (ax,) = fig.axes
     assert "max_abs_error" in ax.get_title() and "[m]" in ax.get_title()
     assert sorted(t.get_text() for t in ax.get_yticklabels()) == sorted(v.key for v in p.vary)
+
+
+def test_a_sweep_about_the_load_is_judged_by_the_loads_error_everywhere():
+    """The headline (summary.json's per-point metric, the CLI's budget, every figure) is B's max error on a scenario about B."""
+    s = ffbench.load(SCENARIOS / "rotary-inverse.toml", ["duration=0.5"])
+    p, rows, summary = sweep_of(s, grid=["controller.kp=0.9,1.1"], vary=["plant.inertia_b=5%"], samples=2, combined_only=True)
+    combined = [r for r in rows if r["group"] == "combined"]
+    assert sweeps.headline(combined, p.base) == "max_abs_error_b"
+    assert sweeps.headline(combined) == "max_abs_error", "without the scenario: the fed-back body's"
+    summary = sweeps.summarise(rows, p.grid, p.vary, p.base)
+    assert {point["metric"] for point in summary.grid} == {"max_abs_error_b"}
+    for point in summary.grid:
+        members = [r["max_abs_error_b"] for r in combined if r["controller.kp"] == point["point"]["controller.kp"]]
+        assert point["max_abs_error_b"]["pmax"] == pytest.approx(max(members))
+    a = ffbench.load(SCENARIOS / "rotary-pd.toml", ["duration=0.5"])
+    pa, rows_a, _ = sweep_of(a, vary=["plant.inertia_b=5%"], samples=2, combined_only=True)
+    assert sweeps.headline(rows_a, pa.base) == "max_abs_error", "a scenario about the motor side"
