@@ -603,7 +603,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
         raise InputError("--write", _shown(args.write), "the tuned scenario is TOML: give a path ending in .toml")
     _not_the_input("--write", args.write, path)
     _check_outputs(args, {"--write": [Path(args.write)] if args.write else []})  # before the first run, not after all of them
-    t = _unless_interrupted(lambda: tune_mod.tune(s, max_runs=args.runs))
+    m_ = _units(s, "m")[0]
+    t = _unless_interrupted(lambda: tune_mod.tune(s, max_runs=args.runs, progress=lambda line: print(f"tune: {line} {m_}", file=sys.stderr, flush=True)))
     if t is None:
         print(_interrupted_line("ffbench tune did not finish: no gains (a run cut short identifies nothing)"), file=sys.stderr)
         return _interrupt_code()

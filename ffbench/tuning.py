@@ -394,13 +394,15 @@ class Method:
         return {n: (0.0 if n in self.undetermined else g) for n, g in (self.gains or {}).items()}
 
 
-def _iterate(name: str, exp: Scenario, start: dict[str, float], update, max_runs: int) -> Method:
+def _iterate(name: str, exp: Scenario, start: dict[str, float], update, max_runs: int, progress: Callable[[str], None] | None = None) -> Method:
     gains = dict(start)
     history: list[Run] = []
     best: Run | None = None
-    for _ in range(max_runs):
+    for i in range(max_runs):
         tr = runner.whole(runner.run(with_gains(exp, gains))).trace
         err = float(np.max(np.abs(measured_error(tr)))) if len(tr) == exp.n_ticks else math.inf
+        if progress is not None:
+            progress(f"{name} run {i + 1} (at most {max_runs}): max error {err:.3g}")
         try:
             nxt, why = (update(tr, gains), None) if math.isfinite(err) else (None, "the run diverged")
         except _Failed as exc:
@@ -697,8 +699,11 @@ def _cross_check(ls: Method, ph: Method, exp: Scenario, trace_of) -> None:
             return
 
 
-def tune(s: Scenario, max_runs: int = 10) -> Tuning:
-    """Identify the feedforward gains of a scenario's plant by both methods, judge and score them."""
+def tune(s: Scenario, max_runs: int = 10, progress: Callable[[str], None] | None = None) -> Tuning:
+    """Identify the feedforward gains of a scenario's plant by both methods, judge and score them.
+
+    `progress` is called with a line after each run (the CLI prints them on stderr as they come).
+    """
     from .plant import build_lumped
 
     if max_runs < 1:
@@ -722,19 +727,21 @@ def tune(s: Scenario, max_runs: int = 10) -> Tuning:
     ph_problems, ph_advice = _settling_problems(s, exp, two, timing, shortest, truth)
     base = runner.whole(runner.run(exp))
     before = float(np.max(np.abs(measured_error(base.trace))))
+    if progress is not None:
+        progress(f"PD alone: max error {before:.3g}")
     sensor = max(s.sensor.noise, s.sensor.resolution)
     if sensor and before < MIN_ERROR_OVER_SENSOR * sensor:
         problems.append(f"the error PD alone ({before:.3g} m) is under {MIN_ERROR_OVER_SENSOR:g}x the sensor's noise or resolution ({sensor:.3g} m): too small to read")
         advice.append("lower controller.kp (the error is m a / kp) or move faster")
     travel = base.metrics.get("travel") or 0.0
-    ls = _iterate("least squares", exp, {n: 0.0 for n in names}, lambda tr, g: _least_squares_step(exp, tr, names), max_runs)
+    ls = _iterate("least squares", exp, {n: 0.0 for n in names}, lambda tr, g: _least_squares_step(exp, tr, names), max_runs, progress)
 
     def phase_update(tr, g):
         d = _phase_step(exp, tr, g)
         return {n: g[n] + d[n] for n in GAINS}
 
     # The notes' procedure tunes the rigid-body gains only.
-    ph = _iterate("phase procedure", exp, {n: 0.0 for n in GAINS}, phase_update, max_runs)
+    ph = _iterate("phase procedure", exp, {n: 0.0 for n in GAINS}, phase_update, max_runs, progress)
     ph.problems += ph_problems
     cache: dict[tuple, Trace] = {}
 
