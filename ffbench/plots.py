@@ -37,7 +37,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from .files import atomic_path  # noqa: E402
 from .metrics import unit as metric_unit_of  # noqa: E402
-from .recording import JOINT_PALETTE, PALETTE, channels, joint_column, target_is_b  # noqa: E402  (no rerun: the recording's names and colours)
+from .plant import target_is_b  # noqa: E402
+from .recording import JOINT_PALETTE, PALETTE, channels, joint_column  # noqa: E402  (no rerun: the recording's names and colours)
 from .runner import Result  # noqa: E402
 from .trace import PHASES, rotary_unit  # noqa: E402
 

@@ -45,7 +45,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
 from .files import atomic_path, check_writable
-from .plant import target_is_b  # noqa: F401  (the recording's and the figures' name for it)
 
 if TYPE_CHECKING:  # the calling process never imports rerun
     import numpy as np
@@ -523,6 +522,8 @@ class Recorder:
         self._scenes = {s.name: _scene_of(s) for s in self.scenarios}
         self._zero: dict[str, frozenset] = {}
         robots = [tuple(c[len("position_"):] for _, c in sc.joints) if sc is not None and sc.robot else () for sc in self._scenes.values()]
+        from .plant import target_is_b  # not at the top: the writer process loads this module, and not MuJoCo
+
         load = [False if robots[i] else target_is_b(s) for i, s in enumerate(self.scenarios)]
         rotary = [sc is not None and not sc.robot for sc in self._scenes.values()]
         layouts = [_layout(s, self._scenes[s.name], b) for s, b in zip(self.scenarios, load)]
@@ -709,6 +710,8 @@ def error_bounds(result: Result) -> list[tuple[str, float, bool, str]]:
         if "max_tip_error" in s.expect and "tip_error" in tr:
             out.append(("signals/tip/error_bound", float(s.expect["max_tip_error"]), False, "max_tip_error"))
         return out
+    from .plant import target_is_b
+
     metric = _target_metric(s, "error_b" in tr and target_is_b(s, two_mass=True))
     return [] if metric is None else [("signals/error_bound", float(s.expect[metric]), True, metric)]
 
