@@ -1,0 +1,521 @@
+"""Fitting a plant to a machine's log: output error of ffbench's own MuJoCo plant over short windows.
+
+The log (a CSV, `read_log`) holds the controller's force at every tick, before any delay, and the encoder
+readings. Differencing an encoder twice amplifies its quantisation, so the fit simulates instead: the log
+is cut into windows of a fraction of a second, each simulated from its own initial state (multiple shooting;
+the initial positions and velocities are fitted too, starting from the encoder and a local polynomial's
+slope), with the logged forces shifted by the input delay. The delay is a whole number of ticks: every
+candidate is fitted and its cost reported, the least wins. The intervals come from the Jacobian of the
+residuals at the optimum (Gauss-Newton covariance, the window states included as nuisance parameters);
+a parameter whose 95 % interval is wider than its value is not determined by the log.
+
+Validation replays the last part of the log (or a second log) open loop: the same forces, the same delay,
+from the measured state at its start; the % fit is MATLAB's `compare`, 100 (1 - ||y - y_sim|| / ||y - mean y||).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .errors import InputError
+
+#: --plant names -> the lumped kind, its built-in model, the fitted [plant] keys.
+PLANTS = {
+    "sliding_mass": ("sliding_mass", "sliding_mass", ("mass", "viscous", "coulomb")),
+    "two_mass": ("two_mass", "two_mass", ("mass_a", "mass_b", "stiffness", "damping", "viscous", "coulomb")),
+    "two_inertia": ("two_inertia", "two_inertia", ("inertia_a", "inertia_b", "stiffness", "damping", "viscous", "coulomb")),
+}
+#: The window of one shooting segment [s] and the least log the fit takes (windows for the fit and for validation).
+WINDOW = 0.2
+MIN_WINDOWS = 8
+MAX_WINDOWS = 30
+#: Share of a log kept for validation when no second log is given.
+VALIDATION_SHARE = 0.25
+
+
+@dataclass(frozen=True)
+class Log:
+    """A machine's log: ticks, the controller's forces (before any delay) and the encoders.
+
+    Attributes:
+        path: where it came from, for messages.
+        t: the control ticks [s].
+        force: the commanded force at each tick [N or N m].
+        position: the driven joint's encoder [m or rad].
+        position_b: the load encoder (two-body plants; None without one).
+        setpoint: the setpoint, if logged (None otherwise).
+        keys: the ``# key = value`` lines.
+    """
+
+    path: str
+    t: np.ndarray
+    force: np.ndarray
+    position: np.ndarray
+    position_b: np.ndarray | None = None
+    setpoint: np.ndarray | None = None
+    keys: dict = field(default_factory=dict)
+
+    @property
+    def rate(self) -> float:
+        return 1.0 / float(np.median(np.diff(self.t)))
+
+    @property
+    def n(self) -> int:
+        return len(self.t)
+
+    def part(self, k0: int, k1: int) -> "Log":
+        cut = lambda a: None if a is None else a[k0:k1]  # noqa: E731
+        return Log(self.path, self.t[k0:k1], self.force[k0:k1], self.position[k0:k1], cut(self.position_b), cut(self.setpoint), self.keys)
+
+
+def read_log(path: str | Path, joint: str | None = None) -> Log:
+    """Read and check a log: columns t, force, position (or force_<joint>, position_<joint>), optionally position_b, setpoint.
+
+    Raises `InputError` naming the file, the column or key, and the problem.
+    """
+    path = Path(path)
+    src = str(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(src, "", f"cannot read the log: {exc.strerror if isinstance(exc, OSError) else exc}") from None
+    keys: dict[str, str] = {}
+    lines = []
+    for line in text.splitlines():
+        s = line.strip()
+        if s.startswith("#"):
+            if "=" in s:
+                k, v = s[1:].split("=", 1)
+                keys[k.strip()] = v.strip()
+        elif s:
+            lines.append(s)
+    if len(lines) < 2:
+        raise InputError(src, "", "expected a header row (t, force, position) and samples")
+    header = [h.strip() for h in lines[0].split(",")]
+    if len(set(header)) != len(header):
+        raise InputError(src, "", "a column appears twice in the header")
+    sfx = f"_{joint}" if joint else ""
+    for name in ("t", f"force{sfx}", f"position{sfx}"):
+        if name not in header:
+            raise InputError(src, name, f"missing column (the log needs t, force{sfx}, position{sfx}; it has {', '.join(header)})")
+    rows = []
+    for i, line in enumerate(lines[1:], start=2):
+        cells = line.split(",")
+        if len(cells) != len(header):
+            raise InputError(src, f"line {i}", f"{len(cells)} values for {len(header)} columns")
+        try:
+            rows.append([float(c) for c in cells])
+        except ValueError:
+            raise InputError(src, f"line {i}", f"not a number in {line!r}") from None
+    data = np.array(rows, dtype=float)
+    col = {h: data[:, i] for i, h in enumerate(header)}
+    for name in header:
+        bad = np.flatnonzero(~np.isfinite(col[name]))
+        if len(bad):
+            raise InputError(src, name, f"NaN or infinite value at sample {bad[0] + 1} (t = {col['t'][bad[0]]:g} s)" if name != "t" else f"NaN or infinite time at sample {bad[0] + 1}")
+    t = col["t"]
+    dt = np.diff(t)
+    if len(t) < 3 or np.any(dt <= 0):
+        raise InputError(src, "t", "needs at least three samples" if len(t) < 3 else f"not increasing at sample {int(np.flatnonzero(dt <= 0)[0]) + 2} (t = {t[int(np.flatnonzero(dt <= 0)[0]) + 1]:g} s)")
+    period = float(np.median(dt))
+    jitter = np.abs(dt - period)
+    if np.any(jitter > 1e-3 * period):
+        k = int(np.argmax(jitter))
+        raise InputError(src, "t", f"irregular: the ticks must be one control period apart ({period:g} s), but t[{k + 1}] - t[{k}] = {dt[k]:g} s")
+    if "rate" in keys:
+        try:
+            rate = float(keys["rate"])
+        except ValueError:
+            raise InputError(src, "rate", f"not a number: {keys['rate']!r}") from None
+        if not abs(rate * period - 1) < 1e-3:
+            raise InputError(src, "rate", f"{rate:g} Hz, but the ticks are {period:g} s apart ({1 / period:g} Hz)")
+    force, pos = col[f"force{sfx}"], col[f"position{sfx}"]
+    if not np.any(force != force[0]) and force[0] == 0:
+        raise InputError(src, f"force{sfx}", "zero throughout: the log shows no force, so nothing to fit")
+    if np.ptp(pos) == 0:
+        raise InputError(src, f"position{sfx}", "never changes: the force never moved the plant, so the log determines nothing")
+    return Log(src, t, force, pos, col.get("position_b"), col.get("setpoint"), keys)
+
+
+# -- the plant, simulated by MuJoCo -----------------------------------------------------
+
+
+def plant_scenario(kind: str, values: dict[str, float], rate: float, delay_ticks: int = 0, duration: float = 1.0, **sections):
+    """The scenario of ffbench's lumped plant `kind` with `values` for its [plant] keys, at the log's rate."""
+    from .scenario import from_dict
+
+    model = PLANTS[kind][1]
+    raw = {"duration": duration, "plant": {"model": model, **{k: float(v) for k, v in values.items()}},
+           "controller": {"rate": rate, "delay": delay_ticks / rate, **sections.pop("controller", {})}, **sections}
+    return from_dict(raw, source="<fit>", default_name="fit")
+
+
+def stiff_friction(model) -> None:
+    """Make MuJoCo's joint friction (frictionloss) Coulomb down to a few mm/s.
+
+    MuJoCo's friction is a soft constraint: with the default solref (0.02 s) and solimp (0.9, 0.95) a slide of
+    2 kg and 3 N friction feels less than the full level below about 15 mm/s (measured: 2 N at 10 mm/s, 1 N at
+    5 mm/s), a viscous slope that an exact stick-slip machine does not have. Two timesteps and 0.9999 give the
+    full level down to 5 mm/s; stiction still holds (no creep under a force below the level).
+    """
+    model.dof_solref[:] = [2 * model.opt.timestep, 1.0]
+    model.dof_solimp[:, :2] = 0.9999
+
+
+class Simulator:
+    """Open-loop windows of ffbench's plant: initial states and forces in, encoder positions at the ticks out."""
+
+    def __init__(self, kind: str, rate: float, measured_b: bool):
+        self.kind, self.rate, self.measured_b = kind, rate, measured_b
+        self.keys = PLANTS[kind][2]
+        self.two = kind != "sliding_mass"
+
+    def model(self, theta: np.ndarray):
+        from . import plant as plant_mod
+
+        p = plant_mod.build(plant_scenario(self.kind, dict(zip(self.keys, theta)), self.rate))
+        stiff_friction(p.model)
+        return p
+
+    def run(self, theta: np.ndarray, x0: np.ndarray, forces: np.ndarray) -> np.ndarray:
+        """Positions at ticks 1..W-1 of each window (nwin, W-1, ny) from states x0 (nwin, nq + nv) and applied forces (nwin, W-1)."""
+        import mujoco
+        from mujoco import rollout
+
+        p = self.model(theta)
+        m = p.model
+        steps = round(1.0 / (self.rate * m.opt.timestep))
+        d = mujoco.MjData(m)
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        size = mujoco.mj_stateSize(m, spec)
+        nwin, w1 = forces.shape
+        nq = m.nq
+        states = np.empty((nwin, size))
+        for i in range(nwin):
+            d.qpos[:] = x0[i, :nq]
+            d.qvel[:] = x0[i, nq:]
+            d.time = 0.0
+            mujoco.mj_getState(m, d, states[i], spec)
+        ctrl = np.repeat(forces, steps, axis=1)[:, :, None]
+        out, _ = rollout.rollout(m, d, states, ctrl, nstep=w1 * steps)
+        qpos = out[:, steps - 1 :: steps, 1 : 1 + nq]  # FULLPHYSICS: time, qpos, qvel, ...
+        cols = [p.qpos_a] + ([p.qpos_b] if self.two and self.measured_b else [])
+        return qpos[:, :, cols]
+
+
+def _slope(y: np.ndarray, k: np.ndarray, rate: float, half: int = 10) -> np.ndarray:
+    """The velocity at ticks k: the slope of a quadratic fitted over +-half ticks (a Savitzky-Golay derivative)."""
+    j = np.arange(-half, half + 1)
+    weights = j / (j @ j) * rate  # the quadratic's slope at the centre: its even part does not enter
+    idx = np.clip(k[:, None] + j[None, :], 0, len(y) - 1)
+    return y[idx] @ weights
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """A fitted parameter: its value and 95 % interval, in the plant's units, and whether the log determines it."""
+
+    value: float
+    low: float
+    high: float
+    determined: bool
+
+
+@dataclass
+class Fit:
+    """What `fit` found.
+
+    Attributes:
+        kind: the plant fitted ("sliding_mass", "two_mass", "two_inertia").
+        parameters: name -> `Parameter`, in the [plant] keys' units.
+        delay_ticks: the input delay in whole control ticks; rate the control rate [Hz].
+        costs: delay candidate (ticks) -> the fit's cost there (half the sum of squared position residuals [m^2 or rad^2]).
+        rms: the residuals' rms at the optimum [m or rad].
+        fit_percent, max_error: the validation's % fit (the worst encoder's) and largest error [m or rad].
+        validation: t, measured (n, ny), simulated (n, ny) of the replay, and its outputs' names.
+        seconds: the fit's wall time.
+    """
+
+    kind: str
+    parameters: dict[str, Parameter]
+    delay_ticks: int
+    rate: float
+    costs: dict[int, float]
+    rms: float
+    fit_percent: float = math.nan
+    max_error: float = math.nan
+    outputs: dict[str, dict[str, float]] = field(default_factory=dict)
+    validation: tuple = ()
+    seconds: float = 0.0
+    windows: int = 0
+    regression: dict[int, float] = field(default_factory=dict)
+
+    @property
+    def delay(self) -> float:
+        return self.delay_ticks / self.rate
+
+    @property
+    def values(self) -> dict[str, float]:
+        return {k: p.value for k, p in self.parameters.items()}
+
+    def to_json(self) -> dict:
+        return {"plant": self.kind,
+                "parameters": {k: {"value": p.value, "low": p.low, "high": p.high, "determined": p.determined} for k, p in self.parameters.items()},
+                "delay": {"value": self.delay, "ticks": self.delay_ticks, "cost": {str(k): v for k, v in self.costs.items()}},
+                "fit_percent": self.fit_percent, "max_error": self.max_error, "outputs": self.outputs,
+                "rms_residual": self.rms, "windows": self.windows, "seconds": self.seconds}
+
+
+def _windows(log: Log, k0: int, k1: int, w: int) -> np.ndarray:
+    """Start ticks of the windows of w ticks inside [k0, k1)."""
+    return np.arange(k0, k1 - w + 1, w)
+
+
+class _Problem:
+    """The multiple-shooting least-squares problem at one delay: theta (the plant keys), then each window's initial state."""
+
+    def __init__(self, sim: Simulator, log: Log, starts: np.ndarray, w: int, delay: int):
+        self.sim, self.w, self.delay = sim, w, delay
+        ys = [log.position] + ([log.position_b] if sim.two and sim.measured_b else [])
+        self.y = np.stack(ys, axis=1)  # (n, ny)
+        idx = starts[:, None] + np.arange(w)[None, :]
+        self.meas = self.y[idx]  # (nwin, w, ny)
+        self.forces = log.force[idx[:, :-1] - delay]  # force commanded at k - delay acts over tick k
+        rate = log.rate
+        xa, va = log.position[starts], _slope(log.position, starts, rate)
+        if sim.two:
+            yb = log.position_b if log.position_b is not None else log.position
+            xb, vb = yb[starts], _slope(yb, starts, rate)
+            self.s0 = np.stack([xa, xb, va, vb], axis=1)
+        else:
+            self.s0 = np.stack([xa, va], axis=1)
+        self.nwin, self.ns = self.s0.shape
+        self.np = len(sim.keys)
+
+    def split(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return z[: self.np], z[self.np :].reshape(self.nwin, self.ns)
+
+    def residuals(self, z: np.ndarray) -> np.ndarray:
+        theta, s = self.split(z)
+        sim = self.sim.run(theta, s, self.forces)
+        ny = self.meas.shape[2]
+        first = s[:, [0, 1][:ny]] if self.sim.two else s[:, :1]
+        pred = np.concatenate([first[:, None, :], sim], axis=1)
+        return (pred - self.meas).ravel()
+
+    def sparsity(self):
+        from scipy.sparse import lil_matrix
+
+        ny = self.meas.shape[2]
+        rows = self.nwin * self.w * ny
+        J = lil_matrix((rows, self.np + self.nwin * self.ns), dtype=int)
+        J[:, : self.np] = 1
+        for i in range(self.nwin):
+            J[i * self.w * ny : (i + 1) * self.w * ny, self.np + i * self.ns : self.np + (i + 1) * self.ns] = 1
+        return J
+
+
+def _refine_states(problem: _Problem, theta: np.ndarray, passes: int = 3) -> None:
+    """Each window's initial state by damped Gauss-Newton on its own residuals at `theta`.
+
+    The sensitivities by finite differences, all windows at once; a step is kept for a window only where it
+    lowers that window's residuals (halved up to three times otherwise): stick-slip makes them non-smooth.
+    """
+    def per_window(s0):
+        return problem.residuals(np.r_[theta, s0.ravel()]).reshape(problem.nwin, -1)
+
+    base = per_window(problem.s0)
+    for _ in range(passes):
+        cols = []
+        for j in range(problem.ns):
+            h = 1e-6 if j < problem.ns // 2 else 1e-4
+            s = problem.s0.copy()
+            s[:, j] += h
+            cols.append((per_window(s) - base) / h)
+        S = np.stack(cols, axis=2)  # (nwin, w ny, ns)
+        step = np.stack([np.linalg.lstsq(S[i], -base[i], rcond=None)[0] for i in range(problem.nwin)])
+        before = np.sum(base**2, axis=1)
+        todo = np.ones(problem.nwin, bool)
+        for _ in range(4):
+            trial = problem.s0 + np.where(todo[:, None], step, 0.0)
+            r = per_window(trial)
+            better = todo & (np.sum(r**2, axis=1) < before)
+            problem.s0[better] = trial[better]
+            base[better] = r[better]
+            todo &= ~better
+            step *= 0.5
+            if not todo.any():
+                break
+
+
+def _solve(problem: _Problem, theta0: np.ndarray, max_nfev: int = 40):
+    from scipy.optimize import least_squares
+
+    _refine_states(problem, theta0)
+    npos = problem.ns // 2
+    sscale = np.tile(np.r_[np.full(npos, 1e-6), np.full(npos, 1e-4)], problem.nwin)
+    z0 = np.r_[theta0, problem.s0.ravel()]
+    # masses and stiffness > 0, friction and damping >= 0; the window states free
+    lo = np.r_[[0.0 if k in ("coulomb", "damping", "viscous") else 1e-12 for k in problem.sim.keys], np.full(z0.size - len(theta0), -np.inf)]
+    z0[: len(theta0)] = np.maximum(z0[: len(theta0)], lo[: len(theta0)] + 1e-12)
+    return least_squares(problem.residuals, z0, jac_sparsity=problem.sparsity(), bounds=(lo, np.inf), x_scale=np.r_[np.abs(theta0) + 1e-9, sscale],
+                         method="trf", tr_solver="lsmr", max_nfev=max_nfev, xtol=1e-8, ftol=1e-10, gtol=1e-10)
+
+
+def _guess(sim: Simulator, log: Log, k0: int, k1: int, delay: int) -> tuple[np.ndarray, float]:
+    """Starting values from a linear regression on smoothed derivatives of the encoders (rough, but near), and its rms force residual."""
+    rate = log.rate
+    k = np.arange(max(k0, delay + 12), k1 - 12)
+    def deriv(y):
+        v = _slope(y, k, rate, 10)
+        j = np.arange(-10, 11)
+        c = (j**2 - (j**2).mean())
+        a = y[np.clip(k[:, None] + j[None, :], 0, len(y) - 1)] @ (2 * c / (c @ (j**2))) * rate**2
+        return v, a
+    u = log.force[k - delay]
+    va, aa = deriv(log.position)
+    A = np.column_stack([aa, va, np.sign(va)])
+    rigid = np.linalg.lstsq(A, u, rcond=None)[0]
+    rms = float(np.sqrt(np.mean((A @ rigid - u) ** 2)))
+    mass, b, fc = max(rigid[0], 1e-6), max(rigid[1], 0.0), max(rigid[2], 0.0)
+    if not sim.two:
+        return np.array([mass, max(b, 1e-3 * mass), max(fc, 1e-3 * mass)]), rms
+    if log.position_b is not None:
+        xa, xb = log.position[k], log.position_b[k]
+        vb, ab = deriv(log.position_b)
+        kb = np.linalg.lstsq(np.column_stack([xa - xb, va - vb]), ab, rcond=None)[0]  # ab = k/mb (xa - xb) + c/mb (va - vb)
+        # total force: u - b va - fc sign(va) = ma aa + mb ab
+        mm = np.linalg.lstsq(np.column_stack([aa, ab]), u - b * va - fc * np.sign(va), rcond=None)[0]
+        ma, mb = max(mm[0], 0.05 * mass), max(mm[1], 0.05 * mass)
+        stiff, damp = max(kb[0] * mb, 1e-6), max(kb[1] * mb, 0.0)
+        rms = float(np.sqrt(np.mean((np.column_stack([aa, ab]) @ mm - (u - b * va - fc * np.sign(va))) ** 2)))
+    else:
+        ma, mb = 0.5 * mass, 0.5 * mass
+        stiff, damp = mass * (2 * math.pi * rate / 50) ** 2, 0.01
+    return np.array([ma, mb, stiff, max(damp, 1e-3 * math.sqrt(stiff * mb)), max(b, 1e-3 * mass), max(fc, 1e-3 * mass)]), rms
+
+
+def _intervals(res, problem: _Problem) -> tuple[np.ndarray, np.ndarray, float]:
+    """Half-widths of the 95 % intervals (Gauss-Newton covariance, nuisances included), whether each is determined, and the rms."""
+    from scipy.stats import t as student
+
+    J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
+    n, p = J.shape
+    dof = max(n - p, 1)
+    s2 = 2 * res.cost / dof
+    # scale columns for conditioning
+    norms = np.linalg.norm(J, axis=0)
+    ok = norms > 0
+    Js = J[:, ok] / norms[ok]
+    U, S, Vt = np.linalg.svd(Js, full_matrices=False)
+    tiny = S < S[0] * 1e-10
+    Sinv = np.where(tiny, 0.0, 1.0 / np.where(tiny, 1.0, S))
+    cov_s = (Vt.T * Sinv**2) @ Vt
+    var = np.full(p, np.inf)
+    var[ok] = np.diag(cov_s) / norms[ok] ** 2
+    # a direction of the theta block in the null space: undetermined
+    null = Vt[tiny][:, : int(ok[: problem.np].sum())] if tiny.any() else np.zeros((0, problem.np))
+    var_theta = var[: problem.np] * s2
+    if null.size:
+        var_theta[np.any(np.abs(null) > 1e-3, axis=0)] = np.inf
+    half = student.ppf(0.975, dof) * np.sqrt(var_theta)
+    return half, math.sqrt(s2), math.sqrt(2 * res.cost / n)
+
+
+def replay(kind: str, values: dict[str, float], log: Log, delay: int, measured_b: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Replay a log's forces into ffbench's plant open loop from its measured state at the first tick the delay allows.
+
+    Returns the measured (n, ny) and simulated (n, ny) positions over ticks k0.. (k0 = delay + the slope's half window).
+    """
+    sim = Simulator(kind, log.rate, measured_b and log.position_b is not None)
+    k0 = max(delay, 10)
+    starts = np.array([k0])
+    prob = _Problem(sim, log, starts, log.n - k0, delay)
+    theta = np.array([values[k] for k in sim.keys])
+    sim_y = sim.run(theta, prob.s0, prob.forces)[0]
+    meas = prob.meas[0]
+    simulated = np.vstack([prob.s0[:, : meas.shape[1]] if sim.two else prob.s0[:, :1], sim_y])
+    return meas, simulated
+
+
+def percent_fit(y: np.ndarray, y_sim: np.ndarray) -> float:
+    """MATLAB compare's normalised root mean square fit: 100 (1 - ||y - y_sim|| / ||y - mean y||)."""
+    return float(100 * (1 - np.linalg.norm(y - y_sim) / np.linalg.norm(y - y.mean())))
+
+
+def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_delay: int = 10, window: float = WINDOW,
+        delays: Sequence[int] | None = None, progress: Callable[[str], None] | None = None) -> Fit:
+    """Fit the lumped plant `plant` to `log`; validate on `validate` or the log's last quarter.
+
+    Args:
+        log: the machine's log (`read_log`).
+        plant: "sliding_mass", "two_mass" or "two_inertia".
+        validate: a second log for validation (None: the last `VALIDATION_SHARE` of `log`, not used in the fit).
+        max_delay: the delay candidates are 0 .. max_delay ticks (or `delays`).
+        window: the shooting window [s].
+    """
+    start = time.perf_counter()
+    if plant not in PLANTS:
+        raise InputError("--plant", plant, f"not a plant ffbench fits: one of {', '.join(PLANTS)} (or an MJCF path with --param)")
+    rate = log.rate
+    w = max(int(round(window * rate)), 20)
+    two = plant != "sliding_mass"
+    measured_b = two and log.position_b is not None
+    sim = Simulator(plant, rate, measured_b)
+    n_fit = log.n if validate is not None else int(log.n * (1 - VALIDATION_SHARE))
+    k0 = max(max_delay if delays is None else max(delays), 11)
+    starts = _windows(log, k0, n_fit, w)
+    need = MIN_WINDOWS * w + k0
+    if len(starts) < MIN_WINDOWS or (validate is None and log.n - n_fit < w):
+        raise InputError(log.path, "t", f"too short: {log.n} ticks ({log.n / rate:g} s); the fit needs at least {MIN_WINDOWS} windows of "
+                         f"{w} ticks{'' if validate is not None else ' and a quarter more for validation'} (about {need / rate / (1 if validate is not None else 1 - VALIDATION_SHARE):.3g} s)")
+    candidates = list(range(0, max_delay + 1)) if delays is None else list(delays)
+    # The search: the regression ranks every candidate (cheap); the output-error fit runs at the best and its
+    # neighbours on a subset of the windows, and its cost decides; the final fit uses every window (at most MAX_WINDOWS).
+    ranked = {d: _guess(sim, log, k0, n_fit, d) for d in candidates}
+    first = min(candidates, key=lambda d: ranked[d][1])
+    coarse = starts[np.linspace(0, len(starts) - 1, min(len(starts), 10)).round().astype(int)]
+    costs: dict[int, float] = {}
+    thetas: dict[int, np.ndarray] = {}
+    todo = [first - 1, first, first + 1]
+    while todo:
+        d = todo.pop(0)
+        if d not in candidates or d in costs:
+            continue
+        prob = _Problem(sim, log, coarse, w, d)
+        res = _solve(prob, ranked[d][0], max_nfev=25)
+        costs[d], thetas[d] = float(res.cost), res.x[: prob.np]
+        if progress:
+            progress(f"delay {d} ticks: cost {res.cost:.6g}")
+        best = min(costs, key=costs.get)
+        if best == d:  # a new minimum at an edge: look one further
+            todo += [d - 1, d + 1]
+    d = min(costs, key=costs.get)
+    theta = thetas[d]
+    use = starts if len(starts) <= MAX_WINDOWS else starts[np.linspace(0, len(starts) - 1, MAX_WINDOWS).round().astype(int)]
+    prob = _Problem(sim, log, use, w, d)
+    res = _solve(prob, theta, max_nfev=40)
+    theta = res.x[: prob.np]
+    half, sigma, rms = _intervals(res, prob)
+    params = {}
+    for k, v, h in zip(sim.keys, theta, half):
+        determined = bool(np.isfinite(h) and h < abs(v))
+        params[k] = Parameter(float(v), float(v - h) if np.isfinite(h) else -math.inf, float(v + h) if np.isfinite(h) else math.inf, determined)
+    out = Fit(plant, params, d, rate, dict(sorted(costs.items())), rms, windows=len(use), regression={k: v[1] for k, v in ranked.items()})
+    vlog = validate if validate is not None else log.part(n_fit - max(d, 10), log.n)
+    meas, simulated = replay(plant, out.values, vlog, d, measured_b)
+    names = ["position"] + (["position_b"] if measured_b else [])
+    for j, name in enumerate(names):
+        out.outputs[name] = {"fit_percent": percent_fit(meas[:, j], simulated[:, j]), "max_error": float(np.max(np.abs(meas[:, j] - simulated[:, j])))}
+    out.fit_percent = min(o["fit_percent"] for o in out.outputs.values())
+    out.max_error = max(o["max_error"] for o in out.outputs.values())
+    k = max(d, 10)
+    out.validation = (vlog.t[k:], meas, simulated, tuple(names))
+    out.seconds = time.perf_counter() - start
+    return out
