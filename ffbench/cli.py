@@ -1072,6 +1072,64 @@ def cmd_list(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- ffbench fit: a plant from a machine's log ---------------------------------------
+
+
+def cmd_fit(args: argparse.Namespace) -> int:
+    import tomli_w
+
+    from . import fit as fit_mod
+    from .scenario import from_dict
+
+    if args.plant not in fit_mod.PLANTS:
+        raise InputError("--plant", args.plant, f"not a plant ffbench fits yet: one of {', '.join(fit_mod.PLANTS)}")
+    if args.write and Path(args.write).suffix != ".toml":
+        raise InputError("--write", _shown(args.write), "the fitted scenario is TOML: give a path ending in .toml")
+    if args.plot:
+        _figure_path("--plot", args.plot)
+    _json_path(args.json)
+    if args.max_delay < 0:
+        raise InputError("--max-delay", str(args.max_delay), "must be >= 0 ticks")
+    if not args.window > 0:
+        raise InputError("--window", str(args.window), "must be > 0 s")
+    log = fit_mod.read_log(args.log)
+    validate = fit_mod.read_log(args.validate) if args.validate else None
+    if validate is not None and abs(validate.rate - log.rate) > 1e-6 * log.rate:
+        raise InputError(args.validate, "t", f"sampled at {validate.rate:g} Hz, the fitted log at {log.rate:g} Hz")
+    rrd = None if args.no_rrd else Path(args.rrd or Path("runs") / f"{Path(args.log).stem}-fit.rrd")
+    outputs = {"--write": [Path(args.write)] if args.write else [], "--json": [Path(args.json)] if args.json else [],
+               "--plot": [Path(args.plot)] if args.plot else [], "--rrd": [rrd] if rrd else []}
+    _check_outputs(args, outputs)
+    result = fit_mod.fit(log, args.plant, validate=validate, max_delay=args.max_delay, window=args.window)
+    unit = "rad" if args.plant == "two_inertia" else "m"
+    print(f"== fit of {args.plant} to {_shown(args.log)}: {log.n} ticks at {log.rate:g} Hz, {result.windows} windows of {args.window:g} s, "
+          f"rms residual {result.rms:.3g} {unit}, {result.seconds:.1f} s")
+    rows = []
+    for name, p in result.parameters.items():
+        rows.append([name, f"{p.value:.6g}", f"{p.low:.6g} .. {p.high:.6g}" if p.determined else "-",
+                     "" if p.determined else "NOT DETERMINED by this log (interval wider than the value): more excitation"])
+    print(_table(rows, ["parameter", "value", "95 % interval", ""]))
+    print(f"\ndelay: {result.delay_ticks} ticks ({result.delay:.6g} s); output-error cost per candidate (ticks: cost):")
+    print("  " + ", ".join(f"{k}: {c:.4g}" + (" <- least" if k == result.delay_ticks else "") for k, c in result.costs.items()))
+    print(f"\nvalidation ({'on ' + _shown(args.validate) if args.validate else 'on the last quarter of the log, not used in the fit'}): "
+          + "; ".join(f"{n} {o['fit_percent']:.2f} % fit, max error {o['max_error']:.3g} {unit}" for n, o in result.outputs.items()))
+    if args.json:
+        write_atomic(Path(args.json), json.dumps(json_safe(result.to_json()), indent=2) + "\n")
+        print(f"fit: {_shown(args.json)}")
+    if args.plot:
+        fit_mod.figure(result, Path(args.plot))
+        print(f"figure: {_shown(args.plot)}")
+    if rrd:
+        fit_mod.record(result, rrd)
+        print(f"recording: {_shown(rrd)}")
+    if args.write:
+        data = fit_mod.scenario_dict(result, log, Path(args.write).stem, args.log)
+        from_dict(data, source=str(args.write), default_name=data["name"])  # what is written must load
+        write_atomic(Path(args.write), tomli_w.dumps(data))
+        print(f"fitted scenario: {_shown(args.write)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="ffbench", description="A MuJoCo physics testbench for feedforward motion control.")
     parser.add_argument("--version", action="version", version=f"ffbench {__version__}")
@@ -1179,6 +1237,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="PATH.png", help="write the vibration of every kind against the mode's frequency")
     p.add_argument("--write", metavar="PATH.toml", help="write the scenario with the recommended shaper")
     p.set_defaults(func=cmd_shaper)
+
+    p = sub.add_parser("fit", help="fit a plant to a machine's log (force and encoders): parameters with 95 % intervals, the delay, validation % fit")
+    p.add_argument("log", metavar="LOG.csv", help="columns t, force, position, optionally position_b and setpoint; '# key = value' lines (rate, units, kp, kv)")
+    p.add_argument("--plant", default="sliding_mass", help="sliding_mass (default), two_mass or two_inertia")
+    p.add_argument("--validate", metavar="LOG2.csv", help="validate on this log (default: the last quarter of LOG, left out of the fit)")
+    p.add_argument("--max-delay", type=int, default=10, help="delay candidates 0 .. this many ticks (default 10)")
+    p.add_argument("--window", type=float, default=0.2, help="shooting window [s] (default 0.2)")
+    p.add_argument("--json", metavar="PATH", help="write parameters {name: {value, low, high, determined}}, delay {value, ticks, cost}, fit_percent, max_error")
+    p.add_argument("--write", metavar="PATH.toml", help="write a scenario on the fitted plant whose [sweep] varies each parameter over its interval")
+    p.add_argument("--plot", metavar="PATH.png", help="write a figure: measured and simulated positions, residuals")
+    p.add_argument("--rrd", metavar="PATH", help="the recording of the validation (default runs/<log>-fit.rrd)")
+    p.add_argument("--no-rrd", action="store_true", help="do not record")
+    p.set_defaults(func=cmd_fit)
 
     p = sub.add_parser("list", help="list the shipped scenarios with their descriptions")
     p.add_argument("--dir", help="another directory of scenarios")

@@ -34,7 +34,7 @@ PLANTS = {
 #: The window of one shooting segment [s] and the least log the fit takes (windows for the fit and for validation).
 WINDOW = 0.2
 MIN_WINDOWS = 8
-MAX_WINDOWS = 30
+MAX_WINDOWS = 24
 #: Share of a log kept for validation when no second log is given.
 VALIDATION_SHARE = 0.25
 
@@ -480,7 +480,7 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
     # neighbours on a subset of the windows, and its cost decides; the final fit uses every window (at most MAX_WINDOWS).
     ranked = {d: _guess(sim, log, k0, n_fit, d) for d in candidates}
     first = min(candidates, key=lambda d: ranked[d][1])
-    coarse = starts[np.linspace(0, len(starts) - 1, min(len(starts), 10)).round().astype(int)]
+    coarse = starts[np.linspace(0, len(starts) - 1, min(len(starts), 8)).round().astype(int)]
     costs: dict[int, float] = {}
     thetas: dict[int, np.ndarray] = {}
     todo = [first - 1, first, first + 1]
@@ -489,7 +489,7 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
         if d not in candidates or d in costs:
             continue
         prob = _Problem(sim, log, coarse, w, d)
-        res = _solve(prob, ranked[d][0], max_nfev=25)
+        res = _solve(prob, ranked[d][0], max_nfev=15)
         costs[d], thetas[d] = float(res.cost), res.x[: prob.np]
         if progress:
             progress(f"delay {d} ticks: cost {res.cost:.6g}")
@@ -500,7 +500,7 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
     theta = thetas[d]
     use = starts if len(starts) <= MAX_WINDOWS else starts[np.linspace(0, len(starts) - 1, MAX_WINDOWS).round().astype(int)]
     prob = _Problem(sim, log, use, w, d)
-    res = _solve(prob, theta, max_nfev=40)
+    res = _solve(prob, theta, max_nfev=30)
     theta = res.x[: prob.np]
     half, sigma, rms = _intervals(res, prob)
     params = {}
@@ -519,3 +519,94 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
     out.validation = (vlog.t[k:], meas, simulated, tuple(names))
     out.seconds = time.perf_counter() - start
     return out
+
+
+# -- outputs: the fitted scenario, the figure, the recording -----------------------------
+
+
+def scenario_dict(result: Fit, log: Log, name: str, source: str) -> dict:
+    """A scenario on the fitted plant, ready to run: the log's rate and delay, feedforward from the fitted
+    parameters (looking ahead by the delay), a move as large and fast as the log's, and a [sweep] that
+    varies each parameter uniformly over its 95 % interval (determined parameters only)."""
+    v = result.values
+    rate = result.rate
+    mass = v.get("mass", v.get("mass_a", 0.0) + v.get("mass_b", 0.0)) or v.get("inertia_a", 0.0) + v.get("inertia_b", 0.0)
+    def key(k: str) -> float | None:
+        try:
+            return float(log.keys[k]) if k in log.keys else None
+        except ValueError:
+            raise InputError(log.path, k, f"not a number: {log.keys[k]!r}") from None
+    wn = 2 * math.pi * min(rate / 50, 20.0)
+    kp, kv = key("kp") or mass * wn**2, key("kv") or 2 * 0.7 * mass * wn
+    k = np.arange(10, log.n - 10)
+    vel = np.abs(_slope(log.position, k, rate))
+    distance = float(np.ptp(log.position))
+    vmax = float(max(np.percentile(vel, 95), 1e-6))
+    amax = float(max(4 * vmax, 1e-6) * 2)
+    duration = round(0.2 + 2 * (distance / vmax + vmax / amax) + 1.0, 3)
+    half = {kk: (p.high - p.value) for kk, p in result.parameters.items() if p.determined and p.high > p.value}
+    undetermined = [kk for kk, p in result.parameters.items() if not p.determined]
+    model = PLANTS[result.kind][1]
+    return {
+        "name": name,
+        "description": (f"Fitted by ffbench fit to {Path(log.path).name} ({result.kind}, delay {result.delay_ticks} ticks): validation fit "
+                        f"{result.fit_percent:.1f} %, max error {result.max_error:.3g}." + (f" Not determined by the log: {', '.join(undetermined)}." if undetermined else "")),
+        "duration": duration,
+        "plant": {"model": model, **{kk: float(x) for kk, x in v.items()}},
+        "trajectory": {"kind": "point_to_point", "order": 3, "distance": distance, "max_velocity": vmax, "max_acceleration": amax,
+                       "max_jerk": amax * 20, "start": 0.2, "back_and_forth": True, "pause": 0.3},
+        "controller": {"rate": rate, "kp": float(kp), "kv": float(kv), "delay": result.delay},
+        "feedforward": {"mode": "gains", "kfa": float(mass), "kfv": float(v.get("viscous", 0.0)), "kfc": float(v.get("coulomb", 0.0)),
+                        "lookahead": result.delay},
+        **({"sweep": {"samples": 20, "seed": 0, "vary": {f"plant.{kk}": float(h) for kk, h in half.items()}}} if half else {}),
+    }
+
+
+def figure(result: Fit, path: Path) -> None:
+    """Measured against simulated positions over the validation part, and the residuals."""
+    from . import plots  # noqa: F401  (the Agg backend)
+    import matplotlib.pyplot as plt
+
+    from .files import atomic_path
+
+    t, meas, sim, names = result.validation
+    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(9, 6))
+    for j, name in enumerate(names):
+        axes[0].plot(t, meas[:, j], label=f"{name} measured")
+        axes[0].plot(t, sim[:, j], "--", label=f"{name} simulated (fitted plant)")
+        axes[1].plot(t, meas[:, j] - sim[:, j], label=f"{name}: {result.outputs[name]['fit_percent']:.1f} % fit")
+    axes[0].set_ylabel("position")
+    axes[1].set_ylabel("measured - simulated")
+    axes[1].set_xlabel("t [s]")
+    for a in axes:
+        a.legend(loc="best", fontsize=8)
+        a.grid(True, alpha=0.3)
+    axes[0].set_title(f"validation of the fitted {result.kind}: {result.fit_percent:.1f} % fit, delay {result.delay_ticks} ticks")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+
+
+def record(result: Fit, path: Path) -> None:
+    """A rerun recording of the validation: measured and simulated positions and their difference."""
+    import uuid
+
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    from .files import atomic_path
+
+    t, meas, sim, names = result.validation
+    bp = rrb.Blueprint(rrb.Vertical(rrb.TimeSeriesView(name="position: measured and simulated", origin="/fit/position"),
+                                    rrb.TimeSeriesView(name="measured - simulated", origin="/fit/residual")), collapse_panels=True)
+    with atomic_path(path) as tmp:
+        rec = rr.RecordingStream("ffbench", recording_id=str(uuid.uuid4()))
+        rec.set_sinks(rr.FileSink(str(tmp)), default_blueprint=bp)
+        times = rr.TimeColumn("sim_time", duration=np.asarray(t, dtype=float) - float(t[0]))
+        for j, name in enumerate(names):
+            for what, values in (("measured", meas[:, j]), ("simulated", sim[:, j])):
+                rec.send_columns(f"fit/position/{name}_{what}", indexes=[times], columns=rr.Scalars.columns(scalars=values))
+            rec.send_columns(f"fit/residual/{name}", indexes=[times], columns=rr.Scalars.columns(scalars=meas[:, j] - sim[:, j]))
+        rec.flush()
+        rec.disconnect()

@@ -1,0 +1,125 @@
+"""ffbench fit on logs from an independent simulator (tests/fitlogs.py: exact stick-slip stage, exact ZOH two-mass).
+
+The truth is the simulator's parameters; the bounds are the issue's (#20): stage mass, viscous, Coulomb within
+1 %, two-mass masses and stiffness within 1 %, viscous within 5 %, coupling damping within 20 %, the delay
+exact, each fit within 120 s.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import tomllib
+
+import numpy as np
+import pytest
+
+import fitlogs
+from ffbench import fit as fit_mod
+from ffbench.cli import main
+
+STAGE = {"mass": 2.0, "viscous": 5.0, "coulomb": 3.0}
+STAGE_DELAY = 3
+
+
+@pytest.fixture(scope="module")
+def stage(tmp_path_factory):
+    """The stage log fitted once through the CLI, with --json and --write."""
+    d = tmp_path_factory.mktemp("stage")
+    cols = fitlogs.stage_log(m=STAGE["mass"], b=STAGE["viscous"], fc=STAGE["coulomb"], delay=STAGE_DELAY, duration=12.0)
+    log = fitlogs.write_log(d / "stage.csv", cols, {"rate": 1000, "units": "m"})
+    t0 = time.perf_counter()
+    code = main(["fit", str(log), "--json", str(d / "fit.json"), "--write", str(d / "fitted.toml"), "--plot", str(d / "fit.png"), "--rrd", str(d / "fit.rrd")])
+    seconds = time.perf_counter() - t0
+    assert code == 0
+    return d, log, json.loads((d / "fit.json").read_text()), seconds
+
+
+def test_stage_recovers_the_independent_truth(stage):
+    d, log, out, seconds = stage
+    for name, true in STAGE.items():
+        p = out["parameters"][name]
+        assert abs(p["value"] - true) <= 0.01 * true, f"{name}: fitted {p['value']:.6g}, true {true:g} (1 % bound)"
+        assert p["determined"], f"{name} reported not determined"
+        assert p["low"] <= true <= p["high"], f"{name}: the 95 % interval [{p['low']:.6g}, {p['high']:.6g}] misses the truth {true:g}"
+    assert out["delay"]["ticks"] == STAGE_DELAY, f"delay {out['delay']['ticks']} ticks, true {STAGE_DELAY}"
+    assert out["delay"]["value"] == pytest.approx(STAGE_DELAY / 1000, abs=1e-9)
+    costs = {int(k): v for k, v in out["delay"]["cost"].items()}
+    assert min(costs, key=costs.get) == STAGE_DELAY and len(costs) >= 3, f"cost per candidate: {costs}"
+    assert out["fit_percent"] > 95, f"validation fit {out['fit_percent']:.2f} %"
+    assert seconds < 120, f"the fit took {seconds:.0f} s"
+    assert (d / "fit.png").stat().st_size > 0 and (d / "fit.rrd").stat().st_size > 0
+
+
+def test_written_scenario_runs_and_replays_the_log(stage, capsys):
+    """The written scenario loads and runs; the log's forces replayed into its plant give a % fit above 95 (the whole log)."""
+    d, log, out, _ = stage
+    from ffbench import plant as plant_mod, runner
+
+    s = runner.load(d / "fitted.toml")
+    for name in STAGE:
+        assert getattr(s.plant, name) == pytest.approx(out["parameters"][name]["value"], rel=1e-12)
+    assert s.controller.delay == pytest.approx(STAGE_DELAY / 1000)
+    result = runner.run(s)
+    assert np.isfinite(result.metrics["max_abs_error"]), result.metrics
+    vary = tomllib.loads((d / "fitted.toml").read_text())["sweep"]["vary"]
+    assert set(vary) == {f"plant.{k}" for k in STAGE}
+    # the replay, on the written scenario's own plant values
+    values = {k: getattr(s.plant, k) for k in STAGE}
+    meas, sim = fit_mod.replay("sliding_mass", values, fit_mod.read_log(log), round(s.controller.delay * s.controller.rate))
+    pct = fit_mod.percent_fit(meas[:, 0], sim[:, 0])
+    assert pct > 95, f"replay of the whole log into the fitted plant: {pct:.2f} % fit"
+    assert main(["sweep", str(d / "fitted.toml"), "--samples", "2", "--workers", "1", "--no-progress"]) == 0
+
+
+def test_two_mass_recovers_the_independent_truth(tmp_path):
+    truth = {"mass_a": 1.0, "mass_b": 0.5, "stiffness": 400.0, "damping": 0.8, "viscous": 2.0}
+    cols = fitlogs.two_mass_log(ma=1.0, mb=0.5, k=400.0, c=0.8, b=2.0, delay=2, duration=12.0)
+    log = fit_mod.read_log(fitlogs.write_log(tmp_path / "two.csv", cols, {"rate": 1000}))
+    t0 = time.perf_counter()
+    r = fit_mod.fit(log, "two_mass")
+    seconds = time.perf_counter() - t0
+    bounds = {"mass_a": 0.01, "mass_b": 0.01, "stiffness": 0.01, "viscous": 0.05, "damping": 0.2}
+    for name, true in truth.items():
+        v = r.parameters[name].value
+        assert abs(v - true) <= bounds[name] * true, f"{name}: fitted {v:.6g}, true {true:g} ({bounds[name]:.0%} bound)"
+    assert r.delay_ticks == 2, f"delay {r.delay_ticks}, costs {r.costs}"
+    assert seconds < 120, f"the fit took {seconds:.0f} s"
+
+
+def _log(path, rows, header="t,force,position", keys=("# rate = 1000",)):
+    path.write_text("\n".join([*keys, header, *(",".join(str(v) for v in r) for r in rows)]) + "\n")
+    return path
+
+
+@pytest.mark.parametrize("case, needle", [
+    ("missing", "position: missing column"),
+    ("nan", "force: NaN"),
+    ("monotone", "t: not increasing"),
+    ("irregular", "t: irregular"),
+    ("short", "too short"),
+    ("still", "never changes"),
+    ("rate", "rate: 500 Hz"),
+])
+def test_bad_logs_one_line_exit_2(tmp_path, capsys, case, needle):
+    t = np.arange(2000) / 1000.0
+    rows = [[ti, np.sin(50 * ti), 1e-3 * np.sin(ti)] for ti in t]
+    header, keys = "t,force,position", ("# rate = 1000",)
+    if case == "missing":
+        header, rows = "t,force,pos", rows
+    elif case == "nan":
+        rows[5][1] = float("nan")
+    elif case == "monotone":
+        rows[7][0] = rows[6][0]
+    elif case == "irregular":
+        rows[9][0] += 0.0004
+    elif case == "short":
+        rows = rows[:300]
+    elif case == "still":
+        rows = [[r[0], r[1], 0.0] for r in rows]
+    elif case == "rate":
+        keys = ("# rate = 500",)
+    path = _log(tmp_path / f"{case}.csv", rows, header, keys)
+    assert main(["fit", str(path), "--no-rrd"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(path) in err and needle in err, err
