@@ -354,18 +354,30 @@ def _refine_states(problem: _Problem, theta: np.ndarray, passes: int = 3) -> Non
                 break
 
 
-def _solve(problem: _Problem, theta0: np.ndarray, max_nfev: int = 40):
+def _solve(problem: _Problem, theta0: np.ndarray, max_nfev: int = 40, robust: bool = False):
+    """Least squares over theta and the window states (trust region, sparse finite-difference Jacobian).
+
+    robust: a soft-L1 loss whose scale is three robust standard deviations of the residuals at the start:
+    a few ticks the plant cannot follow (MuJoCo's soft friction right at a velocity reversal, about 30 um
+    on a stick-slip stage) weigh as outliers instead of bending every parameter towards them.
+    """
     from scipy.optimize import least_squares
 
     _refine_states(problem, theta0)
+    extra = {}
+    if robust:
+        r = problem.residuals(np.r_[theta0, problem.s0.ravel()])
+        extra = {"loss": "soft_l1", "f_scale": max(3 * 1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-15)}
     npos = problem.ns // 2
     sscale = np.tile(np.r_[np.full(npos, 1e-6), np.full(npos, 1e-4)], problem.nwin)
     z0 = np.r_[theta0, problem.s0.ravel()]
     # masses and stiffness > 0, friction and damping >= 0; the window states free
     lo = np.r_[[0.0 if k in ("coulomb", "damping", "viscous") else 1e-12 for k in problem.sim.keys], np.full(z0.size - len(theta0), -np.inf)]
     z0[: len(theta0)] = np.maximum(z0[: len(theta0)], lo[: len(theta0)] + 1e-12)
-    return least_squares(problem.residuals, z0, jac_sparsity=problem.sparsity(), bounds=(lo, np.inf), x_scale=np.r_[np.abs(theta0) + 1e-9, sscale],
-                         method="trf", tr_solver="lsmr", max_nfev=max_nfev, xtol=1e-8, ftol=1e-10, gtol=1e-10)
+    res = least_squares(problem.residuals, z0, jac_sparsity=problem.sparsity(), bounds=(lo, np.inf), x_scale=np.r_[np.abs(theta0) + 1e-9, sscale],
+                        method="trf", tr_solver="lsmr", max_nfev=max_nfev, xtol=1e-8, ftol=1e-10, gtol=1e-10, **extra)
+    res.f_scale = extra.get("f_scale")
+    return res
 
 
 def _guess(sim: Simulator, log: Log, k0: int, k1: int, delay: int) -> tuple[np.ndarray, float]:
@@ -401,31 +413,58 @@ def _guess(sim: Simulator, log: Log, k0: int, k1: int, delay: int) -> tuple[np.n
     return np.array([ma, mb, stiff, max(damp, 1e-3 * math.sqrt(stiff * mb)), max(b, 1e-3 * mass), max(fc, 1e-3 * mass)]), rms
 
 
-def _intervals(res, problem: _Problem) -> tuple[np.ndarray, np.ndarray, float]:
-    """Half-widths of the 95 % intervals (Gauss-Newton covariance, nuisances included), whether each is determined, and the rms."""
+def _jacobian(problem: _Problem, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The residuals and their Jacobian at z by forward differences: one rollout per parameter, one per state component (all windows at once)."""
+    r0 = problem.residuals(z)
+    J = np.zeros((r0.size, z.size))
+    for j in range(problem.np):
+        h = 1e-6 * max(abs(z[j]), 1e-3)
+        zz = z.copy()
+        zz[j] += h
+        J[:, j] = (problem.residuals(zz) - r0) / h
+    rows = problem.w * problem.meas.shape[2]
+    for c in range(problem.ns):
+        h = 1e-7 if c < problem.ns // 2 else 1e-5
+        zz = z.copy()
+        cols = problem.np + np.arange(problem.nwin) * problem.ns + c
+        zz[cols] += h
+        d = (problem.residuals(zz) - r0) / h
+        for i, col in enumerate(cols):
+            J[i * rows : (i + 1) * rows, col] = d[i * rows : (i + 1) * rows]
+    return r0, J
+
+
+def _intervals(res, problem: _Problem, f_scale: float | None) -> tuple[np.ndarray, float]:
+    """Half-widths of the 95 % intervals of theta, and the residuals' rms.
+
+    The covariance is the cluster-robust sandwich H^-1 (sum over windows of g g^T) H^-1 (each window a cluster,
+    g its score, H the Gauss-Newton Hessian, the window states included as nuisance parameters, the robust
+    loss's weights applied): residuals within a window are correlated where the plant cannot follow the log
+    exactly, which the plain Gauss-Newton covariance s^2 (J^T J)^-1 would take for independent noise. Student's
+    t with (windows - 1) degrees of freedom. An infinite half-width: the log does not determine that parameter.
+    """
     from scipy.stats import t as student
 
-    J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
-    n, p = J.shape
-    dof = max(n - p, 1)
-    s2 = 2 * res.cost / dof
-    # scale columns for conditioning
+    r, J = _jacobian(problem, res.x)
+    w = np.ones_like(r) if f_scale is None else 1.0 / np.sqrt(1.0 + (r / f_scale) ** 2)  # soft-L1's rho'
     norms = np.linalg.norm(J, axis=0)
     ok = norms > 0
     Js = J[:, ok] / norms[ok]
-    U, S, Vt = np.linalg.svd(Js, full_matrices=False)
-    tiny = S < S[0] * 1e-10
-    Sinv = np.where(tiny, 0.0, 1.0 / np.where(tiny, 1.0, S))
-    cov_s = (Vt.T * Sinv**2) @ Vt
-    var = np.full(p, np.inf)
-    var[ok] = np.diag(cov_s) / norms[ok] ** 2
-    # a direction of the theta block in the null space: undetermined
-    null = Vt[tiny][:, : int(ok[: problem.np].sum())] if tiny.any() else np.zeros((0, problem.np))
-    var_theta = var[: problem.np] * s2
-    if null.size:
-        var_theta[np.any(np.abs(null) > 1e-3, axis=0)] = np.inf
-    half = student.ppf(0.975, dof) * np.sqrt(var_theta)
-    return half, math.sqrt(s2), math.sqrt(2 * res.cost / n)
+    H = Js.T @ (Js * w[:, None])
+    U, S, Vt = np.linalg.svd(H)
+    tiny = S < S[0] * 1e-12
+    Hinv = (Vt.T * np.where(tiny, 0.0, 1.0 / np.where(tiny, 1.0, S))) @ Vt
+    rows = problem.w * problem.meas.shape[2]
+    G = problem.nwin
+    scores = np.stack([Js[i * rows : (i + 1) * rows].T @ (w * r)[i * rows : (i + 1) * rows] for i in range(G)])
+    cov = Hinv @ (scores.T @ scores) @ Hinv * G / max(G - 1, 1)
+    var = np.full(J.shape[1], np.inf)
+    var[ok] = np.diag(cov) / norms[ok] ** 2
+    var_theta = var[: problem.np]
+    if tiny.any():  # a direction of theta in H's null space: not determined
+        null = Vt[tiny][:, : int(ok[: problem.np].sum())]
+        var_theta[np.flatnonzero(ok[: problem.np])[np.any(np.abs(null) > 1e-3, axis=0)]] = np.inf
+    return student.ppf(0.975, max(G - 1, 1)) * np.sqrt(var_theta), float(np.sqrt(np.mean(r**2)))
 
 
 def replay(kind: str, values: dict[str, float], log: Log, delay: int, measured_b: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -500,9 +539,9 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
     theta = thetas[d]
     use = starts if len(starts) <= MAX_WINDOWS else starts[np.linspace(0, len(starts) - 1, MAX_WINDOWS).round().astype(int)]
     prob = _Problem(sim, log, use, w, d)
-    res = _solve(prob, theta, max_nfev=30)
+    res = _solve(prob, theta, max_nfev=30, robust=True)
     theta = res.x[: prob.np]
-    half, sigma, rms = _intervals(res, prob)
+    half, rms = _intervals(res, prob, res.f_scale)
     params = {}
     for k, v, h in zip(sim.keys, theta, half):
         determined = bool(np.isfinite(h) and h < abs(v))
