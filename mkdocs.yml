@@ -22,6 +22,7 @@ nav:
   - Your own code: your-code.md
   - Frequency domain: frequency.md
   - Learning and tuning: tuning.md
+  - Your machine (fit): fit.md
   - Sweeps and error budgets: sweeps.md
   - Results: outputs.md
   - Command line: cli.md

@@ -1130,6 +1130,25 @@ def cmd_fit(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from . import experiment
+
+    (path,) = _scenario_files([args.scenario])
+    s = runner.load(path, args.set)
+    if not args.duration > 0:
+        raise InputError("--duration", str(args.duration), "must be > 0 s")
+    if args.amplitude is not None and not args.amplitude > 0:
+        raise InputError("--amplitude", str(args.amplitude), "must be > 0")
+    _not_the_input("--out", args.out, path)
+    _check_outputs(args, {"--out": [Path(args.out)]})
+    t, sp, u, keys = experiment.plan(s, args.duration, args.amplitude, args.seed)
+    write_atomic(Path(args.out), experiment.csv_text(t, sp, u, keys))
+    print(f"identification experiment for {s.name}: {args.duration:g} s at {s.controller.rate:g} Hz, a move back and forth "
+          f"({keys['move_period']} period) plus a multisine of {keys['excitation_rms']} rms over {keys['band']}: {_shown(args.out)}")
+    print("play the setpoint, add the excitation to the controller's force, and log t, force, position (and position_b); then ffbench fit LOG.csv")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="ffbench", description="A MuJoCo physics testbench for feedforward motion control.")
     parser.add_argument("--version", action="version", version=f"ffbench {__version__}")
@@ -1250,6 +1269,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rrd", metavar="PATH", help="the recording of the validation (default runs/<log>-fit.rrd)")
     p.add_argument("--no-rrd", action="store_true", help="do not record")
     p.set_defaults(func=cmd_fit)
+
+    p = sub.add_parser("experiment", help="write the identification experiment for ffbench fit: a move plus a multisine on the force, as a CSV to play")
+    p.add_argument("scenario", metavar="SCENARIO")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
+    p.add_argument("--out", required=True, metavar="PLAN.csv", help="the plan: columns t, setpoint, excitation")
+    p.add_argument("--duration", type=float, default=20.0, help="length of the experiment [s] (default 20)")
+    p.add_argument("--amplitude", type=float, help="rms of the excitation force [N or N m] (default: twice the Coulomb level or mass times the move's acceleration)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the multisine's phases")
+    p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("list", help="list the shipped scenarios with their descriptions")
     p.add_argument("--dir", help="another directory of scenarios")

@@ -519,7 +519,7 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
     # neighbours on a subset of the windows, and its cost decides; the final fit uses every window (at most MAX_WINDOWS).
     ranked = {d: _guess(sim, log, k0, n_fit, d) for d in candidates}
     first = min(candidates, key=lambda d: ranked[d][1])
-    coarse = starts[np.linspace(0, len(starts) - 1, min(len(starts), 8)).round().astype(int)]
+    coarse = starts[np.linspace(0, len(starts) - 1, min(len(starts), 6)).round().astype(int)]
     costs: dict[int, float] = {}
     thetas: dict[int, np.ndarray] = {}
     todo = [first - 1, first, first + 1]
@@ -528,7 +528,7 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
         if d not in candidates or d in costs:
             continue
         prob = _Problem(sim, log, coarse, w, d)
-        res = _solve(prob, ranked[d][0], max_nfev=15)
+        res = _solve(prob, ranked[d][0], max_nfev=10)
         costs[d], thetas[d] = float(res.cost), res.x[: prob.np]
         if progress:
             progress(f"delay {d} ticks: cost {res.cost:.6g}")
@@ -537,7 +537,8 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
             todo += [d - 1, d + 1]
     d = min(costs, key=costs.get)
     theta = thetas[d]
-    use = starts if len(starts) <= MAX_WINDOWS else starts[np.linspace(0, len(starts) - 1, MAX_WINDOWS).round().astype(int)]
+    most = MAX_WINDOWS * 2 // (4 if two else 2)  # a two-body window carries twice the states and both encoders
+    use = starts if len(starts) <= most else starts[np.linspace(0, len(starts) - 1, most).round().astype(int)]
     prob = _Problem(sim, log, use, w, d)
     res = _solve(prob, theta, max_nfev=30, robust=True)
     theta = res.x[: prob.np]
