@@ -1081,8 +1081,13 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from . import fit as fit_mod
     from .scenario import from_dict
 
-    if args.plant not in fit_mod.PLANTS:
-        raise InputError("--plant", args.plant, f"not a plant ffbench fits yet: one of {', '.join(fit_mod.PLANTS)}")
+    mjcf = args.plant not in fit_mod.PLANTS
+    if mjcf and not args.plant.endswith(".xml"):
+        raise InputError("--plant", args.plant, f"not a plant ffbench fits: one of {', '.join(fit_mod.PLANTS)}, or an MJCF file (.xml) with --param")
+    if args.param and not mjcf:
+        raise InputError("--param", args.param[0], f"is for an MJCF plant; {args.plant} fits its own parameters ({', '.join(fit_mod.PLANTS[args.plant][2])})")
+    if mjcf and args.write:
+        raise InputError("--write", _shown(args.write), "writes a scenario on a lumped plant; for an MJCF put the fitted values (--json) into the model")
     if args.write and Path(args.write).suffix != ".toml":
         raise InputError("--write", _shown(args.write), "the fitted scenario is TOML: give a path ending in .toml")
     if args.plot:
@@ -1100,8 +1105,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     outputs = {"--write": [Path(args.write)] if args.write else [], "--json": [Path(args.json)] if args.json else [],
                "--plot": [Path(args.plot)] if args.plot else [], "--rrd": [rrd] if rrd else []}
     _check_outputs(args, outputs)
-    result = fit_mod.fit(log, args.plant, validate=validate, max_delay=args.max_delay, window=args.window)
-    unit = "rad" if args.plant == "two_inertia" else "m"
+    result = fit_mod.fit(log, args.plant, validate=validate, max_delay=args.max_delay, window=args.window, params=args.param)
+    unit = result.unit
     print(f"== fit of {args.plant} to {_shown(args.log)}: {log.n} ticks at {log.rate:g} Hz, {result.windows} windows of {args.window:g} s, "
           f"rms residual {result.rms:.3g} {unit}, {result.seconds:.1f} s")
     rows = []
@@ -1259,7 +1264,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("fit", help="fit a plant to a machine's log (force and encoders): parameters with 95 % intervals, the delay, validation % fit")
     p.add_argument("log", metavar="LOG.csv", help="columns t, force, position, optionally position_b and setpoint; '# key = value' lines (rate, units, kp, kv)")
-    p.add_argument("--plant", default="sliding_mass", help="sliding_mass (default), two_mass or two_inertia")
+    p.add_argument("--plant", default="sliding_mass", help="sliding_mass (default), two_mass, two_inertia, or an MJCF file of one actuated joint (with --param)")
+    p.add_argument("--param", action="append", default=[], metavar="ELEMENT.ATTRIBUTE", help="an MJCF's parameter to fit: BODY.mass, JOINT.damping, JOINT.frictionloss, JOINT.armature; repeatable")
     p.add_argument("--validate", metavar="LOG2.csv", help="validate on this log (default: the last quarter of LOG, left out of the fit)")
     p.add_argument("--max-delay", type=int, default=10, help="delay candidates 0 .. this many ticks (default 10)")
     p.add_argument("--window", type=float, default=0.2, help="shooting window [s] (default 0.2)")

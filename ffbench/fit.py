@@ -10,7 +10,7 @@ residuals at the optimum (Gauss-Newton covariance, the window states included as
 a parameter whose 95 % interval is wider than its value is not determined by the log.
 
 Validation replays the last part of the log (or a second log) open loop: the same forces, the same delay,
-from the measured state at its start; the % fit is MATLAB's `compare`, 100 (1 - ||y - y_sim|| / ||y - mean y||).
+from its initial state fitted to the first window (as MATLAB's compare estimates it); the % fit is MATLAB's `compare`, 100 (1 - ||y - y_sim|| / ||y - mean y||).
 """
 
 from __future__ import annotations
@@ -176,6 +176,7 @@ class Simulator:
         self.keys = PLANTS[kind][2]
         self.two = kind != "sliding_mass"
 
+
     def model(self, theta: np.ndarray):
         from . import plant as plant_mod
 
@@ -207,6 +208,69 @@ class Simulator:
         qpos = out[:, steps - 1 :: steps, 1 : 1 + nq]  # FULLPHYSICS: time, qpos, qvel, ...
         cols = [p.qpos_a] + ([p.qpos_b] if self.two and self.measured_b else [])
         return qpos[:, :, cols]
+
+
+#: What --param may name in an MJCF: element.attribute -> the MjSpec element list and how to read and set it.
+MJCF_ATTRIBUTES = {
+    "mass": ("bodies", lambda e: e.mass, lambda e, v: (setattr(e, "explicitinertial", True), setattr(e, "mass", v))),
+    "damping": ("joints", lambda e: e.damping[0], lambda e, v: e.damping.__setitem__(0, v)),
+    "frictionloss": ("joints", lambda e: e.frictionloss, lambda e, v: setattr(e, "frictionloss", v)),
+    "armature": ("joints", lambda e: e.armature, lambda e, v: setattr(e, "armature", v)),
+}
+
+
+class MjcfSimulator(Simulator):
+    """Windows of a user's MJCF with one actuated joint (a plain motor); the parameters are `--param` names, element.attribute."""
+
+    def __init__(self, path: str, params: Sequence[str], rate: float):
+        import mujoco
+
+        from .plant import check_motor
+
+        self.kind, self.rate, self.measured_b, self.two = "mjcf", rate, False, False
+        self.path, self.keys = Path(path), tuple(params)
+        if not self.keys:
+            raise InputError("--param", "", "an MJCF plant needs the parameters to fit: --param BODY.mass, --param JOINT.damping, JOINT.frictionloss, JOINT.armature")
+        try:
+            spec = mujoco.MjSpec.from_file(str(self.path))
+            model = spec.compile()
+        except Exception as exc:
+            raise InputError(str(path), "--plant", f"cannot load the MJCF: {str(exc).strip().splitlines()[0]}") from None
+        if model.nu != 1 or model.nq != 1 or model.nv != 1:
+            raise InputError(str(path), "--plant", f"{model.nu} actuators and {model.nv} degrees of freedom: ffbench fit takes an MJCF of one actuated joint (its log: force, position)")
+        check_motor(model, 0, self.path, str(path))
+        self.joint = model.joint(int(model.actuator_trnid[0, 0])).name
+        self.start = []
+        for name in self.keys:
+            element, _, attr = name.rpartition(".")
+            if attr not in MJCF_ATTRIBUTES or not element:
+                raise InputError("--param", name, f"expected ELEMENT.ATTRIBUTE with ATTRIBUTE one of {', '.join(MJCF_ATTRIBUTES)}")
+            group, get, _ = MJCF_ATTRIBUTES[attr]
+            found = next((e for e in getattr(spec, group) if e.name == element), None)
+            if found is None:
+                raise InputError("--param", name, f"{self.path.name} has no {group[:-1]} named {element!r}")
+            self.start.append(float(get(found)))
+
+    def model(self, theta: np.ndarray):
+        import mujoco
+
+        from .plant import Plant, Channel
+
+        spec = mujoco.MjSpec.from_file(str(self.path))
+        for name, v in zip(self.keys, theta):
+            element, _, attr = name.rpartition(".")
+            group, _, put = MJCF_ATTRIBUTES[attr]
+            put(next(e for e in getattr(spec, group) if e.name == element), float(v))
+        steps = max(1, math.ceil(1.0 / (self.rate * 1e-3) - 1e-9))
+        spec.option.timestep = 1.0 / (self.rate * steps)
+        spec.option.integrator = mujoco.mjtIntegrator.mjINT_RK4
+        spec.option.noslip_iterations = 3
+        spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
+        m = spec.compile()
+        stiff_friction(m)
+        j = m.joint(self.joint)
+        ch = Channel(self.joint, "rad" if j.type[0] == mujoco.mjtJoint.mjJNT_HINGE else "m", 0, int(j.qposadr[0]), int(j.dofadr[0]), int(j.qposadr[0]), int(j.dofadr[0]))
+        return Plant(model=m, kind="mjcf", params=None, channels=(ch,), home=np.array(m.qpos0))
 
 
 def _slope(y: np.ndarray, k: np.ndarray, rate: float, half: int = 10) -> np.ndarray:
@@ -255,6 +319,7 @@ class Fit:
     seconds: float = 0.0
     windows: int = 0
     regression: dict[int, float] = field(default_factory=dict)
+    unit: str = "m"
 
     @property
     def delay(self) -> float:
@@ -467,16 +532,21 @@ def _intervals(res, problem: _Problem, f_scale: float | None) -> tuple[np.ndarra
     return student.ppf(0.975, max(G - 1, 1)) * np.sqrt(var_theta), float(np.sqrt(np.mean(r**2)))
 
 
-def replay(kind: str, values: dict[str, float], log: Log, delay: int, measured_b: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """Replay a log's forces into ffbench's plant open loop from its measured state at the first tick the delay allows.
+def replay(kind: str, values: dict[str, float], log: Log, delay: int, measured_b: bool = True, sim: Simulator | None = None,
+           window: float = WINDOW) -> tuple[np.ndarray, np.ndarray]:
+    """Replay a log's forces into ffbench's plant open loop, from its state at the first tick the delay allows.
 
+    That initial state is estimated as MATLAB's compare does ("InitialCondition", "estimate"): fitted to the
+    first `window` seconds with the parameters held; the rest of the log is pure simulation.
     Returns the measured (n, ny) and simulated (n, ny) positions over ticks k0.. (k0 = delay + the slope's half window).
     """
-    sim = Simulator(kind, log.rate, measured_b and log.position_b is not None)
+    sim = sim or Simulator(kind, log.rate, measured_b and log.position_b is not None)
     k0 = max(delay, 10)
-    starts = np.array([k0])
-    prob = _Problem(sim, log, starts, log.n - k0, delay)
     theta = np.array([values[k] for k in sim.keys])
+    head = _Problem(sim, log, np.array([k0]), min(int(round(window * log.rate)), log.n - k0), delay)
+    _refine_states(head, theta)
+    prob = _Problem(sim, log, np.array([k0]), log.n - k0, delay)
+    prob.s0 = head.s0
     sim_y = sim.run(theta, prob.s0, prob.forces)[0]
     meas = prob.meas[0]
     simulated = np.vstack([prob.s0[:, : meas.shape[1]] if sim.two else prob.s0[:, :1], sim_y])
@@ -489,24 +559,30 @@ def percent_fit(y: np.ndarray, y_sim: np.ndarray) -> float:
 
 
 def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_delay: int = 10, window: float = WINDOW,
-        delays: Sequence[int] | None = None, progress: Callable[[str], None] | None = None) -> Fit:
+        delays: Sequence[int] | None = None, progress: Callable[[str], None] | None = None, params: Sequence[str] = ()) -> Fit:
     """Fit the lumped plant `plant` to `log`; validate on `validate` or the log's last quarter.
 
     Args:
         log: the machine's log (`read_log`).
-        plant: "sliding_mass", "two_mass" or "two_inertia".
+        plant: "sliding_mass", "two_mass" or "two_inertia", or an MJCF file with one actuated joint (then `params`).
+        params: for an MJCF, the parameters to fit, ELEMENT.ATTRIBUTE (a body's mass, a joint's damping, frictionloss, armature).
         validate: a second log for validation (None: the last `VALIDATION_SHARE` of `log`, not used in the fit).
         max_delay: the delay candidates are 0 .. max_delay ticks (or `delays`).
         window: the shooting window [s].
     """
     start = time.perf_counter()
-    if plant not in PLANTS:
-        raise InputError("--plant", plant, f"not a plant ffbench fits: one of {', '.join(PLANTS)} (or an MJCF path with --param)")
     rate = log.rate
+    if plant not in PLANTS:
+        if not plant.endswith(".xml"):
+            raise InputError("--plant", plant, f"not a plant ffbench fits: one of {', '.join(PLANTS)}, or an MJCF file (.xml) with --param")
+        if not Path(plant).is_file():
+            raise InputError("--plant", plant, "no such MJCF file")
+        sim = MjcfSimulator(plant, params, rate)
     w = max(int(round(window * rate)), 20)
-    two = plant != "sliding_mass"
+    two = plant in PLANTS and plant != "sliding_mass"
     measured_b = two and log.position_b is not None
-    sim = Simulator(plant, rate, measured_b)
+    if plant in PLANTS:
+        sim = Simulator(plant, rate, measured_b)
     n_fit = log.n if validate is not None else int(log.n * (1 - VALIDATION_SHARE))
     k0 = max(max_delay if delays is None else max(delays), 11)
     starts = _windows(log, k0, n_fit, w)
@@ -518,6 +594,8 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
     # The search: the regression ranks every candidate (cheap); the output-error fit runs at the best and its
     # neighbours on a subset of the windows, and its cost decides; the final fit uses every window (at most MAX_WINDOWS).
     ranked = {d: _guess(sim, log, k0, n_fit, d) for d in candidates}
+    if plant not in PLANTS:  # an MJCF: its own values are the start, the regression only ranks the delays
+        ranked = {d: (np.maximum(np.array(sim.start), 1e-3), r) for d, (_, r) in ranked.items()}
     first = min(candidates, key=lambda d: ranked[d][1])
     coarse = starts[np.linspace(0, len(starts) - 1, min(len(starts), 6)).round().astype(int)]
     costs: dict[int, float] = {}
@@ -547,9 +625,10 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
     for k, v, h in zip(sim.keys, theta, half):
         determined = bool(np.isfinite(h) and h < abs(v))
         params[k] = Parameter(float(v), float(v - h) if np.isfinite(h) else -math.inf, float(v + h) if np.isfinite(h) else math.inf, determined)
-    out = Fit(plant, params, d, rate, dict(sorted(costs.items())), rms, windows=len(use), regression={k: v[1] for k, v in ranked.items()})
+    out = Fit(plant, params, d, rate, dict(sorted(costs.items())), rms, windows=len(use), regression={k: v[1] for k, v in ranked.items()},
+              unit="rad" if sim.model(theta).rotary else "m")
     vlog = validate if validate is not None else log.part(n_fit - max(d, 10), log.n)
-    meas, simulated = replay(plant, out.values, vlog, d, measured_b)
+    meas, simulated = replay(plant, out.values, vlog, d, measured_b, sim)
     names = ["position"] + (["position_b"] if measured_b else [])
     for j, name in enumerate(names):
         out.outputs[name] = {"fit_percent": percent_fit(meas[:, j], simulated[:, j]), "max_error": float(np.max(np.abs(meas[:, j] - simulated[:, j])))}

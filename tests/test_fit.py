@@ -123,3 +123,46 @@ def test_bad_logs_one_line_exit_2(tmp_path, capsys, case, needle):
     assert main(["fit", str(path), "--no-rrd"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and str(path) in err and needle in err, err
+
+
+def test_experiment_plan_covers_the_band_and_both_directions(tmp_path, capsys):
+    """The plan's excitation has its power inside the band it states, up past the loop's bandwidth; the move goes both ways."""
+    out = tmp_path / "plan.csv"
+    assert main(["experiment", "flex-order4-model", "--out", str(out), "--duration", "8"]) == 0
+    text = out.read_text()
+    keys = dict(line[1:].split("=", 1) for line in text.splitlines() if line.startswith("#"))
+    keys = {k.strip(): v.strip() for k, v in keys.items()}
+    lo, hi = (float(x) for x in keys["band"].split(" Hz")[0].split(".."))
+    data = np.loadtxt(out, delimiter=",", comments="#", skiprows=6)
+    t, sp, u = data[:, 0], data[:, 1], data[:, 2]
+    assert np.allclose(np.diff(t), 1 / float(keys["rate"]))
+    assert np.sqrt(np.mean(u**2)) == pytest.approx(float(keys["excitation_rms"]), rel=1e-6)
+    spectrum = np.abs(np.fft.rfft(u[: 8000])) ** 2
+    f = np.fft.rfftfreq(8000, 1 / float(keys["rate"]))
+    inside = spectrum[(f >= lo - 1e-9) & (f <= hi + 1e-9)].sum() / spectrum.sum()
+    assert inside > 0.999, f"{inside:.4f} of the power inside {lo}..{hi} Hz"
+    # flex-order4-model: ma 1, mb 0.5, k 15, kp 200. Its resonance sqrt(k (ma + mb) / (ma mb)) / 2 pi and five
+    # times the loop's bandwidth sqrt(kp / (ma + mb)) / 2 pi lie inside the band.
+    resonance, loop = np.sqrt(15 * 1.5 / 0.5) / (2 * np.pi), np.sqrt(200 / 1.5) / (2 * np.pi)
+    assert lo <= resonance <= hi and hi >= 5 * loop, (lo, hi, resonance, loop)
+    v = np.diff(sp)
+    assert v.max() > 0 and v.min() < 0, "the move goes one way only"
+
+
+def test_mjcf_params_recover_the_stage(tmp_path, capsys):
+    """An MJCF with --param (body mass, joint damping and frictionloss via MjSpec) on the independent stage log."""
+    from ffbench.resources import MODELS_DIR
+
+    cols = fitlogs.stage_log(m=STAGE["mass"], b=STAGE["viscous"], fc=STAGE["coulomb"], delay=STAGE_DELAY, duration=8.0, seed=3)
+    log = fitlogs.write_log(tmp_path / "stage.csv", cols, {"rate": 1000})
+    xml = MODELS_DIR / "sliding_mass" / "sliding_mass.xml"
+    args = ["fit", str(log), "--plant", str(xml), "--param", "carriage.mass", "--param", "slide.damping", "--param", "slide.frictionloss",
+            "--max-delay", "6", "--json", str(tmp_path / "fit.json"), "--no-rrd"]
+    assert main(args) == 0
+    out = json.loads((tmp_path / "fit.json").read_text())
+    for name, true in (("carriage.mass", STAGE["mass"]), ("slide.damping", STAGE["viscous"]), ("slide.frictionloss", STAGE["coulomb"])):
+        v = out["parameters"][name]["value"]
+        assert abs(v - true) <= 0.01 * true, f"{name}: fitted {v:.6g}, true {true:g} (1 % bound)"
+    assert out["delay"]["ticks"] == STAGE_DELAY
+    assert main(["fit", str(log), "--plant", str(xml), "--param", "carriage.inertia", "--no-rrd"]) == 2
+    assert "carriage.inertia" in capsys.readouterr().err
