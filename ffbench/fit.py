@@ -594,8 +594,10 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
     # The search: the regression ranks every candidate (cheap); the output-error fit runs at the best and its
     # neighbours on a subset of the windows, and its cost decides; the final fit uses every window (at most MAX_WINDOWS).
     ranked = {d: _guess(sim, log, k0, n_fit, d) for d in candidates}
-    if plant not in PLANTS:  # an MJCF: its own values are the start, the regression only ranks the delays
-        ranked = {d: (np.maximum(np.array(sim.start), 1e-3), r) for d, (_, r) in ranked.items()}
+    if plant not in PLANTS:  # an MJCF of one joint: the rigid regression's mass, viscous and Coulomb start its mass, damping, frictionloss
+        role = {"mass": 0, "damping": 1, "frictionloss": 2}
+        ranked = {d: (np.array([g[role[k.rpartition(".")[2]]] if k.rpartition(".")[2] in role else max(v, 1e-3)
+                                for k, v in zip(sim.keys, sim.start)]), r) for d, (g, r) in ranked.items()}
     first = min(candidates, key=lambda d: ranked[d][1])
     coarse = starts[np.linspace(0, len(starts) - 1, min(len(starts), 6)).round().astype(int)]
     costs: dict[int, float] = {}

@@ -79,6 +79,8 @@ def test_two_mass_recovers_the_independent_truth(tmp_path):
     t0 = time.perf_counter()
     r = fit_mod.fit(log, "two_mass")
     seconds = time.perf_counter() - t0
+    print(f"two_mass: {r.values}, delay {r.delay_ticks}, costs {r.costs}, fit {r.outputs}, {seconds:.0f} s",
+          {k: (p.low, p.high) for k, p in r.parameters.items()})
     bounds = {"mass_a": 0.01, "mass_b": 0.01, "stiffness": 0.01, "viscous": 0.05, "damping": 0.2}
     for name, true in truth.items():
         v = r.parameters[name].value
