@@ -151,21 +151,9 @@ def plant_scenario(kind: str, values: dict[str, float], rate: float, delay_ticks
     from .scenario import from_dict
 
     model = PLANTS[kind][1]
-    raw = {"duration": duration, "plant": {"model": model, **{k: float(v) for k, v in values.items()}},
+    raw = {"duration": duration, "plant": {"model": model, **{k: float(v) for k, v in values.items()}}, "physics": {"friction": "stiff"},
            "controller": {"rate": rate, "delay": delay_ticks / rate, **sections.pop("controller", {})}, **sections}
     return from_dict(raw, source="<fit>", default_name="fit")
-
-
-def stiff_friction(model) -> None:
-    """Make MuJoCo's joint friction (frictionloss) Coulomb down to a few mm/s.
-
-    MuJoCo's friction is a soft constraint: with the default solref (0.02 s) and solimp (0.9, 0.95) a slide of
-    2 kg and 3 N friction feels less than the full level below about 15 mm/s (measured: 2 N at 10 mm/s, 1 N at
-    5 mm/s), a viscous slope that an exact stick-slip machine does not have. Two timesteps and 0.9999 give the
-    full level down to 5 mm/s; stiction still holds (no creep under a force below the level).
-    """
-    model.dof_solref[:] = [2 * model.opt.timestep, 1.0]
-    model.dof_solimp[:, :2] = 0.9999
 
 
 class Simulator:
@@ -180,9 +168,7 @@ class Simulator:
     def model(self, theta: np.ndarray):
         from . import plant as plant_mod
 
-        p = plant_mod.build(plant_scenario(self.kind, dict(zip(self.keys, theta)), self.rate))
-        stiff_friction(p.model)
-        return p
+        return plant_mod.build(plant_scenario(self.kind, dict(zip(self.keys, theta)), self.rate))
 
     def run(self, theta: np.ndarray, x0: np.ndarray, forces: np.ndarray) -> np.ndarray:
         """Positions at ticks 1..W-1 of each window (nwin, W-1, ny) from states x0 (nwin, nq + nv) and applied forces (nwin, W-1)."""
@@ -254,7 +240,7 @@ class MjcfSimulator(Simulator):
     def model(self, theta: np.ndarray):
         import mujoco
 
-        from .plant import Plant, Channel
+        from .plant import Channel, Plant, stiffen_friction
 
         spec = mujoco.MjSpec.from_file(str(self.path))
         for name, v in zip(self.keys, theta):
@@ -267,7 +253,7 @@ class MjcfSimulator(Simulator):
         spec.option.noslip_iterations = 3
         spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
         m = spec.compile()
-        stiff_friction(m)
+        stiffen_friction(m)
         j = m.joint(self.joint)
         ch = Channel(self.joint, "rad" if j.type[0] == mujoco.mjtJoint.mjJNT_HINGE else "m", 0, int(j.qposadr[0]), int(j.dofadr[0]), int(j.qposadr[0]), int(j.dofadr[0]))
         return Plant(model=m, kind="mjcf", params=None, channels=(ch,), home=np.array(m.qpos0))
@@ -674,6 +660,7 @@ def scenario_dict(result: Fit, log: Log, name: str, source: str) -> dict:
                         f"{result.fit_percent:.1f} %, max error {result.max_error:.3g}." + (f" Not determined by the log: {', '.join(undetermined)}." if undetermined else "")),
         "duration": duration,
         "plant": {"model": model, **{kk: float(x) for kk, x in v.items()}},
+        "physics": {"friction": "stiff"},  # the friction model the fit identified with
         "trajectory": {"kind": "point_to_point", "order": 3, "distance": distance, "max_velocity": vmax, "max_acceleration": amax,
                        "max_jerk": amax * 20, "start": 0.2, "back_and_forth": True, "pause": 0.3},
         "controller": {"rate": rate, "kp": float(kp), "kv": float(kv), "delay": result.delay},

@@ -257,6 +257,18 @@ def check_motor(model: mujoco.MjModel, i: int, path: Path, src: str) -> None:
         raise InputError(src, "plant.model", f"{what} has a delay of its own; remove it and use controller.delay")
 
 
+def stiffen_friction(model: mujoco.MjModel) -> None:
+    """physics.friction = "stiff": every joint's friction constraint at solref (two timesteps, 1) and solimp 0.9999.
+
+    MuJoCo's friction is a soft constraint: with the default solref (0.02 s) and solimp (0.9, 0.95) a slide of
+    2 kg and 3 N of friction feels less than the full level below about 15 mm/s (measured: 2 N at 10 mm/s, 1 N
+    at 5 mm/s), a viscous slope that an exact stick-slip machine does not have. Two timesteps (MuJoCo's
+    shortest) and 0.9999 give the full level down to about 5 mm/s; stiction still holds (no creep).
+    """
+    model.dof_solref[:] = [2 * model.opt.timestep, 1.0]
+    model.dof_solimp[:, :2] = 0.9999
+
+
 def _check_one_joint(s: Scenario) -> None:
     """One joint: every per-joint key is one value (lists of several are for models with several actuators)."""
     from .scenario import PER_JOINT, joint_values
@@ -370,6 +382,8 @@ def build(scenario: Scenario) -> Plant:
     except Exception as exc:
         raise InputError(src, "plant.model", f"cannot compile {path}: {str(exc).strip().splitlines()[0]}") from None
 
+    if scenario.physics.friction == "stiff":
+        stiffen_friction(model)
     ja = model.joint(joint_a.name)
     jb = model.joint(joint_b.name)
     actuators = [i for i in range(model.nu) if model.actuator_trnid[i, 0] == ja.id]

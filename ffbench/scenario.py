@@ -134,6 +134,7 @@ class Physics:
     integrator: str = param("RK4", str, doc="MuJoCo integrator (RK4 at the default step is converged on the shipped plants: see the README)", check=_one_of("implicitfast", "implicit", "Euler", "RK4"))
     noslip_iterations: int = param(3, int, doc="MuJoCo noslip passes; 3 makes Coulomb friction stick (0: MuJoCo's soft friction, which creeps)", check=lambda v: None if 0 <= v <= MAX_NOSLIP else f"must be in 0 .. {MAX_NOSLIP}")
     divergence_limit: float = param(1e3, float, "m", "a position beyond +-this counts as diverged (m or rad)", _positive_finite)
+    friction: str = param("soft", str, doc='the joint friction (frictionloss) constraint: "soft", MuJoCo\'s default solref and solimp (below about 15 mm/s a 2 kg slide with 3 N feels less than the full level: 2 N at 10 mm/s); "stiff", solref two timesteps and solimp 0.9999 (the full level down to about 5 mm/s, stiction holding), what ffbench fit identifies with', check=_one_of("soft", "stiff"))
 
 
 _MOVE_KEYS = ("distance", "target", "order", "max_velocity", "max_acceleration", "max_jerk", "max_snap", "pause")

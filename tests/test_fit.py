@@ -64,9 +64,14 @@ def test_written_scenario_runs_and_replays_the_log(stage, capsys):
     assert np.isfinite(result.metrics["max_abs_error"]), result.metrics
     vary = tomllib.loads((d / "fitted.toml").read_text())["sweep"]["vary"]
     assert set(vary) == {f"plant.{k}" for k in STAGE}
-    # the replay, on the written scenario's own plant values
+    # the replay into the written scenario's own plant (plant.build of it: its values and its physics)
+    class Written(fit_mod.Simulator):
+        def model(self, theta):
+            return plant_mod.build(s)
+
     values = {k: getattr(s.plant, k) for k in STAGE}
-    meas, sim = fit_mod.replay("sliding_mass", values, fit_mod.read_log(log), round(s.controller.delay * s.controller.rate))
+    meas, sim = fit_mod.replay("sliding_mass", values, fit_mod.read_log(log), round(s.controller.delay * s.controller.rate),
+                               sim=Written("sliding_mass", s.controller.rate, False))
     pct = fit_mod.percent_fit(meas[:, 0], sim[:, 0])
     assert pct > 95, f"replay of the whole log into the fitted plant: {pct:.2f} % fit"
     assert main(["sweep", str(d / "fitted.toml"), "--samples", "2", "--workers", "1", "--no-progress"]) == 0
