@@ -91,6 +91,9 @@ def test_two_mass_recovers_the_independent_truth(tmp_path):
         v = r.parameters[name].value
         assert abs(v - true) <= bounds[name] * true, f"{name}: fitted {v:.6g}, true {true:g} ({bounds[name]:.0%} bound)"
     assert r.delay_ticks == 2, f"delay {r.delay_ticks}, costs {r.costs}"
+    # the simulator has no Coulomb friction: the fit must not present a level as known
+    c = r.parameters["coulomb"]
+    assert not c.determined and c.low <= 0.0, f"coulomb (truth 0) reported as {c}"
     assert seconds < 120, f"the fit took {seconds:.0f} s"
 
 
