@@ -30,7 +30,7 @@ import numpy as np
 
 from .errors import InputError
 from .metrics import JOINT_METRICS, METRICS
-from .plant import Channel, Plant, check_motor, model_path, physics_options
+from .plant import Channel, Plant, check_motor, model_path, physics_options, stiffen_friction
 from .scenario import PER_JOINT, Scenario, joint_values
 
 #: The error motions of the SCARA (handbook Table 10.2), their unit and how they are applied.
@@ -128,11 +128,14 @@ def _scale_masses(model: mujoco.MjModel, error, src: str) -> None:
     mujoco.mj_setConst(model, mujoco.MjData(model))  # the constants derived from them (dof_M0, subtree masses)
 
 
-def _compile(spec: mujoco.MjSpec, src: str, path: Path) -> mujoco.MjModel:
+def _compile(spec: mujoco.MjSpec, src: str, path: Path, friction: str = "soft") -> mujoco.MjModel:
     try:
-        return spec.compile()
+        model = spec.compile()
     except Exception as exc:
         raise InputError(src, "plant.model", f"cannot compile {path}: {str(exc).strip().splitlines()[0]}") from None
+    if friction == "stiff":
+        stiffen_friction(model)
+    return model
 
 
 def build(scenario: Scenario) -> Robot:
@@ -154,8 +157,8 @@ def build(scenario: Scenario) -> Robot:
 
     true_spec = load()
     _apply_errors(true_spec, errors, src, path)
-    model = _compile(true_spec, src, path)
-    design = _compile(load(), src, path)
+    model = _compile(true_spec, src, path, s.physics.friction)
+    design = _compile(load(), src, path, s.physics.friction)
     if s.feedforward.mode == "model":
         _scale_masses(design, s.feedforward.model_error, src)
 

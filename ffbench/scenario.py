@@ -135,7 +135,7 @@ class Physics:
     noslip_iterations: int = param(20, int, doc="MuJoCo noslip passes, which make Coulomb friction stick (0: MuJoCo's soft friction, which creeps); a lumped plant's one friction needs two, the SCARA's coupled joints about 20", check=lambda v: None if 0 <= v <= MAX_NOSLIP else f"must be in 0 .. {MAX_NOSLIP}")
     noslip_tolerance: float = param(1e-15, float, doc="noslip stops when a pass improves its cost by less than this (MuJoCo's default 1e-6 stops the SCARA's passes early: its shoulder then creeps 8e-6 rad/s at rest)", check=lambda v: None if 0 <= v < 1 and math.isfinite(v) else "must be in 0 .. 1")
     divergence_limit: float = param(1e3, float, "m", "a position beyond +-this counts as diverged (m or rad)", _positive_finite)
-    friction: str = param("soft", str, doc='the joint friction (frictionloss) constraint: "soft", MuJoCo\'s default solref and solimp (below about 15 mm/s a 2 kg slide with 3 N feels less than the full level: 2 N at 10 mm/s); "stiff", solref two timesteps and solimp 0.9999 (the full level down to about 5 mm/s, stiction holding), what ffbench fit identifies with', check=_one_of("soft", "stiff"))
+    friction: str = param("soft", str, doc='the joint friction (frictionloss) constraint: "soft", the model\'s own solref and solimp (MuJoCo\'s defaults on the lumped plants) (below about 15 mm/s a 2 kg slide with 3 N feels less than the full level: 2 N at 10 mm/s); "stiff", solref two timesteps and solimp 0.9999 (the full level down to about 5 mm/s, stiction holding), what ffbench fit identifies with', check=_one_of("soft", "stiff"))
 
 
 _MOVE_KEYS = ("distance", "target", "order", "max_velocity", "max_acceleration", "max_jerk", "max_snap", "pause")
