@@ -905,10 +905,15 @@ def frf_summary(m) -> str:
         b = getattr(m.model_margins, key) if m.model_margins is not None else None
         diff = f"{100 * (a - b) / abs(b):+.3g} %" if a is not None and b else "-"
         rows.append([key, _fmt(a), _fmt(b), diff, unit])
-    lines.append(_table(rows, ["margin", "measured", "model", "difference", "unit"]))
+    lines.append(_table(rows, ["margin", "measured" if m.linear else "measured*", "model", "difference", "unit"]))
     f = fr.frequency_hz
     mg = m.margins
-    if mg.bandwidth_hz is None:
+    for c in m.caveats:
+        lines.append(f"   * not linear ({c.cause}): {c.message}")
+    if not m.linear:
+        lines.append("   * the measured margins above are not the linear loop's")
+    model_bw = m.model_margins.bandwidth_hz if m.model_margins is not None else None
+    if mg.bandwidth_hz is None and not (model_bw is not None and f[0] <= model_bw <= f[-1]):
         lines.append(f"   note: |L| does not cross 1 inside the band ({f[0]:g}-{f[-1]:g} Hz): no bandwidth or phase margin measured; widen --band")
     if mg.modulus_frequency_hz is not None and mg.modulus_frequency_hz in (f[0], f[-1]):
         lines.append(f"   note: |1 + L| is smallest at the band's edge ({mg.modulus_frequency_hz:g} Hz): the modulus margin may lie outside it")
@@ -979,7 +984,7 @@ def cmd_frf(args: argparse.Namespace) -> int:
 
 
 def cmd_shaper(args: argparse.Namespace) -> int:
-    """Exit codes: 0 a shaper recommended, 1 none keeps below the threshold (nothing written), 2 bad input."""
+    """Exit codes: 0 a shaper recommended, 1 none keeps below the threshold or the measurement is not linear (nothing written), 2 bad input."""
     import tomli_w
 
     from . import selection
@@ -1010,11 +1015,17 @@ def cmd_shaper(args: argparse.Namespace) -> int:
         if c.impulses is None:
             rows.append([c.kind, "-", "-", *["-" for _ in bands], f"not defined here: {c.note}"])
             continue
-        verdict = "recommended" if c.kind == sel.recommended else ("below, longer" if c.worst[sel.band] <= sel.threshold else "above the threshold")
+        below = c.worst[sel.band] <= sel.threshold
+        verdict = "recommended" if c.kind == sel.recommended else ("below, longer" if below and sel.recommended else "below the threshold" if below else "above the threshold")
         rows.append([c.kind, f"{c.duration:.4g}", f"{100 * c.vibration:.3g} %", *[f"{100 * c.worst[b]:.3g} %" for b in bands], verdict])
     print(_table(rows, ["shaper", "duration [s]", "at the mode", *[f"worst +-{100 * b:g} %" for b in bands], ""]))
     chosen = sel.chosen
-    if chosen is None:
+    for c in sel.caveats:
+        print(f"\n* not linear ({c.cause}): {c.message}" if c.cause != "mode" else f"\n* {c.message}")
+    if sel.caveats:
+        print("\nno recommendation: the mode was fitted to a measurement that is not the linear loop's (see *); "
+              + " ".join(f"use --amplitude {c.suggested_amplitude:g}," for c in sel.caveats[:1] if c.suggested_amplitude is not None) + " or --from modes")
+    elif chosen is None:
         print(f"\nnone keeps the vibration below {100 * sel.threshold:g} % over +-{100 * sel.band:g} % of frequency error: "
               "allow a larger threshold or a smaller --frequency-error")
     else:

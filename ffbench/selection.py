@@ -107,15 +107,29 @@ def mode_from_frf(f: np.ndarray, h: np.ndarray, rate: float, delay_ticks: int = 
 LIGHT_DAMPING = 0.4
 
 
-def mode_from_modes(s: Any) -> Mode | None:
-    """The least damped oscillatory pole of the linearised sampled closed loop (`ffbench modes`)."""
+def mode_from_modes(s: Any, light: bool = True) -> Mode | None:
+    """The least damped oscillatory pole of the linearised sampled closed loop (`ffbench modes`); with `light`, None unless lightly damped."""
     from . import linear, plant as plant_mod
 
     try:
         md = linear.least_damped_oscillatory(linear.closed_loop_modes(plant_mod.build(s), s))
     except linear.NotLinearisable as exc:
         raise InputError(s.source, "plant", str(exc)) from None
-    return None if md is None or md.damping >= LIGHT_DAMPING else Mode(float(md.frequency), float(md.damping), "modes")
+    return None if md is None or (light and md.damping >= LIGHT_DAMPING) else Mode(float(md.frequency), float(md.damping), "modes")
+
+
+def model_caveat(s: Any, mode: Mode, band: float) -> Any:
+    """A `ffbench.frequency.Caveat` when the model's closed loop contradicts the fitted mode: it has no lightly damped
+    mode, or its least damped one lies outside the band (+-`band`) the recommendation is robust over; else None."""
+    from .frequency import Caveat
+
+    md = mode_from_modes(s, light=False)
+    if md is not None and md.damping < LIGHT_DAMPING and abs(md.frequency / mode.frequency - 1) <= band:
+        return None
+    there = ("has no oscillatory mode" if md is None else
+             f"has its least damped mode at {md.frequency:.4g} Hz, damping {md.damping:.3g}" + ("" if md.damping < LIGHT_DAMPING else ": nothing to shape"))
+    return Caveat("mode", f"the fitted mode ({mode.frequency:.4g} Hz, damping {mode.damping:.3g}) is not the model's: its linearised closed loop "
+                  f"{there} (ffbench modes)", None, None if md is None else md.frequency, mode.frequency)
 
 
 @dataclass(frozen=True)
@@ -165,6 +179,8 @@ class Selection:
         candidates: every kind, in `ffbench.shaper.KINDS` order.
         recommended: the chosen kind, or None if none keeps below the threshold.
         measurement: the `ffbench.frequency.Measurement` the mode was found in (None from modes).
+        caveats: why the measured FRF, or the mode fitted to it, is not the linear loop's (`ffbench.frequency.Caveat`);
+            with any, nothing is recommended.
     """
 
     mode: Mode
@@ -173,6 +189,7 @@ class Selection:
     candidates: tuple[Candidate, ...]
     recommended: str | None
     measurement: Any = field(default=None, repr=False)
+    caveats: tuple = ()
 
     @property
     def chosen(self) -> Candidate | None:
@@ -184,6 +201,7 @@ class Selection:
         return json_safe({"mode": {"frequency": self.mode.frequency, "damping": self.mode.damping, "source": self.mode.source,
                                    "peak_hz": self.mode.peak_hz},
                           "threshold": self.threshold, "band": self.band, "recommended": self.recommended,
+                          "linear": not self.caveats, "caveats": [c.to_json() for c in self.caveats],
                           "kinds": [c.to_json() for c in self.candidates],
                           "margins": None if self.measurement is None else self.measurement.margins.to_json()})
 
@@ -209,14 +227,14 @@ def check_options(threshold: float, band: float) -> None:
         raise InputError("--frequency-error", f"{band:g}", "a fraction of the mode's frequency, in [0, 1)")
 
 
-def select(mode: Mode, threshold: float = 0.05, band: float = 0.1, measurement: Any = None) -> Selection:
-    """Score every kind for `mode` and recommend the shortest that keeps below `threshold` over +-`band`."""
+def select(mode: Mode, threshold: float = 0.05, band: float = 0.1, measurement: Any = None, caveats: tuple = ()) -> Selection:
+    """Score every kind for `mode` and recommend the shortest that keeps below `threshold` over +-`band` (none with `caveats`)."""
     check_options(threshold, band)
     bands = tuple(sorted(set(BANDS) | {band}))
     cands = candidates(mode, bands)
     ok = [c for c in cands if c.impulses is not None and c.worst[band] <= threshold]
-    best = min(ok, key=lambda c: (round(c.duration, 12), c.worst[band])) if ok else None
-    return Selection(mode, threshold, band, cands, None if best is None else best.kind, measurement)
+    best = min(ok, key=lambda c: (round(c.duration, 12), c.worst[band])) if ok and not caveats else None
+    return Selection(mode, threshold, band, cands, None if best is None else best.kind, measurement, tuple(caveats))
 
 
 def shaper_selection(s: Any, source: str = "frf", threshold: float = 0.05, band: float = 0.1, options: Any = None) -> Selection:
@@ -240,7 +258,11 @@ def shaper_selection(s: Any, source: str = "frf", threshold: float = 0.05, band:
         mode = mode_from_frf(m.frf.frequency_hz, m.frf.load, s.controller.rate, s.delay_ticks)
     if mode is None:
         raise InputError(s.source, "--from", f"no lightly damped oscillatory mode (damping ratio below {LIGHT_DAMPING:g}) found ({source}): nothing for a shaper to cancel")
-    return select(mode, threshold, band, m)
+    notes = () if m is None else m.caveats
+    if m is not None and s.controller.law is None:
+        contradiction = model_caveat(s, mode, band)
+        notes += (contradiction,) if contradiction is not None else ()
+    return select(mode, threshold, band, m, notes)
 
 
 def _shaper_options():
