@@ -883,6 +883,18 @@ def _unless_interrupted(work):
     return None if _SIGNALLED else out
 
 
+def _simulated(what: str):
+    """A progress line on a terminal's stderr for a measurement ("frf: 12 of 24 s simulated, 50 %"), and the function that clears it."""
+    if not sys.stderr.isatty():
+        return None, lambda: None
+
+    def show(done: float, total: float) -> None:
+        sys.stderr.write(f"\r{what}: {done:.3g} of {total:.3g} s simulated, {100 * done / max(total, 1e-12):.0f} %\x1b[K")
+        sys.stderr.flush()
+
+    return show, lambda: (sys.stderr.write("\r\x1b[K"), sys.stderr.flush())
+
+
 def frf_summary(m) -> str:
     """The table of ``ffbench frf``: the margins (measured and model) and the plant's FRF at a few lines."""
     import numpy as np
@@ -912,9 +924,18 @@ def frf_summary(m) -> str:
         lines.append(f"   * not linear ({c.cause}): {c.message}")
     if not m.linear:
         lines.append("   * the measured margins above are not the linear loop's")
-    model_bw = m.model_margins.bandwidth_hz if m.model_margins is not None else None
-    if mg.bandwidth_hz is None and not (model_bw is not None and f[0] <= model_bw <= f[-1]):
-        lines.append(f"   note: |L| does not cross 1 inside the band ({f[0]:g}-{f[-1]:g} Hz): no bandwidth or phase margin measured; widen --band")
+    if mg.bandwidth_hz is None and m.model_margins is None:  # with a model, it says where |L| crosses 1 (below), or the caveats why it does not here
+        lines.append(f"   note: |L| does not cross 1 inside the band ({f[0]:g}-{f[-1]:g} Hz): no bandwidth or phase margin measured; "
+                     "widen --band (or lengthen --period for lower lines)")
+    outside: dict[float, list[str]] = {}
+    for key, what in (("bandwidth_hz", "bandwidth"), ("gain_crossover_hz", "phase margin"), ("phase_crossover_hz", "gain margin")):
+        q = getattr(m.model_margins, key) if m.model_margins is not None else None
+        if q is not None and not f[0] <= q <= f[-1]:
+            outside.setdefault(q, []).append(what)
+    for q, whats in outside.items():
+        lines.append(f"   note: the model's {' and '.join(whats)} {'is' if len(whats) == 1 else 'are'} read at {q:.4g} Hz, outside the band "
+                     f"({f[0]:g}-{f[-1]:g} Hz): the measured {'one is' if len(whats) == 1 else 'ones are'} another crossing's or none; "
+                     + ("lengthen --period" if q < f[0] else "widen --band"))
     if mg.modulus_frequency_hz is not None and mg.modulus_frequency_hz in (f[0], f[-1]):
         lines.append(f"   note: |1 + L| is smallest at the band's edge ({mg.modulus_frequency_hz:g} Hz): the modulus margin may lie outside it")
     if m.model_margins is not None and mg.modulus_margin is not None and m.model_margins.modulus_frequency_hz is not None:
@@ -953,7 +974,11 @@ def cmd_frf(args: argparse.Namespace) -> int:
         raise InputError("--trace", _shown(args.trace), "the time series is CSV: give a path ending in .csv")
     _check_outputs(args, {"--json": [Path(args.json)] if args.json else [], "--plot": [Path(args.plot)] if args.plot else [],
                           "--trace": [Path(args.trace)] if args.trace else [], "--rrd": [Path(args.rrd)] if args.rrd else []})
-    m = _interruptible(lambda: frequency.measure(s, _frf_options(args, frequency.Options())))
+    show, clear = _simulated("frf")
+    try:
+        m = _interruptible(lambda: frequency.measure(s, _frf_options(args, frequency.Options()), show))
+    finally:
+        clear()
     print(frf_summary(m), flush=True)
     with files.Outputs() as outputs:
         if args.json:
@@ -1004,7 +1029,12 @@ def cmd_shaper(args: argparse.Namespace) -> int:
         from . import frequency
 
         frequency.check_options(options, s.controller.rate)
-    sel = _interruptible(lambda: selection.shaper_selection(s, source=args.source, threshold=args.threshold, band=args.frequency_error, options=options))
+    show, clear = _simulated("shaper")
+    try:
+        sel = _interruptible(lambda: selection.shaper_selection(s, source=args.source, threshold=args.threshold, band=args.frequency_error,
+                                                                options=options, progress=show))
+    finally:
+        clear()
     md = sel.mode
     where = (f"fitted to the measured FRF of the load (peak at {md.peak_hz:.4g} Hz, {sel.measurement.excitation.duration:g} s measured)"
              if md.source == "frf" else "the linearised closed loop's least damped mode (ffbench modes)")

@@ -804,8 +804,11 @@ def phase_deg(h: np.ndarray) -> np.ndarray:
     return out
 
 
-def measure(s: Scenario, options: Options = Options()) -> Measurement:
+def measure(s: Scenario, options: Options = Options(), progress=None) -> Measurement:
     """Measure the scenario's loop in the frequency domain (see the module docstring).
+
+    Args:
+        progress: called as progress(simulated, total) [s] a few times a second of wall time while the loop runs.
 
     Raises:
         InputError: bad options, a closed loop that is not stable, a run that diverges.
@@ -820,7 +823,8 @@ def measure(s: Scenario, options: Options = Options()) -> Measurement:
     ms = s.replace(duration=(ex.ticks - 1) / rate)
     model = sampled_plant(ms, plant)
     ctrl = controller_of(ms)
-    result = runner.whole(runner.run(ms, setpoint=None if options.move else _Rest(), excitation=ex.force))
+    report = None if progress is None else (lambda piece: progress(float(piece.t[-1]) if len(piece.t) else 0.0, ms.duration))
+    result = runner.whole(runner.run(ms, report, setpoint=None if options.move else _Rest(), excitation=ex.force))
     tr = result.trace
     if tr.interrupted_at is not None:  # Ctrl-C or SIGTERM during the run: no whole measurement to estimate from
         raise KeyboardInterrupt

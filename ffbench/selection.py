@@ -237,12 +237,13 @@ def select(mode: Mode, threshold: float = 0.05, band: float = 0.1, measurement: 
     return Selection(mode, threshold, band, cands, None if best is None else best.kind, measurement, tuple(caveats))
 
 
-def shaper_selection(s: Any, source: str = "frf", threshold: float = 0.05, band: float = 0.1, options: Any = None) -> Selection:
+def shaper_selection(s: Any, source: str = "frf", threshold: float = 0.05, band: float = 0.1, options: Any = None, progress=None) -> Selection:
     """The mode of scenario `s` (measured, or from modes) and the shaper for it.
 
     Args:
         source: "frf" (measure the loop, `ffbench.frequency.measure` with `options`) or "modes".
         options: `ffbench.frequency.Options` for the measurement (default: `SHAPER_MEASUREMENT`).
+        progress: the measurement's (`ffbench.frequency.measure`).
     """
     from . import frequency
 
@@ -254,7 +255,7 @@ def shaper_selection(s: Any, source: str = "frf", threshold: float = 0.05, band:
             raise InputError(s.source, "controller.law", "your own law has no model: use the measured FRF (--from frf)")
         mode, m = mode_from_modes(s), None
     else:
-        m = frequency.measure(s, options if options is not None else SHAPER_MEASUREMENT)
+        m = frequency.measure(s, options if options is not None else SHAPER_MEASUREMENT, progress)
         mode = mode_from_frf(m.frf.frequency_hz, m.frf.load, s.controller.rate, s.delay_ticks)
     if mode is None:
         raise InputError(s.source, "--from", f"no lightly damped oscillatory mode (damping ratio below {LIGHT_DAMPING:g}) found ({source}): nothing for a shaper to cancel")
