@@ -532,7 +532,10 @@ def frf_figure(m: Any):
     grid = fig.add_gridspec(4, 2)
     o = m.excitation.options
     fig.suptitle(f"{m.name}: frequency responses, {o.kind} of {o.amplitude:g} N rms over {m.excitation.band[0]:g}-{m.excitation.band[1]:g} Hz, "
-                 f"{m.excitation.duration:g} s measured; model: {m.model.source}", fontsize=9)
+                 f"{m.excitation.duration:g} s measured; model: {m.model.source}"
+                 + ("" if not getattr(m, "caveats", ()) else "\nNOT LINEAR, the measured margins are not the loop's: "
+                    + "; ".join(c.cause + (f" (--amplitude {c.suggested_amplitude:g})" if c.suggested_amplitude is not None else "") for c in m.caveats)),
+                 fontsize=9, color="black" if not getattr(m, "caveats", ()) else "firebrick")
     p_mag = fig.add_subplot(grid[0, 0])
     p_ph = fig.add_subplot(grid[1, 0], sharex=p_mag)
     sens = fig.add_subplot(grid[2, 0], sharex=p_mag)

@@ -52,6 +52,12 @@ def test_a_small_excitation_gets_the_friction_caveat_and_the_suggested_one_measu
     assert not low.linear and "friction" in causes, [c.message for c in low.caveats]
     suggested = causes["friction"].suggested_amplitude
     assert suggested is not None and suggested > small and f"--amplitude {suggested:g}" in causes["friction"].message
+    if path == NOTES:  # the figure says it too
+        from ffbench import plots
+
+        fig = plots.frf_figure(low)
+        assert "NOT LINEAR" in fig._suptitle.get_text() and f"--amplitude {suggested:g}" in fig._suptitle.get_text()
+        plots.plt.close(fig)
     high = ffbench.frf(s, amplitude=suggested)
     assert high.linear, [c.message for c in high.caveats]
     exact = exact_bandwidth(kp, kv, viscous, delay)
