@@ -28,7 +28,10 @@ periodic, linear or not; the nonlinear distortion shows when the phases
 change between realisations (Pintelon and Schoukens' robust method), so the
 default measures two realisations. With Coulomb friction the plant is not
 linear: its FRF depends on the excitation's amplitude and the coherence drops
-at small amplitudes (stick-slip).
+at small amplitudes (stick-slip). The measurement says so (`Caveat`, the
+linearity section below): friction against the excitation's level, with the
+amplitude that clears it; a measurement that contradicts the model; a low
+coherence where a margin is read; saturation.
 
 The model: the sampled plant as state space (Phi, Gamma and output rows for
 the measured position and velocity) over one control period, the delay as
@@ -552,7 +555,7 @@ def model_margins(plant: SampledPlant, ctrl: Controller, low: float = 1e-3) -> M
 
 # -- linearity -------------------------------------------------------------------------------
 #
-# A measured FRF is the loop's only where the loop is linear at the excitation's level. Three checks, each a
+# A measured FRF is the loop's only where the loop is linear at the excitation's level. Four checks, each a
 # `Caveat` with its cause and remedy:
 #
 # friction: Coulomb friction Fc at the driven joint acts, on a velocity that is close to Gaussian (many lines
@@ -607,10 +610,10 @@ class Caveat:
         return dict(self.__dict__)
 
 
-def _round_up(x: float, digits: int = 2) -> float:
-    """x rounded up to `digits` significant figures (a suggested amplitude that is never below what it must clear)."""
-    q = 10 ** (math.floor(math.log10(x)) - digits + 1)
-    return float(math.ceil(x / q - 1e-9) * q)
+def _round(x: float, up: bool) -> float:
+    """x rounded up (or down) to two significant figures: a suggested amplitude on the safe side of what it must clear."""
+    q = 10 ** (math.floor(math.log10(x)) - 1)
+    return float(f"{(math.ceil(x / q - 1e-9) if up else math.floor(x / q + 1e-9)) * q:.12g}")
 
 
 def _friction_loop(plant: SampledPlant, ctrl: Controller, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -658,10 +661,10 @@ def friction_caveat(plant: SampledPlant, ctrl: Controller, f: np.ndarray, amplit
     if math.isfinite(b) and change(b) <= FRICTION_TOLERANCE:
         return None
     allowed = math.exp(brentq(lambda lb: change(math.exp(lb)) - FRICTION_TOLERANCE, -60.0, 60.0, xtol=1e-10))
-    suggested = _round_up(GAUSSIAN_SIGN * coulomb / (allowed * velocity_rms(plant, ctrl, f, allowed, power)))
+    suggested = _round(GAUSSIAN_SIGN * coulomb / (allowed * velocity_rms(plant, ctrl, f, allowed, power)), up=True)
     where = crossovers[int(np.argmax(np.abs(pv)))]
     speed = "N m s/rad" if unit == "N m" else "N s/m"
-    what = (f"the excitation's rms is below sqrt(2/pi) x the friction, so the joint mostly sticks" if not math.isfinite(b) else
+    what = ("the excitation's rms is below sqrt(2/pi) x the friction, so the joint mostly sticks" if not math.isfinite(b) else
             f"it acts as a damping of {b:.3g} {speed} (statistical linearisation), which changes the open loop at the model's "
             f"crossover ({where:.4g} Hz) by {100 * change(b):.0f} %")
     return Caveat("friction", f"Coulomb friction of {coulomb:g} {unit} against an excitation of {amplitude:g} {unit} rms: {what}; "
@@ -710,12 +713,11 @@ def caveats(s: Scenario, ex: Excitation, frf: Frf, measured: Margins, model_m: M
     if math.isfinite(limit) and "force" in trace:
         sat = float(np.mean(np.abs(trace["force"]) >= limit * (1 - 1e-12)))
         if sat > 0:
-            peak = float(np.max(np.abs(trace["force_command"])))
-            keep = amplitude * limit / peak * 0.9
-            q = 10 ** (math.floor(math.log10(keep)) - 1)
-            keep = math.floor(keep / q) * q
+            keep = _round(0.9 * amplitude * limit / float(np.max(np.abs(trace["force_command"]))), up=False)
+            clash = next((c.suggested_amplitude for c in out if c.cause == "friction" and c.suggested_amplitude > keep), None)
             out.append(Caveat("saturation", f"the force is at its limit ({limit:g} {unit}) in {100 * sat:.3g} % of the ticks: "
-                              f"--amplitude {keep:g} keeps the peak command below it", keep, sat, None))
+                              f"--amplitude {keep:g} keeps the peak command below it" + ("" if clash is None else
+                              f", below the {clash:g} the friction needs: no amplitude measures the linear loop here"), keep, sat, None))
     return tuple(out)
 
 

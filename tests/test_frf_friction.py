@@ -100,6 +100,11 @@ def test_saturation_is_named_and_the_suggested_amplitude_clears_it():
     sat = [c for c in m.caveats if c.cause == "saturation"]
     assert sat and sat[0].value > 0 and sat[0].suggested_amplitude < 10.0, [c.message for c in m.caveats]
     assert ffbench.frf(s, amplitude=sat[0].suggested_amplitude).caveats == ()
+    # Friction that needs more than the limit allows: both are named, and that no amplitude will do.
+    m = ffbench.frf(ffbench.load(COULOMB, ["controller.force_limit=5"]), amplitude=2.0)
+    causes = {c.cause: c for c in m.caveats}
+    assert {"friction", "saturation"} <= set(causes) and causes["saturation"].suggested_amplitude < causes["friction"].suggested_amplitude
+    assert "no amplitude measures the linear loop here" in causes["saturation"].message
 
 
 def test_cli_prints_the_caveat_and_json_has_the_verdict(tmp_path):
