@@ -936,6 +936,10 @@ def frf_summary(m) -> str:
         lines.append(f"   note: the model's {' and '.join(whats)} {'is' if len(whats) == 1 else 'are'} read at {q:.4g} Hz, outside the band "
                      f"({f[0]:g}-{f[-1]:g} Hz): the measured {'one is' if len(whats) == 1 else 'ones are'} another crossing's or none; "
                      + ("lengthen --period" if q < f[0] else "widen --band"))
+    for q in sorted({q for q in (getattr(m.model_margins, k, None) for k in ("bandwidth_hz", "gain_crossover_hz")) if q is not None and f[0] <= q <= f[-1]}):
+        if np.count_nonzero((f >= q / 1.5) & (f <= q * 1.5)) < 3:
+            lines.append(f"   note: fewer than 3 lines within a factor 1.5 of the model's crossover ({q:.4g} Hz; lines {f[1] - f[0]:g} Hz apart): "
+                         "the margins interpolated there are coarse; a longer --period resolves it")
     if mg.modulus_frequency_hz is not None and mg.modulus_frequency_hz in (f[0], f[-1]):
         lines.append(f"   note: |1 + L| is smallest at the band's edge ({mg.modulus_frequency_hz:g} Hz): the modulus margin may lie outside it")
     if m.model_margins is not None and mg.modulus_margin is not None and m.model_margins.modulus_frequency_hz is not None:
