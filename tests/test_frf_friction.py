@@ -134,3 +134,14 @@ def test_shaper_refuses_to_recommend_from_a_stick_slip_fit(tmp_path):
     # The model's least damped mode (0.71 by ffbench modes) is named against the fitted one.
     mode = next(c for c in data["caveats"] if c["cause"] == "mode")
     assert "0.711" in mode["message"]
+
+
+def test_notes_name_the_lines_not_the_band_when_the_model_reads_a_margin_where_there_are_none():
+    from ffbench.cli import frf_summary
+
+    # handbook-delay-k3: 10 Hz loop, crossover 0.27 Hz, below the first line (1 / 2 s): a longer period, not a wider band.
+    text = frf_summary(ffbench.frf(ffbench.load(SCENARIOS / "handbook-delay-k3.toml")))
+    assert "outside the band (0.5-2.5 Hz)" in text and "lengthen --period" in text and "widen --band" not in text, text
+    # frf-pd-delay with lines 10 Hz apart: two lines near its 14.5 Hz crossover; with the default 0.5 Hz, many.
+    assert "fewer than 3 lines within a factor 1.5" in frf_summary(ffbench.frf(ffbench.load(SCENARIOS / "frf-pd-delay.toml"), period=0.1))
+    assert "fewer than 3 lines" not in frf_summary(ffbench.frf(ffbench.load(SCENARIOS / "frf-pd-delay.toml"), periods=2, realisations=1))
