@@ -1057,8 +1057,8 @@ def cmd_shaper(args: argparse.Namespace) -> int:
     for c in sel.caveats:
         print(f"\n* not linear ({c.cause}): {c.message}" if c.cause != "mode" else f"\n* {c.message}")
     if sel.caveats:
-        print("\nno recommendation: the mode was fitted to a measurement that is not the linear loop's (see *); "
-              + " ".join(f"use --amplitude {c.suggested_amplitude:g}," for c in sel.caveats[:1] if c.suggested_amplitude is not None) + " or --from modes")
+        amplitude = next((f"--amplitude {c.suggested_amplitude:g}, or " for c in sel.caveats if c.cause == "friction"), "")
+        print(f"\nno recommendation: the fitted mode is not the linear loop's (see *): try {amplitude}--from modes")
     elif chosen is None:
         print(f"\nnone keeps the vibration below {100 * sel.threshold:g} % over +-{100 * sel.band:g} % of frequency error: "
               "allow a larger threshold or a smaller --frequency-error")

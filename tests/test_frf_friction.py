@@ -134,6 +134,9 @@ def test_shaper_refuses_to_recommend_from_a_stick_slip_fit(tmp_path):
     # The model's least damped mode (0.71 by ffbench modes) is named against the fitted one.
     mode = next(c for c in data["caveats"] if c["cause"] == "mode")
     assert "0.711" in mode["message"]
+    # At the suggested amplitude the FRF is linear, and a sharp peak fitted to the friction's residue is still refused.
+    sel = ffbench.shaper_selection(ffbench.load(NOTES), amplitude=85.0)
+    assert sel.recommended is None and [c.cause for c in sel.caveats] == ["mode"], [c.message for c in sel.caveats]
 
 
 def test_notes_name_the_lines_not_the_band_when_the_model_reads_a_margin_where_there_are_none():
