@@ -16,7 +16,9 @@ worst over a band of frequency error (+-10 % and +-20 % by default, the
 mode's damping kept), relative to an unshaped move (Singer and Seering's
 percentage vibration). The recommendation is the shortest shaper whose worst
 vibration over the chosen band stays below the threshold (ties: the lower
-vibration).
+vibration). There is none when the measurement is not the linear loop's
+(`ffbench.frequency.Caveat`), or when the model's closed loop contradicts the
+fitted mode (no lightly damped mode, or one outside the frequency-error band).
 """
 
 from __future__ import annotations
@@ -118,7 +120,7 @@ def mode_from_modes(s: Any, light: bool = True) -> Mode | None:
     return None if md is None or (light and md.damping >= LIGHT_DAMPING) else Mode(float(md.frequency), float(md.damping), "modes")
 
 
-def model_caveat(s: Any, mode: Mode, band: float) -> Any:
+def mode_caveat(s: Any, mode: Mode, band: float) -> Any:
     """A `ffbench.frequency.Caveat` when the model's closed loop contradicts the fitted mode: it has no lightly damped
     mode, or its least damped one lies outside the band (+-`band`) the recommendation is robust over; else None."""
     from .frequency import Caveat
@@ -177,7 +179,7 @@ class Selection:
         threshold: the vibration allowed (fraction of an unshaped move's).
         band: the frequency error the recommendation must tolerate (fraction).
         candidates: every kind, in `ffbench.shaper.KINDS` order.
-        recommended: the chosen kind, or None if none keeps below the threshold.
+        recommended: the chosen kind, or None if none keeps below the threshold or there are caveats.
         measurement: the `ffbench.frequency.Measurement` the mode was found in (None from modes).
         caveats: why the measured FRF, or the mode fitted to it, is not the linear loop's (`ffbench.frequency.Caveat`);
             with any, nothing is recommended.
@@ -261,7 +263,7 @@ def shaper_selection(s: Any, source: str = "frf", threshold: float = 0.05, band:
         raise InputError(s.source, "--from", f"no lightly damped oscillatory mode (damping ratio below {LIGHT_DAMPING:g}) found ({source}): nothing for a shaper to cancel")
     notes = () if m is None else m.caveats
     if m is not None and s.controller.law is None:
-        contradiction = model_caveat(s, mode, band)
+        contradiction = mode_caveat(s, mode, band)
         notes += (contradiction,) if contradiction is not None else ()
     return select(mode, threshold, band, m, notes)
 

@@ -247,3 +247,12 @@ def test_the_recording_has_the_excitation(tmp_path):
     # and the applied force is that command DELAY ticks later.
     np.testing.assert_allclose(data["force_command"], data["force_feedback"] + data["force_excitation"], atol=1e-12)
     np.testing.assert_array_equal(data["force"][DELAY:], data["force_command"][:-DELAY])
+
+
+def test_progress_reports_the_simulated_time_up_to_the_whole_measurement():
+    from ffbench import frequency
+
+    seen = []
+    m = frequency.measure(ffbench.load(DEMO), frequency.Options(period=0.5, periods=2, realisations=1), lambda done, total: seen.append((done, total)))
+    assert seen and all(b >= a for (a, _), (b, _) in zip(seen, seen[1:])), "simulated time only grows"
+    assert seen[-1] == (pytest.approx(m.scenario.duration, abs=1e-9), pytest.approx(m.scenario.duration)), seen[-1]
