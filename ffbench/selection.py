@@ -23,6 +23,7 @@ fitted mode (no lightly damped mode, or one outside the frequency-error band).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -120,18 +121,23 @@ def mode_from_modes(s: Any, light: bool = True) -> Mode | None:
     return None if md is None or (light and md.damping >= LIGHT_DAMPING) else Mode(float(md.frequency), float(md.damping), "modes")
 
 
-def mode_caveat(s: Any, mode: Mode, band: float) -> Any:
-    """A `ffbench.frequency.Caveat` when the model's closed loop contradicts the fitted mode: it has no lightly damped
-    mode, or its least damped one lies outside the band (+-`band`) the recommendation is robust over; else None."""
+def mode_caveat(s: Any, sel: "Selection") -> tuple[Mode | None, float | None, Any]:
+    """The model's least damped closed-loop mode, the residual vibration the would-be recommendation of `sel` leaves on it,
+    and a `ffbench.frequency.Caveat` when the model contradicts the fit: no lightly damped mode, or that vibration above
+    the threshold (a shaper for the fitted mode that does not calm the model's); else None."""
     from .frequency import Caveat
 
     md = mode_from_modes(s, light=False)
-    if md is not None and md.damping < LIGHT_DAMPING and abs(md.frequency / mode.frequency - 1) <= band:
-        return None
-    there = ("has no oscillatory mode" if md is None else
-             f"has its least damped mode at {md.frequency:.4g} Hz, damping {md.damping:.3g}" + ("" if md.damping < LIGHT_DAMPING else ": nothing to shape"))
-    return Caveat("mode", f"the fitted mode ({mode.frequency:.4g} Hz, damping {mode.damping:.3g}) is not the model's: its linearised closed loop "
-                  f"{there} (ffbench modes)", None, None if md is None else md.frequency, mode.frequency)
+    fit = f"the fitted mode ({sel.mode.frequency:.4g} Hz, damping {sel.mode.damping:.3g}) is not the model's: its linearised closed loop"
+    if md is None or md.damping >= LIGHT_DAMPING:
+        there = "has no oscillatory mode" if md is None else f"has its least damped mode at {md.frequency:.4g} Hz, damping {md.damping:.3g}: nothing to shape"
+        return md, None, Caveat("mode", f"{fit} {there} (ffbench modes)", None, None if md is None else md.frequency, sel.mode.frequency)
+    c = sel.chosen
+    left = None if c is None else shaper_mod.residual_vibration(c.impulses, md.frequency, md.damping)
+    if left is None or left <= sel.threshold:
+        return md, left, None
+    return md, left, Caveat("mode", f"{fit} has it at {md.frequency:.4g} Hz, damping {md.damping:.3g} (ffbench modes), where {c.kind} for the fitted "
+                            f"one leaves {100 * left:.3g} % of the vibration, above the threshold", None, left, md.frequency)
 
 
 @dataclass(frozen=True)
@@ -183,6 +189,8 @@ class Selection:
         measurement: the `ffbench.frequency.Measurement` the mode was found in (None from modes).
         caveats: why the measured FRF, or the mode fitted to it, is not the linear loop's (`ffbench.frequency.Caveat`);
             with any, nothing is recommended.
+        model_mode: the model's least damped closed-loop mode, beside a fitted one (None without a model).
+        on_model_mode: the residual vibration the recommendation (or, with caveats, the would-be one) leaves on it.
     """
 
     mode: Mode
@@ -192,6 +200,8 @@ class Selection:
     recommended: str | None
     measurement: Any = field(default=None, repr=False)
     caveats: tuple = ()
+    model_mode: Mode | None = None
+    on_model_mode: float | None = None
 
     @property
     def chosen(self) -> Candidate | None:
@@ -204,6 +214,8 @@ class Selection:
                                    "peak_hz": self.mode.peak_hz},
                           "threshold": self.threshold, "band": self.band, "recommended": self.recommended,
                           "linear": not self.caveats, "caveats": [c.to_json() for c in self.caveats],
+                          "model_mode": None if self.model_mode is None else {"frequency": self.model_mode.frequency, "damping": self.model_mode.damping},
+                          "on_model_mode": self.on_model_mode,
                           "kinds": [c.to_json() for c in self.candidates],
                           "margins": None if self.measurement is None else self.measurement.margins.to_json()})
 
@@ -261,11 +273,12 @@ def shaper_selection(s: Any, source: str = "frf", threshold: float = 0.05, band:
         mode = mode_from_frf(m.frf.frequency_hz, m.frf.load, s.controller.rate, s.delay_ticks)
     if mode is None:
         raise InputError(s.source, "--from", f"no lightly damped oscillatory mode (damping ratio below {LIGHT_DAMPING:g}) found ({source}): nothing for a shaper to cancel")
-    notes = () if m is None else m.caveats
-    if m is not None and s.controller.law is None:
-        contradiction = mode_caveat(s, mode, band)
-        notes += (contradiction,) if contradiction is not None else ()
-    return select(mode, threshold, band, m, notes)
+    sel = select(mode, threshold, band, m)
+    if m is None:
+        return sel
+    model_mode, left, contradiction = mode_caveat(s, sel) if s.controller.law is None else (None, None, None)
+    notes = m.caveats + ((contradiction,) if contradiction is not None else ())
+    return dataclasses.replace(select(mode, threshold, band, m, notes) if notes else sel, model_mode=model_mode, on_model_mode=left)
 
 
 def _shaper_options():

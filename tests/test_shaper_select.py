@@ -42,6 +42,7 @@ def test_the_mode_fitted_to_the_measured_frf_is_the_exact_closed_loop_mode(chose
     f, zeta = exact_least_damped_mode(ffbench.load(UNSHAPED))
     assert (f, zeta) == (pytest.approx(0.857372, rel=1e-5), pytest.approx(0.0610383, rel=1e-4)), "the shaping scenarios' comment: 0.857 Hz"
     assert chosen.mode.source == "frf" and chosen.caveats == (), "a frictionless loop: linear, the fit agrees with the model"
+    assert chosen.model_mode.frequency == pytest.approx(f, rel=1e-6) and chosen.on_model_mode < chosen.threshold
     assert chosen.mode.frequency == pytest.approx(f, rel=1e-4) and chosen.mode.damping == pytest.approx(zeta, rel=1e-3)
     from_modes = ffbench.shaper_selection(ffbench.load(UNSHAPED), source="modes").mode
     assert from_modes.frequency == pytest.approx(f, rel=1e-6) and from_modes.damping == pytest.approx(zeta, rel=1e-5)
