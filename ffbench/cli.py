@@ -899,6 +899,18 @@ def _unless_interrupted(work):
     return None if _SIGNALLED else out
 
 
+def _simulated(what: str):
+    """A progress line on a terminal's stderr for a measurement ("frf: 12 of 24 s simulated, 50 %"), and the function that clears it."""
+    if not sys.stderr.isatty():
+        return None, lambda: None
+
+    def show(done: float, total: float) -> None:
+        sys.stderr.write(f"\r{what}: {done:.3g} of {total:.3g} s simulated, {100 * done / max(total, 1e-12):.0f} %\x1b[K")
+        sys.stderr.flush()
+
+    return show, lambda: (sys.stderr.write("\r\x1b[K"), sys.stderr.flush())
+
+
 def frf_summary(m) -> str:
     """The table of ``ffbench frf``: the margins (measured and model) and the plant's FRF at a few lines."""
     import numpy as np
@@ -921,11 +933,29 @@ def frf_summary(m) -> str:
         b = getattr(m.model_margins, key) if m.model_margins is not None else None
         diff = f"{100 * (a - b) / abs(b):+.3g} %" if a is not None and b else "-"
         rows.append([key, _fmt(a), _fmt(b), diff, unit])
-    lines.append(_table(rows, ["margin", "measured", "model", "difference", "unit"]))
+    lines.append(_table(rows, ["margin", "measured" if m.linear else "measured*", "model", "difference", "unit"]))
     f = fr.frequency_hz
     mg = m.margins
-    if mg.bandwidth_hz is None:
-        lines.append(f"   note: |L| does not cross 1 inside the band ({f[0]:g}-{f[-1]:g} Hz): no bandwidth or phase margin measured; widen --band")
+    for c in m.caveats:
+        lines.append(f"   * not linear ({c.cause}): {c.message}")
+    if not m.linear:
+        lines.append("   * the measured margins above are not the linear loop's")
+    if mg.bandwidth_hz is None and m.model_margins is None:  # with a model, it says where |L| crosses 1 (below), or the caveats why it does not here
+        lines.append(f"   note: |L| does not cross 1 inside the band ({f[0]:g}-{f[-1]:g} Hz): no bandwidth or phase margin measured; "
+                     "widen --band (or lengthen --period for lower lines)")
+    outside: dict[float, list[str]] = {}
+    for key, what in (("bandwidth_hz", "bandwidth"), ("gain_crossover_hz", "phase margin"), ("phase_crossover_hz", "gain margin")):
+        q = getattr(m.model_margins, key) if m.model_margins is not None else None
+        if q is not None and not f[0] <= q <= f[-1]:
+            outside.setdefault(q, []).append(what)
+    for q, whats in outside.items():
+        lines.append(f"   note: the model's {' and '.join(whats)} {'is' if len(whats) == 1 else 'are'} read at {q:.4g} Hz, outside the band "
+                     f"({f[0]:g}-{f[-1]:g} Hz): the measured {'one is' if len(whats) == 1 else 'ones are'} another crossing's or none; "
+                     + ("lengthen --period" if q < f[0] else "widen --band"))
+    for q in sorted({q for q in (getattr(m.model_margins, k, None) for k in ("bandwidth_hz", "gain_crossover_hz")) if q is not None and f[0] <= q <= f[-1]}):
+        if np.count_nonzero((f >= q / 1.5) & (f <= q * 1.5)) < 3:
+            lines.append(f"   note: fewer than 3 lines within a factor 1.5 of the model's crossover ({q:.4g} Hz; lines {f[1] - f[0]:g} Hz apart): "
+                         "the margins interpolated there are coarse; a longer --period resolves it")
     if mg.modulus_frequency_hz is not None and mg.modulus_frequency_hz in (f[0], f[-1]):
         lines.append(f"   note: |1 + L| is smallest at the band's edge ({mg.modulus_frequency_hz:g} Hz): the modulus margin may lie outside it")
     if m.model_margins is not None and mg.modulus_margin is not None and m.model_margins.modulus_frequency_hz is not None:
@@ -964,7 +994,11 @@ def cmd_frf(args: argparse.Namespace) -> int:
         raise InputError("--trace", _shown(args.trace), "the time series is CSV: give a path ending in .csv")
     _check_outputs(args, {"--json": [Path(args.json)] if args.json else [], "--plot": [Path(args.plot)] if args.plot else [],
                           "--trace": [Path(args.trace)] if args.trace else [], "--rrd": [Path(args.rrd)] if args.rrd else []})
-    m = _interruptible(lambda: frequency.measure(s, _frf_options(args, frequency.Options())))
+    show, clear = _simulated("frf")
+    try:
+        m = _interruptible(lambda: frequency.measure(s, _frf_options(args, frequency.Options()), show))
+    finally:
+        clear()
     print(frf_summary(m), flush=True)
     with files.Outputs() as outputs:
         if args.json:
@@ -995,7 +1029,7 @@ def cmd_frf(args: argparse.Namespace) -> int:
 
 
 def cmd_shaper(args: argparse.Namespace) -> int:
-    """Exit codes: 0 a shaper recommended, 1 none keeps below the threshold (nothing written), 2 bad input."""
+    """Exit codes: 0 a shaper recommended, 1 none keeps below the threshold or the measurement is not linear (nothing written), 2 bad input."""
     import tomli_w
 
     from . import selection
@@ -1015,7 +1049,12 @@ def cmd_shaper(args: argparse.Namespace) -> int:
         from . import frequency
 
         frequency.check_options(options, s.controller.rate)
-    sel = _interruptible(lambda: selection.shaper_selection(s, source=args.source, threshold=args.threshold, band=args.frequency_error, options=options))
+    show, clear = _simulated("shaper")
+    try:
+        sel = _interruptible(lambda: selection.shaper_selection(s, source=args.source, threshold=args.threshold, band=args.frequency_error,
+                                                                options=options, progress=show))
+    finally:
+        clear()
     md = sel.mode
     where = (f"fitted to the measured FRF of the load (peak at {md.peak_hz:.4g} Hz, {sel.measurement.excitation.duration:g} s measured)"
              if md.source == "frf" else "the linearised closed loop's least damped mode (ffbench modes)")
@@ -1026,11 +1065,20 @@ def cmd_shaper(args: argparse.Namespace) -> int:
         if c.impulses is None:
             rows.append([c.kind, "-", "-", *["-" for _ in bands], f"not defined here: {c.note}"])
             continue
-        verdict = "recommended" if c.kind == sel.recommended else ("below, longer" if c.worst[sel.band] <= sel.threshold else "above the threshold")
+        below = c.worst[sel.band] <= sel.threshold
+        verdict = "recommended" if c.kind == sel.recommended else ("below, longer" if below and sel.recommended else "below the threshold" if below else "above the threshold")
         rows.append([c.kind, f"{c.duration:.4g}", f"{100 * c.vibration:.3g} %", *[f"{100 * c.worst[b]:.3g} %" for b in bands], verdict])
     print(_table(rows, ["shaper", "duration [s]", "at the mode", *[f"worst +-{100 * b:g} %" for b in bands], ""]))
     chosen = sel.chosen
-    if chosen is None:
+    if sel.model_mode is not None:
+        print(f"\nthe model's least damped mode: {sel.model_mode.frequency:.6g} Hz, damping {sel.model_mode.damping:.4g} (ffbench modes)"
+              + ("" if sel.on_model_mode is None else f"; {'the recommended shaper' if chosen else 'the shaper it would recommend'} leaves {100 * sel.on_model_mode:.3g} % there"))
+    for c in sel.caveats:
+        print(f"\n* not linear ({c.cause}): {c.message}" if c.cause != "mode" else f"\n* {c.message}")
+    if sel.caveats:
+        amplitude = next((f"--amplitude {c.suggested_amplitude:g}, or " for c in sel.caveats if c.cause == "friction"), "")
+        print(f"\nno recommendation: the fitted mode is not the linear loop's (see *): try {amplitude}--from modes")
+    elif chosen is None:
         print(f"\nnone keeps the vibration below {100 * sel.threshold:g} % over +-{100 * sel.band:g} % of frequency error: "
               "allow a larger threshold or a smaller --frequency-error")
     else:
@@ -1260,7 +1308,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", metavar="SCENARIO")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
     measurement_flags(p, "multisine, 1 N rms, period 2 s, 4 periods x 2 realisations: 20 s for a fast loop")
-    p.add_argument("--json", metavar="PATH", help="write frf.frequency_hz, each FRF's magnitude_db and phase_deg (and under frf.model), frf.coherence, margins, model_margins")
+    p.add_argument("--json", metavar="PATH", help="write frf.frequency_hz, each FRF's magnitude_db and phase_deg (and under frf.model), frf.coherence, margins, model_margins, linear and caveats")
     p.add_argument("--plot", metavar="PATH.png", help="write Bode diagrams (measured and model), the coherence and the Nyquist plot of L with the modulus-margin circle")
     p.add_argument("--trace", metavar="PATH.csv", help="write the measurement's time series as CSV (with force_excitation)")
     p.add_argument("--rrd", metavar="PATH", help="write a rerun recording of the measurement's run")
@@ -1273,7 +1321,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threshold", type=float, default=0.05, help="vibration allowed, a fraction of an unshaped move's (default 0.05)")
     p.add_argument("--frequency-error", type=float, default=0.1, help="the recommended shaper keeps below the threshold over the mode's frequency +- this fraction (default 0.1)")
     measurement_flags(p, "multisine, 1 N rms, period 20 s, 2 periods, 1 realisation")
-    p.add_argument("--json", metavar="PATH", help="write the mode, every kind's duration, vibrations and impulses, and the recommendation")
+    p.add_argument("--json", metavar="PATH", help="write the mode, every kind's duration, vibrations and impulses, the recommendation, linear and caveats")
     p.add_argument("--plot", metavar="PATH.png", help="write the vibration of every kind against the mode's frequency")
     p.add_argument("--write", metavar="PATH.toml", help="write the scenario with the recommended shaper")
     p.set_defaults(func=cmd_shaper)

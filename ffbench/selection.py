@@ -16,11 +16,14 @@ worst over a band of frequency error (+-10 % and +-20 % by default, the
 mode's damping kept), relative to an unshaped move (Singer and Seering's
 percentage vibration). The recommendation is the shortest shaper whose worst
 vibration over the chosen band stays below the threshold (ties: the lower
-vibration).
+vibration). There is none when the measurement is not the linear loop's
+(`ffbench.frequency.Caveat`), or when the model's closed loop contradicts the
+fitted mode (no lightly damped mode, or one outside the frequency-error band).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -107,15 +110,34 @@ def mode_from_frf(f: np.ndarray, h: np.ndarray, rate: float, delay_ticks: int = 
 LIGHT_DAMPING = 0.4
 
 
-def mode_from_modes(s: Any) -> Mode | None:
-    """The least damped oscillatory pole of the linearised sampled closed loop (`ffbench modes`)."""
+def mode_from_modes(s: Any, light: bool = True) -> Mode | None:
+    """The least damped oscillatory pole of the linearised sampled closed loop (`ffbench modes`); with `light`, None unless lightly damped."""
     from . import linear, plant as plant_mod
 
     try:
         md = linear.least_damped_oscillatory(linear.closed_loop_modes(plant_mod.build(s), s))
     except linear.NotLinearisable as exc:
         raise InputError(s.source, "plant", str(exc)) from None
-    return None if md is None or md.damping >= LIGHT_DAMPING else Mode(float(md.frequency), float(md.damping), "modes")
+    return None if md is None or (light and md.damping >= LIGHT_DAMPING) else Mode(float(md.frequency), float(md.damping), "modes")
+
+
+def mode_caveat(s: Any, sel: "Selection") -> tuple[Mode | None, float | None, Any]:
+    """The model's least damped closed-loop mode, the residual vibration the would-be recommendation of `sel` leaves on it,
+    and a `ffbench.frequency.Caveat` when the model contradicts the fit: no lightly damped mode, or that vibration above
+    the threshold (a shaper for the fitted mode that does not calm the model's); else None."""
+    from .frequency import Caveat
+
+    md = mode_from_modes(s, light=False)
+    fit = f"the fitted mode ({sel.mode.frequency:.4g} Hz, damping {sel.mode.damping:.3g}) is not the model's: its linearised closed loop"
+    if md is None or md.damping >= LIGHT_DAMPING:
+        there = "has no oscillatory mode" if md is None else f"has its least damped mode at {md.frequency:.4g} Hz, damping {md.damping:.3g}: nothing to shape"
+        return md, None, Caveat("mode", f"{fit} {there} (ffbench modes)", None, None if md is None else md.frequency, sel.mode.frequency)
+    c = sel.chosen
+    left = None if c is None else shaper_mod.residual_vibration(c.impulses, md.frequency, md.damping)
+    if left is None or left <= sel.threshold:
+        return md, left, None
+    return md, left, Caveat("mode", f"{fit} has it at {md.frequency:.4g} Hz, damping {md.damping:.3g} (ffbench modes), where {c.kind} for the fitted "
+                            f"one leaves {100 * left:.3g} % of the vibration, above the threshold", None, left, md.frequency)
 
 
 @dataclass(frozen=True)
@@ -163,8 +185,12 @@ class Selection:
         threshold: the vibration allowed (fraction of an unshaped move's).
         band: the frequency error the recommendation must tolerate (fraction).
         candidates: every kind, in `ffbench.shaper.KINDS` order.
-        recommended: the chosen kind, or None if none keeps below the threshold.
+        recommended: the chosen kind, or None if none keeps below the threshold or there are caveats.
         measurement: the `ffbench.frequency.Measurement` the mode was found in (None from modes).
+        caveats: why the measured FRF, or the mode fitted to it, is not the linear loop's (`ffbench.frequency.Caveat`);
+            with any, nothing is recommended.
+        model_mode: the model's least damped closed-loop mode, beside a fitted one (None without a model).
+        on_model_mode: the residual vibration the recommendation (or, with caveats, the would-be one) leaves on it.
     """
 
     mode: Mode
@@ -173,6 +199,9 @@ class Selection:
     candidates: tuple[Candidate, ...]
     recommended: str | None
     measurement: Any = field(default=None, repr=False)
+    caveats: tuple = ()
+    model_mode: Mode | None = None
+    on_model_mode: float | None = None
 
     @property
     def chosen(self) -> Candidate | None:
@@ -184,6 +213,9 @@ class Selection:
         return json_safe({"mode": {"frequency": self.mode.frequency, "damping": self.mode.damping, "source": self.mode.source,
                                    "peak_hz": self.mode.peak_hz},
                           "threshold": self.threshold, "band": self.band, "recommended": self.recommended,
+                          "linear": not self.caveats, "caveats": [c.to_json() for c in self.caveats],
+                          "model_mode": None if self.model_mode is None else {"frequency": self.model_mode.frequency, "damping": self.model_mode.damping},
+                          "on_model_mode": self.on_model_mode,
                           "kinds": [c.to_json() for c in self.candidates],
                           "margins": None if self.measurement is None else self.measurement.margins.to_json()})
 
@@ -209,22 +241,23 @@ def check_options(threshold: float, band: float) -> None:
         raise InputError("--frequency-error", f"{band:g}", "a fraction of the mode's frequency, in [0, 1)")
 
 
-def select(mode: Mode, threshold: float = 0.05, band: float = 0.1, measurement: Any = None) -> Selection:
-    """Score every kind for `mode` and recommend the shortest that keeps below `threshold` over +-`band`."""
+def select(mode: Mode, threshold: float = 0.05, band: float = 0.1, measurement: Any = None, caveats: tuple = ()) -> Selection:
+    """Score every kind for `mode` and recommend the shortest that keeps below `threshold` over +-`band` (none with `caveats`)."""
     check_options(threshold, band)
     bands = tuple(sorted(set(BANDS) | {band}))
     cands = candidates(mode, bands)
     ok = [c for c in cands if c.impulses is not None and c.worst[band] <= threshold]
-    best = min(ok, key=lambda c: (round(c.duration, 12), c.worst[band])) if ok else None
-    return Selection(mode, threshold, band, cands, None if best is None else best.kind, measurement)
+    best = min(ok, key=lambda c: (round(c.duration, 12), c.worst[band])) if ok and not caveats else None
+    return Selection(mode, threshold, band, cands, None if best is None else best.kind, measurement, tuple(caveats))
 
 
-def shaper_selection(s: Any, source: str = "frf", threshold: float = 0.05, band: float = 0.1, options: Any = None) -> Selection:
+def shaper_selection(s: Any, source: str = "frf", threshold: float = 0.05, band: float = 0.1, options: Any = None, progress=None) -> Selection:
     """The mode of scenario `s` (measured, or from modes) and the shaper for it.
 
     Args:
         source: "frf" (measure the loop, `ffbench.frequency.measure` with `options`) or "modes".
         options: `ffbench.frequency.Options` for the measurement (default: `SHAPER_MEASUREMENT`).
+        progress: the measurement's (`ffbench.frequency.measure`).
     """
     from . import frequency
 
@@ -236,11 +269,16 @@ def shaper_selection(s: Any, source: str = "frf", threshold: float = 0.05, band:
             raise InputError(s.source, "controller.law", "your own law has no model: use the measured FRF (--from frf)")
         mode, m = mode_from_modes(s), None
     else:
-        m = frequency.measure(s, options if options is not None else SHAPER_MEASUREMENT)
+        m = frequency.measure(s, options if options is not None else SHAPER_MEASUREMENT, progress)
         mode = mode_from_frf(m.frf.frequency_hz, m.frf.load, s.controller.rate, s.delay_ticks)
     if mode is None:
         raise InputError(s.source, "--from", f"no lightly damped oscillatory mode (damping ratio below {LIGHT_DAMPING:g}) found ({source}): nothing for a shaper to cancel")
-    return select(mode, threshold, band, m)
+    sel = select(mode, threshold, band, m)
+    if m is None:
+        return sel
+    model_mode, left, contradiction = mode_caveat(s, sel) if s.controller.law is None else (None, None, None)
+    notes = m.caveats + ((contradiction,) if contradiction is not None else ())
+    return dataclasses.replace(select(mode, threshold, band, m, notes) if notes else sel, model_mode=model_mode, on_model_mode=left)
 
 
 def _shaper_options():
