@@ -1,61 +1,97 @@
 """Iterative learning control (``ffbench learn``): f_(j+1) = Q (f_j + alpha L e_j) over repeated trials.
 
-- e_j: the error the sensor reports in trial j (setpoint minus reading).
-- L, from a model: the inverse of the process sensitivity P S = P / (1 + C P),
-  that is P^-1 + C, with P the sampled plant (delay included) inverted by
-  ZPETC from the plant parameters times (1 + model_error), and C the PD(+I)
-  law applied to the error. One trial then corrects the error the closed
-  loop would leave, not just the plant's.
-- L, without a model: a gain times the error `lead` samples ahead.
-- Q: a zero-phase low-pass (Butterworth, forward and backward), which keeps
-  what the model cannot follow from accumulating.
+The design works on the loop's exact lifted model (BACKGROUND.md section 6):
+over a trial of N ticks the sampled closed loop (the lumped plant with the
+parameters times 1 + model_error, discretised exactly with the zero-order
+hold, the input delay line, the PD(+I) law) maps the learned force samples f
+to the tracking error samples linearly, e = e0 - J f, with J the N x N
+lower-triangular Toeplitz matrix of its impulse response (`Lifted`). The
+error is the sensor's (r - reading), or the load's (r - x_B) where the
+scenario's feedforward targets B of a two-mass plant.
 
-The learned force is added to the scenario's feedforward. After each trial,
-on the error norm (rms of e_j):
+Methods (L):
+- norm-optimal (default; Amann, Owens and Rogers 1996): each update minimises
+  ||e_(j+1)||^2 + w ||f_(j+1) - f_j||^2 on the model, L = (J^T J + w I)^-1 J^T,
+  solved exactly over the finite horizon by a backward Riccati recursion. On
+  an exact model the trial map I - J L = w (J J^T + w I)^-1 never grows the
+  error, for any w > 0. w = `WEIGHT` ||J||^2: the error is learned at every
+  frequency where the loop's gain |J| is above a hundredth of its largest,
+  slowly where it is below (there its components shrink by w / (|J|^2 + w)
+  per trial).
+- inverse: the same with w = `INVERSE_WEIGHT` ||J||^2, the lifted inverse (one
+  trial on an exact model; it amplifies model error).
+- lq: today's frequency-domain learner, L = P^-1 (ZPETC of the sampled
+  plant) + C (the feedback law), with the zero-phase Butterworth Q filter run
+  without end padding (`scipy.signal.filtfilt` pads by odd reflection by
+  default, which fed the end of the trial back into itself: a trial map of
+  spectral radius 1.8-2.1 on notes-pd-order2).
+- `lead` (no model): L = gain times the error `lead` samples ahead, with Q.
 
-- diverged: the trial's run diverged; or its error norm is over
-  `WORSE_THAN_FIRST` times the first trial's (learning made it worse than not
-  learning); or it rose in each of the last `RISING_TRIALS` trials and is
-  over `ABOVE_BEST` times the best so far (sustained growth: a learning that
-  diverges grows geometrically, trial after trial, where one that has reached
-  its floor wobbles up and down). A learning that fell 3x and then rose by a
-  few percent has not diverged.
-- converged: the norm changed by under 1 % from the trial before; or no
-  trial beat the best for `STALLED_TRIALS` trials (the floor of what L and Q
-  can learn); or the norm is at the floor the simulation's rounding and the
-  sensor leave (`floor`).
-- stopped: the trials given ran out while it was still improving.
+Before the first learned trial the trial map's contraction is predicted:
+sup over frequency of |Q (1 - alpha L J)| (the interior of the trial, on the
+model and at worst over the model-error range: the design must tolerate
+plants whose parameters are the model's divided by 1 +- |model_error|, all
+together and one at a time), and for lq / lead the spectral radius of the
+lifted map of the learned force, Q (I - alpha L J), end effects included.
+Where the norm-optimal condition fails over the range the weight is raised
+(`FALLBACK`) until it holds; where it cannot, the learner says so. Beside each
+trial: the measured ratio rms_j / rms_(j-1) and the ratio the model predicted
+for it (worst over the range too).
 
-The best trial (lowest error norm) is kept: its total feedforward force is
-fitted onto the feedforward basis (acceleration, velocity, Coulomb, jerk,
-snap), evaluated where that force acts (after the input delay, at the middle
-of the hold): gains that carry over to other moves, for a feedforward that
-looks ahead by the delay plus half a period.
+States, by one norm (rms of the error):
+- diverged: a trial's run diverged; or the norm is over `WORSE_THAN_FIRST`
+  times the first trial's; or it rose in each of the last `RISING_TRIALS`
+  trials and is over `ABOVE_BEST` times the best (geometric growth).
+- converged: the norm is at most `CONVERGED` of the first trial's, or at the
+  floor that rounding and the sensor leave (`floor`).
+- stalled: no trial beat the best for `STALLED_TRIALS` trials, or the norm
+  changed by under `SETTLED_CHANGE`, above those levels: the floor is named
+  (sensor noise or encoder resolution, Coulomb friction, which the linear J
+  does not have, the Q cut-off, or the finite horizon: what no force within
+  the trial can reach on the model).
+- stopped: the trials ran out while it was still improving.
+
+Only a converged or stalled learn's best trial is fitted onto the
+feedforward basis (acceleration, velocity, Coulomb, jerk, snap), evaluated
+where that force acts (after the input delay, at the middle of the hold):
+gains that carry over to other moves, with the fit's rms residual.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from . import inverse, runner, setpoint as setpoint_mod
+from . import inverse, linear, runner, setpoint as setpoint_mod
 from .errors import InputError
-from .plant import build as build_plant
+from .plant import Plant, build as build_plant
 from .scenario import Scenario
 
-STATES = ("converged", "stopped", "diverged")
+METHODS = ("norm-optimal", "inverse", "lq")
+STATES = ("converged", "stalled", "stopped", "diverged")
+#: Norm-optimal input weight w over ||J||^2.
+WEIGHT = 1e-6
+#: The inverse method's w over ||J||^2: regularised against rounding only.
+INVERSE_WEIGHT = 1e-12
+#: Where the condition fails over the model-error range, w is multiplied by this, at most `FALLBACKS` times.
+FALLBACK = 10.0
+FALLBACKS = 8
+#: A model-based learner whose trial is worse than the best goes back to the best with a quarter of the step, at most this often in a row.
+BACKOFFS = 3
 #: Diverged: the error norm over this multiple of the first trial's.
 WORSE_THAN_FIRST = 1.05
 #: Diverged: the norm rose in each of this many trials in a row ...
 RISING_TRIALS = 3
 #: ... and is over this multiple of the best so far (a steady rise, not a wobble at the floor).
 ABOVE_BEST = 1.2
-#: Converged: no new best for this many trials.
+#: Converged: the error norm at most this fraction of the first trial's.
+CONVERGED = 1e-3
+#: Stalled: no new best for this many trials ...
 STALLED_TRIALS = 3
-#: Converged: the norm changed by less than this fraction from the trial before.
+#: ... or the norm changed by less than this fraction from the trial before.
 SETTLED_CHANGE = 0.01
 #: Rounding floor of the error norm [m]: the physics matches the exact sampled loop to about 1e-11 of the motion.
 ROUNDING_FLOOR = 1e-12
@@ -63,7 +99,11 @@ ROUNDING_FLOOR = 1e-12
 
 @dataclass
 class Trial:
-    """One trial: its error norm, maximum error and the learned signal it ran with."""
+    """One trial: its error norm, maximum error, the learned signal it ran with, and its rate.
+
+    `measured_ratio` is rms_j / rms_(j-1); `predicted_ratio` what the model predicted for it
+    (`predicted_worst`: at worst over the model-error range); NaN for trial 0.
+    """
 
     index: int
     rms_error: float
@@ -72,6 +112,9 @@ class Trial:
     error: np.ndarray = field(repr=False)
     t: np.ndarray = field(repr=False)
     feedforward: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))  # the total feedforward force [N]
+    measured_ratio: float = math.nan
+    predicted_ratio: float = math.nan
+    predicted_worst: float = math.nan
 
 
 @dataclass
@@ -81,12 +124,15 @@ class Learning:
     Attributes:
         scenario: the scenario learned on.
         trials: every trial, in order.
-        state: "converged", "stopped" or "diverged" (see the module's docstring).
+        state: one of `STATES` (see the module's docstring).
         reason: why it ended in that state.
         best: the index of the best trial (lowest error norm), the one the fit uses.
-        gains: the best trial's feedforward fitted on the basis.
+        gains: the best trial's feedforward fitted on the basis (empty unless converged or stalled).
         fit_rms: rms residual of the basis fit [N].
-        settings: the learning's settings (gain, lead, cutoff, model_error, trials).
+        settings: the learning's settings (method, weight, gain, lead, cutoff, model_error, trials).
+        contraction: the predicted contraction per trial before the first learned one (see `Design`).
+        inverse_force: the force the plant's exact sampled inverse needs at each tick [N] (None: not known).
+        floor: the stalled learn's floor ("" otherwise).
     """
 
     scenario: Scenario
@@ -97,6 +143,9 @@ class Learning:
     gains: dict[str, float]
     fit_rms: float
     settings: dict[str, Any] = field(default_factory=dict)
+    contraction: dict[str, Any] = field(default_factory=dict)
+    inverse_force: np.ndarray | None = field(default=None, repr=False)
+    floor: str = ""
 
     @property
     def converged(self) -> bool:
@@ -112,9 +161,9 @@ class Learning:
 
     @property
     def improvement(self) -> float:
-        """The first trial's max error over the best trial's."""
-        best = self.best_trial.max_abs_error
-        return self.trials[0].max_abs_error / best if best else math.inf
+        """The first trial's error norm (rms) over the best trial's: the norm the best trial is chosen by."""
+        best = self.best_trial.rms_error
+        return self.trials[0].rms_error / best if best else math.inf
 
     def to_json(self) -> dict[str, Any]:
         """The JSON layout of ``ffbench learn --json`` (non-finite numbers as "inf"/null)."""
@@ -124,17 +173,20 @@ class Learning:
             "name": self.scenario.name,
             "scenario": self.scenario.to_dict(),
             "settings": dict(self.settings),
+            "contraction": dict(self.contraction),
             "state": self.state,
             "reason": self.reason,
+            "floor": self.floor,
             "best_trial": self.best,
             "improvement": self.improvement,
-            "trials": [{"index": t.index, "rms_error": t.rms_error, "max_abs_error": t.max_abs_error} for t in self.trials],
+            "trials": [{"index": t.index, "rms_error": t.rms_error, "max_abs_error": t.max_abs_error, "measured_ratio": t.measured_ratio,
+                        "predicted_ratio": t.predicted_ratio, "predicted_worst": t.predicted_worst} for t in self.trials],
             "gains": dict(self.gains),
             "fit_rms": self.fit_rms,
         })
 
 
-def check_settings(s: Scenario, trials: int, gain: float, lead: int | None, cutoff: float | None, model_error) -> None:
+def check_settings(s: Scenario, trials: int, gain: float, lead: int | None, cutoff: float | None, model_error, method: str, weight: float | None) -> None:
     """Raise `InputError` (named by the CLI flag) for a setting learning cannot use."""
     if not isinstance(trials, int) or trials < 1:
         raise InputError("--trials", str(trials), "must be at least 1")
@@ -142,6 +194,10 @@ def check_settings(s: Scenario, trials: int, gain: float, lead: int | None, cuto
         raise InputError("--gain", str(gain), "must be a finite number > 0 (the learning gain alpha)")
     if lead is not None and lead < 0:
         raise InputError("--lead", str(lead), "must be >= 0 samples")
+    if method not in METHODS:
+        raise InputError("--method", str(method), f"must be one of {', '.join(METHODS)}")
+    if weight is not None and not (math.isfinite(weight) and weight > 0):
+        raise InputError("--weight", str(weight), "must be a finite number > 0 (norm-optimal's w over ||J||^2)")
     nyquist = s.controller.rate / 2
     if cutoff is not None and not (math.isfinite(cutoff) and 0 < cutoff < nyquist):
         raise InputError("--cutoff", str(cutoff), f"must be > 0 Hz and below the Nyquist frequency, {nyquist:g} Hz (half the control rate)")
@@ -151,44 +207,310 @@ def check_settings(s: Scenario, trials: int, gain: float, lead: int | None, cuto
             raise InputError("--model-error", str(model_error), "must be a finite number > -1 (the model's parameters are the plant's times 1 + error)")
 
 
-def _learning_operator(s: Scenario, model_error, lead: int | None, gain: float):
-    """L as a function of an error signal over the ticks."""
+# -- the lifted model ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Lifted:
+    """The lifted model of one trial: (J f)_k = C x_k, x_(k+1) = A x_k + B f_k from x_0 = 0.
+
+    Attributes:
+        A, B, C: the sampled closed loop (`ffbench.linear.closed_loop` on the model's one-period map),
+            the feedforward force in, the target body's position out.
+        h: J's first column, the impulse response (h_0 = 0: the hold; a delay of n ticks adds n more zeros).
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    h: np.ndarray
+
+    def __matmul__(self, f: np.ndarray) -> np.ndarray:
+        from scipy import signal
+
+        return signal.fftconvolve(self.h, f)[: len(f)]
+
+    def transpose(self, e: np.ndarray) -> np.ndarray:
+        """J^T e."""
+        from scipy import signal
+
+        return np.ascontiguousarray(signal.fftconvolve(self.h, e[::-1])[: len(e)][::-1])
+
+    def response(self, w: np.ndarray) -> np.ndarray:
+        """The loop's frequency response C (e^jw I - A)^-1 B at w [rad per tick]."""
+        n = len(self.B)
+        Z = np.exp(1j * w)[:, None, None] * np.eye(n) - self.A
+        return np.linalg.solve(Z, np.broadcast_to(self.B, (len(w), n)).astype(complex)[..., None])[..., 0] @ self.C
+
+    def matrix(self) -> np.ndarray:
+        """J as a dense N x N matrix (for short trials)."""
+        from scipy.linalg import toeplitz
+
+        return toeplitz(self.h, np.zeros(len(self.h)))
+
+    @property
+    def stable(self) -> bool:
+        return bool(np.max(np.abs(np.linalg.eigvals(self.A))) < 1.0)
+
+    def norm(self) -> float:
+        """||J||, the largest singular value (power iteration on J^T J; 60 steps fix it to well under a percent)."""
+        v = np.ones(len(self.h))
+        sigma = 0.0
+        for _ in range(60):
+            u = self.transpose(self @ v)
+            sigma, v = math.sqrt(np.linalg.norm(u)), u / np.linalg.norm(u)
+        return sigma
+
+
+def _tick(p: Mapping[str, float], plant: Plant, rate: float) -> tuple[np.ndarray, np.ndarray]:
+    """The model's exact zero-order-hold map over one period, in MuJoCo's state order (qpos, qvel)."""
+    from scipy.linalg import expm
+
+    A, B = inverse.plant_state_space(p, plant.two_mass)
+    ch, nv = plant.channels[0], plant.model.nv
+    n = A.shape[0]
+    # Phi and Gam in one matrix exponential of [[A, B], [0, 0]] / rate.
+    E = expm(np.block([[A, B], [np.zeros((1, n + 1))]]) / rate)
+    order = [ch.qpos_a, nv + ch.dof_a] + ([ch.qpos_b, nv + ch.dof_b] if plant.two_mass else [])
+    Phi, Gam = np.zeros((2 * nv, 2 * nv)), np.zeros((2 * nv, plant.model.nu))
+    Phi[np.ix_(order, order)] = E[:n, :n]
+    Gam[order, ch.actuator] = E[:n, n]
+    return Phi, Gam
+
+
+def target_b(s: Scenario, plant: Plant) -> bool:
+    """The learned error is the load's (r - x_B): a two-mass plant whose feedforward targets B."""
+    return plant.two_mass and s.feedforward.target == "b"
+
+
+def lifted(s: Scenario, plant: Plant, p: Mapping[str, float]) -> Lifted:
+    """The lifted model of the scenario's loop with the lumped parameters `p` (see `Lifted`)."""
+    A, Bf = linear.closed_loop(plant, s, _tick(p, plant, s.controller.rate))
+    ch = plant.channels[0]
+    C = np.zeros(A.shape[0])
+    C[ch.qpos_b if target_b(s, plant) else ch.qpos_a] = 1.0
+    B = Bf[:, 0]
+    h = np.zeros(s.n_ticks)
+    x = B.copy()
+    for k in range(1, s.n_ticks):
+        h[k] = C @ x
+        x = A @ x
+    return Lifted(A, B, C, h)
+
+
+def error_range(plant: Plant, model: Mapping[str, float], model_error) -> list[dict[str, float]]:
+    """The plants the design must tolerate: the model's parameters over 1 +- |error|, all together and one at a time."""
+    linear_keys = [k for k in model if k != "coulomb"]
+    size = {k: abs(model_error.get(k, 0.0) if isinstance(model_error, Mapping) else model_error) for k in linear_keys}
+    out = []
+    for sign in (1.0, -1.0):
+        groups = [linear_keys] + ([[k] for k in linear_keys] if len(linear_keys) > 1 else [])
+        for group in groups:
+            if any(size[k] for k in group):
+                out.append({k: v / (1.0 + sign * size[k]) if k in group else v for k, v in model.items()})
+    return out
+
+
+class NormOptimal:
+    """The norm-optimal update Δf = (J^T J + w I)^-1 J^T e, exact over the horizon: the LQ tracking problem
+    min sum_k (e_k - C x_k)^2 + w Δf_k^2 on the lifted model's state space, by a backward Riccati recursion."""
+
+    def __init__(self, model: Lifted, w: float):
+        A, B, C = model.A, model.B, model.C
+        n, N = len(B), len(model.h)
+        self.model, self.w = model, w
+        self.K, self.r = np.zeros((N, n)), np.ones(N)
+        P, CC = np.outer(C, C), np.outer(C, C)
+        for k in range(N - 2, -1, -1):
+            PB = P @ B
+            self.r[k] = w + B @ PB
+            self.K[k] = PB @ A / self.r[k]
+            P = CC + A.T @ P @ A - self.r[k] * np.outer(self.K[k], self.K[k])
+            P = 0.5 * (P + P.T)
+
+    def __call__(self, e: np.ndarray) -> np.ndarray:
+        A, B, C = self.model.A, self.model.B, self.model.C
+        At, K, r = A.T, self.K, self.r
+        N = len(e)
+        g = np.zeros(N)
+        s = C * e[-1]
+        for k in range(N - 2, -1, -1):
+            Bs = B @ s
+            g[k] = Bs / r[k]
+            s = C * e[k] + At @ s - K[k] * Bs
+        u = np.zeros(N)
+        x = np.zeros(len(B))
+        for k in range(N - 1):
+            u[k] = g[k] - K[k] @ x
+            x = A @ x + B * u[k]
+        return u
+
+
+def _lq_operator(s: Scenario, plant: Plant, p: Mapping[str, float], lead: int | None) -> Callable[[np.ndarray], np.ndarray]:
+    """The lq learner's L (P^-1 by ZPETC, plus the feedback law C), or without a model the error `lead` samples ahead."""
     c, rate = s.controller, s.controller.rate
     if lead is not None:
-        def l_gain(e: np.ndarray) -> np.ndarray:
+        def l_lead(e: np.ndarray) -> np.ndarray:
             out = np.zeros_like(e)
             out[: len(e) - lead] = e[lead:]
-            return gain * out
-        return l_gain
+            return out
+        return l_lead
 
     from scipy import signal
 
-    plant = build_plant(s)
-    p = inverse.model_parameters(plant.params, model_error)
-    A, B = inverse.plant_state_space(p, plant.two_mass)
-    nx = A.shape[0]
-    measured = 2 if plant.two_mass and c.measure == "b" else 0
-    Phi, Gam, *_ = signal.cont2discrete((A, B, np.eye(nx), np.zeros((nx, 1))), 1.0 / rate, method="zoh")
-    C = np.zeros((1, nx))
-    C[0, measured] = 1.0
-    num, den = signal.ss2tf(Phi, Gam, C, np.zeros((1, 1)))
+    ch = plant.channels[0]
+    Phi, Gam = _tick(p, plant, rate)
+    out = np.zeros((1, Phi.shape[0]))
+    out[0, ch.qpos_b if c.measure == "b" else ch.qpos_a] = 1.0
+    num, den = signal.ss2tf(Phi, Gam[:, [ch.actuator]], out, np.zeros((1, 1)))
     z = inverse.zpetc_design(num[0], den, s.delay_ticks, s.feedforward.zpetc_margin)
 
     def l_model(e: np.ndarray) -> np.ndarray:
         padded = np.concatenate([e, np.full(z.preview, e[-1])])
-        plant_inverse = z.feedforward(padded)[: len(e)]
-        feedback = c.kp * e + c.kv * np.gradient(e) * rate + c.ki / rate * np.cumsum(e)
-        return gain * (plant_inverse + feedback)
+        return z.feedforward(padded)[: len(e)] + c.kp * e + c.kv * np.gradient(e) * rate + c.ki / rate * np.cumsum(e)
 
     return l_model
 
 
-def _q_filter(rate: float, cutoff: float | None):
+def _q_filter(rate: float, cutoff: float) -> Callable[[np.ndarray], np.ndarray]:
+    """Zero-phase Butterworth low-pass, forward and backward, without end padding (odd padding feeds the trial's end back into itself)."""
     from scipy import signal
 
-    fc = cutoff if cutoff else rate / 20
-    b, a = signal.butter(2, fc, fs=rate)
-    return lambda x: signal.filtfilt(b, a, x, padlen=min(3 * max(len(a), len(b)), len(x) - 1))
+    b, a = signal.butter(2, cutoff, fs=rate)
+    return lambda x: signal.filtfilt(b, a, x, padtype=None)
+
+
+@dataclass
+class Design:
+    """The learning operator: the update f -> f_next from the trial's error, and its predicted contraction.
+
+    contraction: "nominal" and "worst" sup over frequency of |Q (1 - alpha L J)| in the trial's interior, on the
+    model and over the model-error range (None where the feedback loop is unstable: no frequency-domain bound);
+    "halving_below_hz": up to which frequency the model's error halves per trial; "radius": the lifted map's
+    spectral radius (lq and lead: end effects included); "guaranteed": worst <= 1; "note": what the design did.
+    """
+
+    update: Callable[[np.ndarray, np.ndarray], np.ndarray]
+    model: Lifted
+    family: list[Lifted]
+    contraction: dict[str, Any]
+    settings: dict[str, Any]
+
+
+#: Trials of at most this many ticks are checked on the dense lifted map (exact, the trial's ends included); longer
+#: ones in the frequency domain, on the trial's interior.
+DENSE_TICKS = 1200
+
+
+def _power_norm(apply: Callable[[np.ndarray], np.ndarray], apply_t: Callable[[np.ndarray], np.ndarray], n: int, steps: int = 100) -> float:
+    """The spectral norm of a linear map from its products (power iteration on A^T A)."""
+    v = np.random.default_rng(0).standard_normal(n)
+    sigma = 0.0
+    for _ in range(steps):
+        u = apply_t(apply(v))
+        size = np.linalg.norm(u)
+        if size == 0:
+            return 0.0
+        sigma, v = math.sqrt(size), u / size
+    return sigma
+
+
+def _halving(omega: np.ndarray, mag: np.ndarray, rate: float) -> float:
+    """Up to which frequency [Hz] the trial map at least halves the error (0: not even at the lowest)."""
+    above = np.nonzero(mag > 0.5)[0]
+    top = omega[above[0] - 1] if len(above) and above[0] > 0 else (omega[-1] if not len(above) else 0.0)
+    return float(top * rate / (2 * math.pi))
+
+
+def _design(s: Scenario, plant: Plant, method: str, weight: float | None, gain: float, lead: int | None, cutoff: float | None, model_error) -> Design:
+    p = inverse.model_parameters(plant.params, model_error)
+    model = lifted(s, plant, p)
+    family = [lifted(s, plant, q) for q in error_range(plant, p, model_error)]
+    N, rate = s.n_ticks, s.controller.rate
+    model_based = lead is None and method != "lq"
+    dense = N <= DENSE_TICKS
+    stable = model.stable and all(m.stable for m in family)
+    size = 2 * N
+    omega = 2 * math.pi * np.arange(size // 2 + 1) / size
+    G = [m.response(omega) for m in [model] + family] if stable and not dense else []
+    norm2 = (float(np.abs(G[0]).max()) if G else model.norm()) ** 2  # a stable loop's ||J||: its peak gain, to which a long trial's tends
+    w = (weight if weight is not None else WEIGHT if method == "norm-optimal" else INVERSE_WEIGHT) * norm2
+    fc = cutoff if cutoff else (None if model_based else rate / 20)
+    lag = int(np.argmax(model.h != 0))  # the first ticks' error no force in the trial reaches
+    delta = np.zeros(N)
+    delta[N // 2] = 1.0
+
+    def operators(w: float, fc: float | None):
+        Q = _q_filter(rate, fc) if fc else (lambda x: x)
+        L = NormOptimal(model, w) if model_based else _lq_operator(s, plant, p, lead)
+        return Q, L
+
+    def rates(w: float, fc: float | None, Q, L) -> tuple[list[float], float, float | None]:
+        """The trial map's norm on the model and each plant of the range, its halving band, the lifted radius (lq, lead)."""
+        from scipy import signal
+
+        radius = None
+        if not model_based:
+            from scipy.sparse.linalg import LinearOperator, eigs
+
+            op = LinearOperator((N, N), matvec=lambda f: Q(np.ravel(f) - gain * L(model @ np.ravel(f))), dtype=float)
+            radius = float(abs(eigs(op, k=1, which="LM", return_eigenvectors=False, tol=1e-6, maxiter=5000, v0=np.ones(N))[0]))
+        if dense:
+            I = np.eye(N)
+            QL = np.column_stack([Q(gain * L(col)) for col in I])
+            mats = [m.matrix() for m in [model] + family]
+            if fc:  # the learned force's map Q (I - alpha L J): its convergence
+                maps = [np.column_stack([Q(col) for col in I]) - QL @ J for J in mats]
+            else:  # the error's map I - alpha J L, past the first ticks that nothing reaches
+                maps = [(I - J @ QL)[lag:, lag:] for J in mats]
+            norms = [_power_norm(lambda v, M=M: M @ v, lambda v, M=M: M.T @ v, len(M)) for M in maps]
+            return norms, math.nan, radius
+        if not G:
+            return [], math.nan, radius
+        if model_based:
+            Lw = gain * np.conj(G[0]) / (np.abs(G[0]) ** 2 + w)
+        else:
+            k = L(delta)
+            buf = np.zeros(size)
+            buf[: N - N // 2], buf[size - N // 2 :] = k[N // 2 :], k[: N // 2]
+            Lw = gain * np.fft.rfft(buf)
+        Qw = np.abs(signal.freqz(*signal.butter(2, fc, fs=rate), worN=omega)[1]) ** 2 if fc else 1.0
+        mags = [np.abs(Qw * (1 - Lw * g)) for g in G]
+        return [float(m.max()) for m in mags], _halving(omega, mags[0], rate), radius
+
+    note, tried = "", []
+    Q, L = operators(w, fc)
+    norms, band, radius = rates(w, fc, Q, L)
+
+    def holds(norms, radius) -> bool:
+        return (not norms or max(norms) <= 1.0 + 1e-9) and (radius is None or radius < 1.0)
+
+    ok = holds(norms, radius)
+    if not ok and model_based:  # the safe design: a larger weight (kept only where it makes the map contract)
+        first = (w, Q, L, norms, band)
+        for _ in range(FALLBACKS):
+            w *= FALLBACK
+            Q, L = operators(w, fc)
+            norms, band, radius = rates(w, fc, Q, L)
+            if holds(norms, radius):
+                ok, note = True, f"raised w to {w / norm2:.3g} ||J||^2 so that the trial map contracts over the model-error range"
+                break
+        if not ok:
+            w, Q, L, norms, band = first
+    if not ok:
+        note = "the trial map is not predicted to contract" + (f" (norm up to {max(norms):.4g})" if norms else "") + (
+            f" (lifted spectral radius {radius:.3g})" if radius is not None and radius >= 1 else "") + (
+            "" if lead is not None else "; each trial's step is limited to what the model-error range predicts does not grow the error")
+    elif not norms:
+        note = "the feedback loop is unstable: no frequency-domain bound; the per-trial prediction on the lifted model stands"
+    contraction = {"nominal": norms[0] if norms else None, "worst": max(norms) if norms else None, "lifted": dense,
+                   "halving_below_hz": None if math.isnan(band) else band, "radius": radius, "guaranteed": bool(ok and norms), "note": note}
+    settings = {"method": "lead" if lead is not None else method, "weight": w / norm2 if model_based else None, "norm_J": math.sqrt(norm2), "cutoff": fc}
+
+    def update(f: np.ndarray, e: np.ndarray) -> np.ndarray:
+        return Q(f + gain * L(e))
+
+    return Design(update, model, family, contraction, settings)
 
 
 def fit_basis(s: Scenario, t: np.ndarray, force: np.ndarray, two_mass: bool) -> tuple[dict[str, float], float]:
@@ -207,10 +529,42 @@ def fit_basis(s: Scenario, t: np.ndarray, force: np.ndarray, two_mass: bool) -> 
     return dict(zip(names, map(float, theta))), float(np.sqrt(np.mean(resid**2))) if len(resid) else 0.0
 
 
+def inverse_force(s: Scenario, plant: Plant, t: np.ndarray) -> np.ndarray | None:
+    """The feedforward the true plant's exact sampled inverse needs in this loop (the feedback acting on r): None where
+    the inverse is not exact (zeros left to ZPETC) or cannot be designed."""
+    import dataclasses
+
+    c = s.controller
+    exact = dataclasses.replace(s, feedforward=dataclasses.replace(s.feedforward, model_error=0.0, zpetc_margin=0.0))
+    try:
+        d, z = inverse.sampled(exact, plant.params, plant.two_mass, setpoint_mod.build(s), t)
+    except inverse.DesignError:
+        return None
+    if len(z.unacceptable):
+        return None
+    r = setpoint_mod.build(s).sample(t)
+    gap = r.position - d.reference  # the loop's feedback acts on r, the design's on its reference (zero error on it)
+    return sum(d.parts.values()) - (c.kp * gap + c.kv * (r.velocity - d.reference_velocity) + c.ki / c.rate * np.cumsum(gap))
+
+
 def floor(s: Scenario) -> float:
     """The error norm below which there is nothing left to learn [m]: rounding, or what the sensor alone reports."""
     sensor = math.sqrt(s.sensor.noise**2 + s.sensor.resolution**2 / 12)
     return max(ROUNDING_FLOOR, 2.0 * sensor)
+
+
+def _floor_name(s: Scenario, plant: Plant, trial: Trial, cutoff: float | None) -> str:
+    """What a stalled learn's floor is."""
+    sensor = math.sqrt(s.sensor.noise**2 + s.sensor.resolution**2 / 12)
+    if sensor > 0 and trial.rms_error <= 10 * sensor:
+        return f"sensor noise and encoder resolution (their rms {sensor:.3g})"
+    if plant.params.coulomb:
+        return f"Coulomb friction ({plant.params.coulomb:g}): stick and slip, which the linear model J does not have"
+    if cutoff:
+        return f"the Q filter's cut-off ({cutoff:g} Hz): what it removes is not learned"
+    if trial.predicted_ratio > 0.9:
+        return "the finite horizon: what no force within the trial can change on the model (its first ticks, its slow modes)"
+    return "the model error: the plant does not follow the model's prediction"
 
 
 def _verdict(trials: list[Trial], best: int, level: float) -> tuple[str, str] | None:
@@ -220,21 +574,45 @@ def _verdict(trials: list[Trial], best: int, level: float) -> tuple[str, str] | 
     if not math.isfinite(now.rms_error):
         return "diverged", f"trial {j}'s run diverged"
     if now.rms_error <= level:
-        return "converged", f"the error norm {now.rms_error:.3g} m is at the floor of rounding and the sensor ({level:.3g} m)"
+        return "converged", f"the error norm {now.rms_error:.3g} is at the floor of rounding and the sensor ({level:.3g})"
     if j == 0:
         return None
     first, prev = trials[0].rms_error, trials[-2].rms_error
     if now.rms_error > WORSE_THAN_FIRST * first:
-        return "diverged", f"trial {j}'s error norm {now.rms_error:.3g} m is above the first trial's ({first:.3g} m): learning made it worse"
+        return "diverged", f"trial {j}'s error norm {now.rms_error:.3g} is above the first trial's ({first:.3g}): learning made it worse"
     norms = [t.rms_error for t in trials]
     rising = len(norms) > RISING_TRIALS and all(b > a for a, b in zip(norms[-RISING_TRIALS - 1 :], norms[-RISING_TRIALS:]))
     if rising and now.rms_error > ABOVE_BEST * norms[best]:
         return "diverged", f"the error norm rose for {RISING_TRIALS} trials, to {now.rms_error / norms[best]:.3g}x the best (trial {best})"
-    if abs(now.rms_error - prev) <= SETTLED_CHANGE * prev:
-        return "converged", f"the error norm changed by under {SETTLED_CHANGE:.0%} from trial {j - 1}"
-    if j - best >= STALLED_TRIALS:
-        return "converged", f"no trial beat trial {best} for {STALLED_TRIALS} trials: the floor of what L and Q learn"
+    settled = abs(now.rms_error - prev) <= SETTLED_CHANGE * prev
+    if settled or j - best >= STALLED_TRIALS:
+        why = f"the error norm changed by under {SETTLED_CHANGE:.0%} from trial {j - 1}" if settled else f"no trial beat trial {best} for {STALLED_TRIALS} trials"
+        if norms[best] <= CONVERGED * first:
+            return "converged", f"{why}, at {norms[best] / first:.3g} of the first trial's"
+        return "stalled", why
     return None
+
+
+def robust_step(e: np.ndarray, responses: list[np.ndarray]) -> tuple[float, float, float]:
+    """The step s in (0, 1] along an update whose error responses J_i df are given (the model's first, then each
+    plant of the model-error range) that minimises the model's predicted error norm ||e - s J df||, with the
+    predicted ratios ||e_next|| / ||e|| on the model and at worst over the range."""
+    ee = float(e @ e)
+    if ee == 0:
+        return 1.0, math.nan, math.nan
+    coef = [(float(e @ r), float(r @ r)) for r in responses]
+    c, d = coef[0]
+    step = min(1.0, max(c / d, 0.0)) if d > 0 else 1.0
+    ratios = [math.sqrt(max(ee - 2 * step * c + step * step * d, 0.0) / ee) for c, d in coef]
+    return step, ratios[0], max(ratios)
+
+
+def _ratio(a: float, b: float) -> float:
+    return a / b if b > 0 and math.isfinite(a) and math.isfinite(b) else math.nan
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(x**2)))
 
 
 def learn(
@@ -243,37 +621,71 @@ def learn(
     gain: float = 1.0,
     lead: int | None = None,
     cutoff: float | None = None,
-    model_error=0.0,
+    model_error=None,
+    method: str = "norm-optimal",
+    weight: float | None = None,
 ) -> Learning:
-    """Run up to `trials` trials of iterative learning on the scenario's move (see the module's docstring)."""
+    """Run up to `trials` trials of iterative learning on the scenario's move (see the module's docstring).
+
+    model_error: the model's parameters are the plant's times 1 + model_error (None: the scenario's
+    feedforward.model_error); the design must tolerate that much. weight: norm-optimal's w over ||J||^2.
+    """
     from .plant import build_lumped
 
-    build_lumped(s, "ffbench learn")
-    check_settings(s, trials, gain, lead, cutoff, model_error)
-    L = _learning_operator(s, model_error, lead, gain)
-    Q = _q_filter(s.controller.rate, cutoff)
+    plant = build_lumped(s, "ffbench learn")
+    model_error = s.feedforward.model_error if model_error is None else model_error
+    check_settings(s, trials, gain, lead, cutoff, model_error, method, weight)
+    design = _design(s, plant, method, weight, gain, lead, cutoff, model_error)
+    on_b = target_b(s, plant)
     f = np.zeros(s.n_ticks)
     out: list[Trial] = []
     best = 0
     level = floor(s)
     state, reason = "stopped", f"the {trials} trials ran out while the error was still improving"
+    predicted = worst = math.nan
+    scale, backoffs, base = 1.0, 0, 0
     for j in range(trials):
         tr = runner.whole(runner.run(s, learned=f)).trace
-        e = tr["setpoint"] - tr["sensor_position"]
-        if len(e) < s.n_ticks:  # the trial diverged: nothing to learn from
-            out.append(Trial(j, math.inf, math.inf, f.copy(), e, tr.t, tr["force_feedforward"]))
+        e = tr["setpoint"] - (tr["position_b"] if on_b else tr["sensor_position"])
+        finite = len(e) == s.n_ticks
+        out.append(Trial(j, _rms(e) if finite else math.inf, float(np.max(np.abs(e))) if finite else math.inf, f.copy(), e, tr.t, tr["force_feedforward"]))
+        if j:
+            out[-1].measured_ratio = _ratio(out[-1].rms_error, out[base].rms_error)
+            out[-1].predicted_ratio, out[-1].predicted_worst = predicted, worst
+        worse = j > 0 and not out[-1].rms_error <= out[best].rms_error * (1 + SETTLED_CHANGE)
+        if out[-1].rms_error < out[best].rms_error:
+            best = j
+        if worse and design.settings["method"] != "lead":  # a model-based learner backs off to the best trial, with a smaller step
+            backoffs += 1
+            if backoffs > BACKOFFS:
+                state, reason = "stalled", f"{BACKOFFS} ever smaller steps from trial {best} each made the error worse"
+                break
+            scale /= 4
         else:
-            out.append(Trial(j, float(np.sqrt(np.mean(e**2))), float(np.max(np.abs(e))), f.copy(), e, tr.t, tr["force_feedforward"]))
-            if out[-1].rms_error < out[best].rms_error:
-                best = j
-        verdict = _verdict(out, best, level)
-        if verdict:
-            state, reason = verdict
+            backoffs = 0
+            verdict = _verdict(out, best, level)
+            if verdict:
+                state, reason = verdict
+                break
+        if j == trials - 1:
             break
-        f = Q(f + L(e))
+        base = best if worse and design.settings["method"] != "lead" else j
+        f0, e0 = out[base].learned, out[base].error
+        change = design.update(f0, e0) - f0
+        step, predicted, worst = robust_step(e0, [m @ change for m in [design.model] + design.family])
+        f = f0 + scale * step * change
+        if scale < 1:
+            predicted, worst = math.nan, math.nan
+    first = out[0].rms_error
     if state == "stopped" and trials == 1:
         reason = "one trial: nothing learned yet"
+    elif state == "stopped" and out[best].rms_error <= CONVERGED * first:
+        state, reason = "converged", f"the error norm fell to {out[best].rms_error / first:.3g} of the first trial's (at most {CONVERGED:g})"
+    name = _floor_name(s, plant, out[-1], design.settings["cutoff"]) if state == "stalled" else ""
+    if name:
+        reason = f"{reason}: stalled at {out[best].rms_error / first:.3g} of the first trial's; the floor is {name}"
     b = out[best]
-    gains, fit_rms = fit_basis(s, b.t, b.feedforward, build_plant(s).two_mass) if math.isfinite(b.rms_error) else ({}, math.nan)
-    settings = {"trials": trials, "gain": gain, "lead": lead, "cutoff": cutoff if cutoff else s.controller.rate / 20, "model_error": model_error}
-    return Learning(s, out, state, reason, best, gains, fit_rms, settings)
+    fitted = state in ("converged", "stalled") and math.isfinite(b.rms_error)
+    gains, fit_rms = fit_basis(s, b.t, b.feedforward, plant.two_mass) if fitted else ({}, math.nan)
+    settings = {"trials": trials, "gain": gain, "lead": lead, "model_error": model_error, **design.settings}
+    return Learning(s, out, state, reason, best, gains, fit_rms, settings, design.contraction, inverse_force(s, plant, out[0].t), name)

@@ -175,17 +175,23 @@ def plant_modes(plant: Plant) -> list[Mode]:
 
 
 def closed_loop_matrix(plant: Plant, s: Scenario) -> np.ndarray:
-    """The sampled closed loop of every channel, about rest at the home pose, for zero setpoint.
+    """The sampled closed loop of every channel, about rest at the home pose, for zero setpoint (see `closed_loop`)."""
+    return closed_loop(plant, s)[0]
 
-    State: x, then for each channel j its delay line u_(k-1) .. u_(k-n_j) and its integral I_(k-1)
-    (left out where ki_j = 0: a pole at 1 the loop does not have). For channel j,
-    u_k = -kp y_k - kv y'_k + (ki / rate) I_k, I_k = I_(k-1) - y_k, and the
-    force applied over period k is u_(k-n_j), n_j its delay in ticks.
+
+def closed_loop(plant: Plant, s: Scenario, tick: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The sampled closed loop of every channel and where a feedforward force enters it: M, Bf with x+ = M x + Bf f.
+
+    State: x (MuJoCo's (qpos, qvel) order), then for each channel j its delay line u_(k-1) .. u_(k-n_j)
+    and its integral I_(k-1) (left out where ki_j = 0: a pole at 1 the loop does not have). For channel j,
+    u_k = -kp y_k - kv y'_k + (ki / rate) I_k + f_k, I_k = I_(k-1) - y_k, and the
+    force applied over period k is u_(k-n_j), n_j its delay in ticks. `tick` replaces the
+    plant's own one-period map (Phi, Gam) (a model's, as `ffbench learn` designs on); Bf has a column per channel.
     """
     from .robot import per_joint
 
     c = s.controller
-    Phi, Gam = tick_matrices(plant, s.steps_per_tick)
+    Phi, Gam = tick if tick is not None else tick_matrices(plant, s.steps_per_tick)
     nv = plant.model.nv
     nx = Phi.shape[0]
     kp, kv, ki = (per_joint(s, plant, f"controller.{k}") for k in ("kp", "kv", "ki"))
@@ -197,6 +203,7 @@ def closed_loop_matrix(plant: Plant, s: Scenario) -> np.ndarray:
         at += nd + 1
     n = at
     M = np.zeros((n, n))
+    Bf = np.zeros((n, plant.n))
     M[:nx, :nx] = Phi
     for j, ch in enumerate(plant.channels):
         iq, iv = (ch.qpos_b, ch.dof_b) if c.measure == "b" else (ch.qpos_a, ch.dof_a)
@@ -212,7 +219,9 @@ def closed_loop_matrix(plant: Plant, s: Scenario) -> np.ndarray:
         if nd == 0:
             M[:nx, :nx] += np.outer(g, Kx)
             M[:nx, ii] = g * kidt
+            Bf[:nx, j] = g
         else:
+            Bf[line, j] = 1.0
             M[:nx, line + nd - 1] = g  # the oldest command is applied
             M[line, :nx] = Kx  # u_k enters the line
             M[line, ii] = kidt
@@ -221,7 +230,7 @@ def closed_loop_matrix(plant: Plant, s: Scenario) -> np.ndarray:
         M[ii, :nx] = -C
         M[ii, ii] = 1.0
     keep = [i for i in range(n) if not any(i == starts[j] + delays[j] and ki[j] == 0 for j in range(plant.n))]
-    return M[np.ix_(keep, keep)] if len(keep) < n else M
+    return M[np.ix_(keep, keep)], Bf[keep]
 
 
 def closed_loop_modes(plant: Plant, s: Scenario) -> list[Mode]:
