@@ -142,9 +142,9 @@ def learn(s: Scenario, trials: int = 10, **options: Any):
 
     s = _scenario(s, "learn")
     _whole("learn", "trials", trials, 1)
-    for name in ("gain", "cutoff", "model_error"):
+    for name in ("gain", "cutoff", "model_error", "weight"):
         if name in options:
-            _real("learn", name, options[name], optional=name == "cutoff")
+            _real("learn", name, options[name], optional=name != "gain")
     if "lead" in options:
         _whole("learn", "lead", options["lead"], optional=True)
     return learning.learn(s, trials=trials, **options)

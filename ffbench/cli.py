@@ -667,7 +667,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
 
 def cmd_learn(args: argparse.Namespace) -> int:
-    """Exit codes: 0 converged or stopped, 1 diverged, 2 bad input."""
+    """Exit codes: 0 converged, stalled or stopped, 1 diverged, 2 bad input."""
     import tomli_w
 
     from . import learning as learn_mod
@@ -683,27 +683,55 @@ def cmd_learn(args: argparse.Namespace) -> int:
     # Every output can be written, checked before the first trial (the trials take a while; a bad path after them loses them).
     _check_outputs(args, {"--json": [Path(args.json)] if args.json else [], "--plot": [Path(args.plot)] if args.plot else [],
                           "--rrd": [rrd] if rrd is not None else [], "--write": [Path(args.write)] if args.write else []})
+    m_, n_ = _units(s, "m", "N")  # rad, N m on a rotary plant
+    widths = (9, 15, 15, 11, 10, 20)
+    row = lambda cells: "  ".join(str(c).ljust(w) for c, w in zip(cells, widths)).rstrip()  # noqa: E731
+    ratio = lambda x: f"{x:.4g}" if math.isfinite(x) else "-"  # noqa: E731
+    first: list = []
+
+    def report(item) -> None:
+        if isinstance(item, learn_mod.Design):
+            st, c = item.settings, item.contraction
+            how = {"lead": f"no model, L = gain times the error {args.lead} samples ahead", "lq": "L = P^-1 (ZPETC) + C with a Q filter",
+                   "inverse": "the lifted inverse", "norm-optimal": "norm-optimal"}[st["method"]]
+            weight = f", w = {st['weight']:.3g} ||J||^2 (||J|| = {st['norm_J']:.3g} {m_}/{n_})" if st["weight"] is not None else ""
+            qf = f", Q cut-off {st['cutoff']:g} Hz" if st["cutoff"] else ""
+            me = args.model_error if args.model_error is not None else s.feedforward.model_error
+            print(f"== learning {s.name}: {how}{weight}{qf}, gain {args.gain:g}, model error {me}")
+            where = "the lifted trial map's norm" if c["lifted"] else "sup over frequency of |Q (1 - L J)|"
+            if c["nominal"] is not None:
+                band = f"; the error halves per trial up to {c['halving_below_hz']:.3g} Hz" if c["halving_below_hz"] else ""
+                print(f"predicted contraction per trial ({where}): {c['nominal']:.4g} on the model, {c['worst']:.4g} at worst over the "
+                      f"model-error range: {'monotone, guaranteed' if c['guaranteed'] else 'NOT guaranteed'}{band}")
+            if c["radius"] is not None:
+                print(f"spectral radius of the lifted map of the learned force (the trial's ends included): {c['radius']:.4g}")
+            if c["note"]:
+                print(f"note: {c['note']}")
+            print(row(["trial", f"rms error [{m_}]", f"max error [{m_}]", "vs trial 0", "measured", "predicted (worst)"]))
+            print(row(["-" * w for w in widths]))
+            return
+        first.append(item.rms_error) if not first else None
+        rel = f"{item.rms_error / first[0]:.3g}" if first[0] and math.isfinite(item.rms_error) else "-"
+        pred = f"{ratio(item.predicted_ratio)} ({ratio(item.predicted_worst)})" if math.isfinite(item.predicted_ratio) else "-"
+        print(row([item.index, f"{item.rms_error:.4g}", f"{item.max_abs_error:.4g}", rel, ratio(item.measured_ratio), pred]), flush=True)
+
     result = _unless_interrupted(lambda: learn_mod.learn(s, trials=args.trials, gain=args.gain, lead=args.lead, cutoff=args.cutoff,
-                                                          model_error=args.model_error))
+                                                          model_error=args.model_error, method=args.method, weight=args.weight, report=report))
     if result is None:
         print(_interrupted_line("ffbench learn did not finish: no gains, nothing written (a trial cut short learns nothing)"), file=sys.stderr)
         return _interrupt_code()
-    how = f"gain {args.gain:g}, lead {args.lead} samples" if args.lead is not None else f"model-based L (model error {args.model_error:g}), gain {args.gain:g}"
-    print(f"== learning {s.name}: {how}, Q cut-off {result.settings['cutoff']:g} Hz")
-    first = result.trials[0].max_abs_error
-    rows = [[str(t.index) + (" (best)" if t.index == result.best else ""), f"{t.rms_error:.4g}", f"{t.max_abs_error:.4g}",
-             f"{first / t.max_abs_error:.1f}x" if t.max_abs_error and math.isfinite(t.max_abs_error) else "-"] for t in result.trials]
-    m_, n_ = _units(s, "m", "N")  # rad, N m on a rotary plant
-    print(_table(rows, ["trial", f"rms error [{m_}]", f"max error [{m_}]", "better than trial 0"]))
     best = result.best_trial
     state = "DIVERGED" if result.diverged else result.state
     print(f"\n{state}: {result.reason}")
-    print(f"best trial {best.index}: max error {first:.3g} -> {best.max_abs_error:.3g} {m_} ({result.improvement:.0f}x)")
+    print(f"best trial {best.index}: rms error {result.trials[0].rms_error:.3g} -> {best.rms_error:.3g} {m_} ({result.improvement:.4g}x), "
+          f"max error {result.trials[0].max_abs_error:.3g} -> {best.max_abs_error:.3g} {m_}")
     if result.gains:
         ahead = s.delay_ticks / s.controller.rate
         print(f"the best trial's feedforward fitted on the basis (rms residual {result.fit_rms:.3g} {n_}), "
               f"for a feedforward looking ahead {ahead:g} s (the input delay) plus half a period (hold):")
         print("  " + ", ".join(f"{k} = {v:.5g}" for k, v in result.gains.items()))
+    else:
+        print(f"no gains fitted: only a converged or stalled learn's force is fitted on the basis (this one {result.state})")
     if args.json:
         write_atomic(Path(args.json), json.dumps(result.to_json(), indent=2) + "\n")
         print(f"learning: {_shown(args.json)}")
@@ -718,13 +746,14 @@ def cmd_learn(args: argparse.Namespace) -> int:
         record_learning(result, rrd)
         print(f"recording: {_shown(rrd)}, {_size(rrd)}   (open it with: rerun {_shown(rrd)})")
     if args.write and result.gains:
+        first_max = result.trials[0].max_abs_error
         data = s.to_dict()
         timing = {"lookahead": s.delay_ticks / s.controller.rate, "hold_compensation": True}
         timing = {k: v for k, v in timing.items() if getattr(s.feedforward, k) != v}
         data["feedforward"] = {**data["feedforward"], "mode": "gains", **{k: round(v, 6) for k, v in result.gains.items()}, **timing}
         data["name"] = Path(args.write).stem
         data["description"] = (f"Feedforward gains fitted by ffbench learn on trial {best.index} of {len(result.trials)} ({result.state}) of {s.name}: "
-                               f"max error {first:.3g} -> {best.max_abs_error:.3g} {m_} with the learned force.")
+                               f"max error {first_max:.3g} -> {best.max_abs_error:.3g} {m_} with the learned force.")
         data.pop("expect", None)  # the source's bounds are for its own feedforward
         write_atomic(Path(args.write), tomli_w.dumps(data))
         print(f"scenario with the fitted gains: {_shown(args.write)}")
@@ -1119,10 +1148,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", metavar="SCENARIO")
     p.add_argument("--trials", type=int, default=10, help="at most this many trials (default 10)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
+    p.add_argument("--method", choices=("norm-optimal", "inverse", "lq"), default="norm-optimal",
+                   help="the learning operator, designed on the loop's exact lifted model: norm-optimal (default), inverse (the lifted inverse), "
+                        "lq (L = P^-1 + C with a Q filter)")
+    p.add_argument("--weight", type=float, metavar="W", help="norm-optimal's input weight over ||J||^2 (default 1e-06; raised where the model-error range needs it)")
     p.add_argument("--gain", type=float, default=1.0, help="learning gain alpha (default 1)")
-    p.add_argument("--lead", type=int, metavar="SAMPLES", help="no model: L = gain times the error this many samples ahead")
-    p.add_argument("--cutoff", type=float, metavar="HZ", help="Q filter cut-off (default: a twentieth of the control rate)")
-    p.add_argument("--model-error", type=float, default=0.0, help="relative error of the model used for L (e.g. 0.2)")
+    p.add_argument("--lead", type=int, metavar="SAMPLES", help="no model: L = gain times the error this many samples ahead (with the Q filter)")
+    p.add_argument("--cutoff", type=float, metavar="HZ", help="Q filter cut-off (default: none for norm-optimal and inverse; a twentieth of the control rate for lq and --lead)")
+    p.add_argument("--model-error", type=float, help="relative error of the model the learner is designed on, and the range it must tolerate "
+                                                     "(default: the scenario's feedforward.model_error)")
     p.add_argument("--rrd", metavar="PATH", help="recording of the trials (default runs/<name>-learn.rrd)")
     p.add_argument("--no-rrd", action="store_true", help="do not record")
     p.add_argument("--json", metavar="PATH", help="write the trials' rms and max errors, the state, the best trial, the fitted gains and the fit's rms as JSON")

@@ -500,7 +500,7 @@ def _design(s: Scenario, plant: Plant, method: str, weight: float | None, gain: 
     if not ok:
         note = "the trial map is not predicted to contract" + (f" (norm up to {max(norms):.4g})" if norms else "") + (
             f" (lifted spectral radius {radius:.3g})" if radius is not None and radius >= 1 else "") + (
-            "" if lead is not None else "; each trial's step is limited to what the model-error range predicts does not grow the error")
+            "" if lead is not None else "; a trial that makes the error worse sends the learner back to the best trial with a quarter of the step")
     elif not norms:
         note = "the feedback loop is unstable: no frequency-domain bound; the per-trial prediction on the lifted model stands"
     contraction = {"nominal": norms[0] if norms else None, "worst": max(norms) if norms else None, "lifted": dense,
@@ -624,11 +624,13 @@ def learn(
     model_error=None,
     method: str = "norm-optimal",
     weight: float | None = None,
+    report: Callable[[Any], None] | None = None,
 ) -> Learning:
     """Run up to `trials` trials of iterative learning on the scenario's move (see the module's docstring).
 
     model_error: the model's parameters are the plant's times 1 + model_error (None: the scenario's
     feedforward.model_error); the design must tolerate that much. weight: norm-optimal's w over ||J||^2.
+    report: called with the `Design` before the first trial, then with each `Trial` as it ends.
     """
     from .plant import build_lumped
 
@@ -636,6 +638,8 @@ def learn(
     model_error = s.feedforward.model_error if model_error is None else model_error
     check_settings(s, trials, gain, lead, cutoff, model_error, method, weight)
     design = _design(s, plant, method, weight, gain, lead, cutoff, model_error)
+    if report:
+        report(design)
     on_b = target_b(s, plant)
     f = np.zeros(s.n_ticks)
     out: list[Trial] = []
@@ -652,6 +656,8 @@ def learn(
         if j:
             out[-1].measured_ratio = _ratio(out[-1].rms_error, out[base].rms_error)
             out[-1].predicted_ratio, out[-1].predicted_worst = predicted, worst
+        if report:
+            report(out[-1])
         worse = j > 0 and not out[-1].rms_error <= out[best].rms_error * (1 + SETTLED_CHANGE)
         if out[-1].rms_error < out[best].rms_error:
             best = j

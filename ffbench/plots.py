@@ -461,36 +461,59 @@ def save(results: Sequence[Result], path: Path, staged_for: Path | None = None) 
 def save_learning(learning: Any, path: Path) -> None:
     """Write the figure of an ILC run (`ffbench.learning.Learning`) as a PNG, atomically.
 
-    Top: the max error of each trial on a log axis (the best trial ringed).
-    Bottom: the error of the first trial and of the best one over time.
+    Top left: the rms and max error of each trial on a log axis (the best trial ringed). Top right: the
+    measured ratio rms_j / rms_(j-1) per trial beside the model's prediction (and its worst case over the
+    model-error range). Bottom left: the error of the first and of the best trial over time. Bottom right:
+    the best trial's feedforward against the force the plant's exact sampled inverse needs (where known):
+    where they differ is what the learning has not found, or what the basis misses.
     """
     from .plant import is_rotary
 
     trials = learning.trials
     best = learning.best_trial
-    m_ = rotary_unit("m") if is_rotary(learning.scenario) else "m"
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(9, 7), constrained_layout=True)
-    fig.suptitle(f"{learning.scenario.name}: iterative learning, {learning.state} ({learning.reason})", fontsize=9, wrap=True)
+    rotary = is_rotary(learning.scenario)
+    m_, n_ = (rotary_unit("m"), rotary_unit("N")) if rotary else ("m", "N")
+    fig, ((top, rate), (bottom, force)) = plt.subplots(2, 2, figsize=(13, 7.5), constrained_layout=True)
+    fig.suptitle(f"{learning.scenario.name}: iterative learning ({learning.settings.get('method')}), {learning.state} ({learning.reason})", fontsize=9, wrap=True)
     idx = [t.index for t in trials]
-    errors = [t.max_abs_error if math.isfinite(t.max_abs_error) else np.nan for t in trials]
-    top.semilogy(idx, errors, "o-", color="tab:red", label="max error")
-    top.semilogy([best.index], [best.max_abs_error], "o", ms=12, mfc="none", mec="0.15", label=f"best: trial {best.index}")
+    finite = lambda xs: [x if math.isfinite(x) else np.nan for x in xs]  # noqa: E731
+    top.semilogy(idx, finite([t.rms_error for t in trials]), "o-", color="tab:blue", label="rms error")
+    top.semilogy(idx, finite([t.max_abs_error for t in trials]), "s--", color="tab:red", ms=4, label="max error")
+    top.semilogy([best.index], [best.rms_error], "o", ms=12, mfc="none", mec="0.15", label=f"best: trial {best.index}")
     top.set_xlabel("trial")
-    top.set_ylabel(f"max error [{m_}]")
+    top.set_ylabel(f"error [{m_}]")
     top.set_xticks(idx)
+    later = trials[1:]
+    if later:
+        rate.semilogy([t.index for t in later], finite([t.measured_ratio for t in later]), "o-", color="tab:blue", label="measured rms_j / rms_(j-1)")
+        rate.semilogy([t.index for t in later], finite([t.predicted_ratio for t in later]), "x--", color="tab:green", ms=8, label="predicted on the model")
+        rate.semilogy([t.index for t in later], finite([t.predicted_worst for t in later]), "+:", color="tab:orange", ms=8, label="predicted, worst over the model-error range")
+    rate.axhline(1.0, color="0.4", lw=0.8)
+    c = learning.contraction
+    rate.set_title("contraction per trial" + (f" (bound {c['nominal']:.3g}, worst {c['worst']:.3g})" if c.get("nominal") is not None else ""), fontsize=9)
+    rate.set_xlabel("trial")
+    rate.set_ylabel("ratio")
+    rate.set_xticks(idx)
     first = trials[0]
     shown = [first] + ([best] if best.index != first.index else [])
     for trial, color, what in zip(shown, ("tab:red", "tab:green"), ("", ", best")):
         # |error| on a log axis: the best trial's error is orders of magnitude below the first's.
         bottom.semilogy(trial.t[: len(trial.error)], np.maximum(np.abs(trial.error), 1e-16), color=color, lw=0.9,
-                        label=f"trial {trial.index}{what} (max {trial.max_abs_error:.3g} {m_})")
+                        label=f"trial {trial.index}{what} (rms {trial.rms_error:.3g} {m_})")
     low = min(float(np.percentile(np.abs(t.error[np.abs(t.error) > 0]), 5)) if np.any(np.abs(t.error) > 0) else 1e-16 for t in shown)
     bottom.set_ylim(bottom=max(low, 1e-16))
     bottom.set_xlabel("time [s]")
-    bottom.set_ylabel(f"|error| r - x (sensor) [{m_}]")
-    for ax in (top, bottom):
+    bottom.set_ylabel(f"|error| [{m_}]")
+    n = len(best.feedforward)
+    force.plot(best.t[:n], best.feedforward, color="tab:green", lw=1.0, label=f"trial {best.index}: feedforward with the learned force")
+    if learning.inverse_force is not None:
+        force.plot(best.t[:n], learning.inverse_force[:n], "--", color="0.2", lw=0.9, label="the exact sampled inverse of the plant")
+    force.set_xlabel("time [s]")
+    force.set_ylabel(f"force [{n_}]")
+    for ax in (top, rate, bottom, force):
         ax.grid(True, lw=0.4, alpha=0.6)
-        ax.legend(fontsize=8, loc="best")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8, loc="best")
     try:
         with atomic_path(path) as tmp:
             fig.savefig(tmp, dpi=110, format="png")

@@ -1154,7 +1154,10 @@ def _writer_main(fd: int, parent: int, watch_parent: int) -> None:
 
 
 def record_learning(result, path: Path) -> None:
-    """A recording of an ILC run: each trial's error and learned force, and the max error per trial.
+    """A recording of an ILC run: each trial's error and learned force, the max and rms error per trial, the
+    measured and predicted contraction per trial (``learn/measured_ratio``, ``learn/predicted_ratio``,
+    ``learn/predicted_worst``), and the best trial's feedforward beside the plant's exact sampled inverse
+    (``learn/force/best_feedforward``, ``learn/force/inverse_force``, where known).
 
     The max error per trial is a bar chart (``learn/max_abs_error_by_trial``,
     static: shown whatever the timeline) and a series on the ``trial``
@@ -1172,6 +1175,7 @@ def record_learning(result, path: Path) -> None:
             rrb.Vertical(
                 rrb.TimeSeriesView(name="error, every trial", origin="/learn", contents=[f"+ /learn/trial_{i:02d}/error" for i in range(n)]),
                 rrb.TimeSeriesView(name="learned force, every trial", origin="/learn", contents=[f"+ /learn/trial_{i:02d}/ff_learned" for i in range(n)]),
+                rrb.TimeSeriesView(name="best feedforward and the plant's inverse", origin="/learn/force"),
             ),
             column_shares=[1, 2],
         ),
@@ -1191,11 +1195,20 @@ def record_learning(result, path: Path) -> None:
         errors = np.array([t.max_abs_error for t in result.trials])
         rec.log("learn/max_abs_error_by_trial", rr.BarChart(errors, abscissa=np.array([t.index for t in result.trials], dtype=float),
                                                            color=(214, 39, 40)), static=True)
-        rec.log("learn/max_abs_error", rr.SeriesLines(colors=[(214, 39, 40)], names=["max error"]), static=True)
-        rec.send_columns(
-            "learn/max_abs_error",
-            indexes=[rr.TimeColumn("trial", sequence=[t.index for t in result.trials])],
-            columns=rr.Scalars.columns(scalars=errors),
-        )
+        per_trial = {"max_abs_error": errors, "rms_error": [t.rms_error for t in result.trials],
+                     "measured_ratio": [t.measured_ratio for t in result.trials], "predicted_ratio": [t.predicted_ratio for t in result.trials],
+                     "predicted_worst": [t.predicted_worst for t in result.trials]}
+        for i, (name, values) in enumerate(per_trial.items()):
+            values = np.array(values, dtype=float)
+            keep = np.isfinite(values)
+            rec.log(f"learn/{name}", rr.SeriesLines(colors=[PALETTE[i % len(PALETTE)]], names=[name.replace("_", " ")]), static=True)
+            rec.send_columns(f"learn/{name}", indexes=[rr.TimeColumn("trial", sequence=np.array([t.index for t in result.trials])[keep])],
+                             columns=rr.Scalars.columns(scalars=values[keep]))
+        best = result.best_trial
+        forces = {"best_feedforward": best.feedforward, "inverse_force": result.inverse_force}
+        for name, values in forces.items():
+            if values is not None:
+                rec.log(f"learn/force/{name}", rr.SeriesLines(names=[name.replace("_", " ")]), static=True)
+                rec.send_columns(f"learn/force/{name}", indexes=[_time_column(best.t[: len(values)])], columns=rr.Scalars.columns(scalars=values[: len(best.t)]))
         rec.flush()
         rec.disconnect()
