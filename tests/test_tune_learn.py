@@ -125,7 +125,7 @@ def test_tune_cli_writes_a_scenario(tmp_path):
 def test_ilc_converges_100x_within_10_trials_monotonically():
     s = ffbench.load(SCENARIOS / "notes-friction-no-ff.toml")
     r = learn.learn(s, trials=10)
-    assert not r.diverged
+    assert r.state in ("converged", "stalled"), r.reason
     norms = [t.rms_error for t in r.trials]
     assert all(b < a for a, b in zip(norms, norms[1:])), f"error norms: {norms}"
     assert r.trials[0].max_abs_error / r.trials[-1].max_abs_error > 100
@@ -135,39 +135,39 @@ def test_ilc_converges_100x_within_10_trials_monotonically():
 
 
 @pytest.mark.parametrize("model_error", [0.2, -0.2])
-def test_ilc_still_converges_with_20_percent_model_error(model_error):
+def test_ilc_with_coulomb_friction_and_20_percent_model_error(model_error):
+    """Issue 19's bar with Coulomb friction and a 20 % model error: never diverged, the best trial at most 1e-2 of the first (rms)."""
     r = learn.learn(ffbench.load(SCENARIOS / "notes-friction-no-ff.toml"), trials=10, model_error=model_error)
-    assert not r.diverged and r.improvement > 100
+    assert not r.diverged and r.best_trial.rms_error <= 1e-2 * r.trials[0].rms_error, r.reason
+    assert r.improvement == r.trials[0].rms_error / r.best_trial.rms_error, "the improvement is by the norm the best trial is chosen by"
 
 
-def test_ilc_that_fell_then_wobbles_has_not_diverged():
-    """The handbook's delay loop with look-ahead: the error norm falls 65x, then rises 15 % and falls again."""
-    r = learn.learn(ffbench.load(SCENARIOS / "handbook-delay-k1-ff.toml"), trials=10)
-    norms = [t.rms_error for t in r.trials]
-    assert any(b > a for a, b in zip(norms, norms[1:])), f"not the case meant: {norms}"
+def test_ilc_on_a_two_mass_plant_with_friction_and_model_error_does_not_diverge():
+    """handbook-two-mass-k20-model-error20: the model is 20 % off and its loop's resonance flips phase over that range, so no
+    weight makes the trial map contract; a trial that makes the error worse sends the learner back to the best one."""
+    r = learn.learn(ffbench.load(SCENARIOS / "handbook-two-mass-k20-model-error20.toml"), trials=4)
+    assert not r.contraction["guaranteed"] and "not predicted to contract" in r.contraction["note"], r.contraction
     assert not r.diverged, r.reason
-    assert r.best == int(np.argmin(norms)) and r.improvement == r.trials[0].max_abs_error / r.trials[r.best].max_abs_error
-    # The fit uses the best trial: its gains are the plant's (with the 0.1 s look-ahead and hold it is fitted for).
-    for name, true in {"kfa": 1.0, "kfv": 0.5}.items():
-        assert rel(r.gains[name], true) < 0.05, f"{name}: {r.gains[name]:.4g}"
+    assert r.best_trial.rms_error < r.trials[0].rms_error
 
 
-def test_ilc_whose_error_grows_trial_after_trial_diverges():
-    """notes-pd-order2: after its best the error norm grows about 1.7x per trial (run on, it passes trial 0's by trial 24)."""
-    r = learn.learn(ffbench.load(SCENARIOS / "notes-pd-order2.toml"), trials=10)
-    assert r.diverged, r.reason
-    norms = [t.rms_error for t in r.trials]
-    growth = [b / a for a, b in zip(norms[-learn.RISING_TRIALS - 1 :], norms[-learn.RISING_TRIALS:])]
-    assert all(g > 1.2 for g in growth), growth
-    assert r.best < len(r.trials) - 1 and r.gains["kfa"] == pytest.approx(1.0, rel=0.01)
+def test_lq_learner_with_its_q_filter_contracts():
+    """The frequency-domain learner: the Q filter without end padding leaves the lifted map of the learned force a
+    spectral radius below 1 (odd padding gave 1.8-2.1 on notes-pd-order2); it stalls at its cut-off, and says so."""
+    r = learn.learn(ffbench.load(SCENARIOS / "handbook-delay-k3-ff.toml"), trials=10, method="lq")
+    assert r.contraction["radius"] < 1, r.contraction
+    assert r.state == "stalled" and "cut-off" in r.floor, (r.state, r.reason)
+    assert r.best_trial.rms_error < 0.1 * r.trials[0].rms_error
 
 
 def test_ilc_divergence_is_reported(tmp_path):
+    """A model-free learner with too high a gain: its error norm grows trial after trial; no gains to paste."""
     proc = subprocess.run(
         [sys.executable, "-m", "ffbench", "learn", SCENARIOS / "notes-friction-no-ff.toml", "--lead", "20", "--gain", "40", "--no-rrd"],
         capture_output=True, text=True, timeout=300, cwd=tmp_path,
     )
     assert proc.returncode == 1 and "DIVERGED" in proc.stdout
+    assert "no gains fitted" in proc.stdout and "kfa =" not in proc.stdout
 
 
 def test_learn_json_and_plot(tmp_path):
@@ -177,18 +177,23 @@ def test_learn_json_and_plot(tmp_path):
         capture_output=True, text=True, timeout=300, cwd=tmp_path,
     )
     assert proc.returncode == 0, proc.stderr
+    assert "predicted contraction per trial" in proc.stdout.split("\ntrial ")[0], "the prediction comes before the first trial"
     data = json.loads((tmp_path / "out" / "l.json").read_text())
     assert data["state"] == "stopped" and data["best_trial"] == 2 and len(data["trials"]) == 3
-    assert set(data["trials"][0]) == {"index", "rms_error", "max_abs_error"}
+    assert {"index", "rms_error", "max_abs_error", "measured_ratio", "predicted_ratio", "predicted_worst"} == set(data["trials"][0])
     assert data["trials"][2]["max_abs_error"] < data["trials"][0]["max_abs_error"] / 10
-    assert set(data["gains"]) == {"kfa", "kfv", "kfc"} and data["fit_rms"] >= 0
-    assert data["settings"]["cutoff"] == 50.0 and data["scenario"]["name"] == "notes-friction-no-ff"
+    ratio = data["trials"][2]["rms_error"] / data["trials"][1]["rms_error"]
+    assert data["trials"][2]["measured_ratio"] == pytest.approx(ratio, rel=1e-12)
+    assert data["gains"] == {}, "a stopped learn prints no gains"
+    assert data["settings"]["method"] == "norm-optimal" and data["settings"]["weight"] == learn.WEIGHT and data["settings"]["cutoff"] is None
+    assert data["contraction"]["guaranteed"] and data["scenario"]["name"] == "notes-friction-no-ff"
     assert (tmp_path / "out" / "l.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["l.json", "l.png"]  # no temporary files left
 
 
 @pytest.mark.parametrize("flag, value", [("--cutoff", "0"), ("--cutoff", "500"), ("--cutoff", "-3"), ("--model-error", "-1"),
-                                         ("--gain", "0"), ("--gain", "nan"), ("--gain", "inf"), ("--trials", "0")])
+                                         ("--gain", "0"), ("--gain", "nan"), ("--gain", "inf"), ("--trials", "0"), ("--weight", "0"),
+                                         ("--weight", "nan"), ("--method", "ilc")])
 def test_learn_bad_values_are_one_line_exit_2(tmp_path, flag, value):
     proc = subprocess.run([sys.executable, "-m", "ffbench", "learn", SCENARIOS / "notes-pd-order2.toml", "--no-rrd", flag, value],
                           capture_output=True, text=True, timeout=120, cwd=tmp_path)
@@ -204,9 +209,11 @@ def test_learning_recording(tmp_path):
     path = tmp_path / "l.rrd"
     record_learning(r, path)
     ents = entities(path)
-    assert {"learn/trial_00/error", "learn/trial_02/ff_learned", "learn/max_abs_error"} <= ents
+    assert {"learn/trial_00/error", "learn/trial_02/ff_learned", "learn/max_abs_error", "learn/rms_error", "learn/measured_ratio",
+            "learn/predicted_ratio", "learn/force/best_feedforward", "learn/force/inverse_force"} <= ents
     got = scalars(path)
     np.testing.assert_array_equal(got["learn/trial_01/error"][1], r.trials[1].error)
+    np.testing.assert_array_equal(got["learn/force/best_feedforward"][1], r.best_trial.feedforward)
 
 
 def test_run_reports_overcompensation(tmp_path):

@@ -1,0 +1,97 @@
+"""Iterative learning on the loop's exact lifted model: J against independent references, convergence by design."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import ffbench
+from ffbench import learning as learn, linear, runner
+from ffbench.inverse import model_parameters
+from ffbench.plant import build
+from reference import SCENARIOS, sampled_loop, sliding_mass, two_mass
+
+
+def _exact_h(s, plant) -> np.ndarray:
+    """The impulse response of the target mass to a feedforward impulse at tick 0, from tests/reference.py's ZOH loop."""
+    p, c = plant.params, s.controller
+    A, B = two_mass(p.mass_a, p.mass_b, p.stiffness, p.damping, p.viscous) if plant.two_mass else sliding_mass(p.mass, p.viscous)
+    n = s.n_ticks
+    ff = np.zeros(n)
+    ff[0] = 1.0
+    X = sampled_loop(A, B, c.rate, np.zeros(n), np.zeros(n), ff, c.kp, c.kv, s.delay_ticks, 2 if c.measure == "b" else 0)
+    return X[:, 2 if learn.target_b(s, plant) else 0]
+
+
+@pytest.mark.parametrize("name", ["notes-pd-order2", "handbook-delay-k3", "frf-pd-delay", "flex-order4-acc-ff"])
+def test_lifted_J_is_the_sampled_loop(name):
+    """J's column: the exact ZOH loop of tests/reference.py, and MuJoCo's own loop's response to one feedforward impulse."""
+    s = ffbench.load(SCENARIOS / f"{name}.toml")
+    plant = build(s)
+    assert s.controller.ki == 0 and s.sensor.noise == 0 and s.plant.coulomb in (None, 0.0), "the reference is a frictionless PD loop"
+    J = learn.lifted(s, plant, model_parameters(plant.params, 0.0))
+    h = _exact_h(s, plant)
+    np.testing.assert_allclose(J.h, h, rtol=0, atol=1e-12 * np.max(np.abs(h)), err_msg="J against the exact ZOH loop")
+    assert np.all(J.h[: s.delay_ticks + 1] == 0), "the hold and the delay: no response before tick delay + 1"
+    column = "position_b" if learn.target_b(s, plant) else "position"
+    k0 = s.n_ticks // 4
+    impulse = np.zeros(s.n_ticks)
+    impulse[k0] = 1.0
+    response = runner.run(s, learned=impulse).trace[column] - runner.run(s, learned=np.zeros(s.n_ticks)).trace[column]
+    np.testing.assert_allclose(response[k0:], h[: s.n_ticks - k0], rtol=0, atol=1e-9 * np.max(np.abs(h)), err_msg="J against MuJoCo's loop")
+
+
+def test_norm_optimal_update_is_the_lifted_formula():
+    """The Riccati recursion gives Amann's update (J^T J + w I)^-1 J^T e, J built densely from the reference loop."""
+    s = ffbench.load(SCENARIOS / "handbook-delay-k3-ff.toml")
+    plant = build(s)
+    h = _exact_h(s, plant)
+    J = np.array([[h[i - k] if i >= k else 0.0 for k in range(len(h))] for i in range(len(h))])
+    w = 1e-3 * np.linalg.norm(J, 2) ** 2
+    e = np.sin(np.linspace(0, 7, len(h))) + 0.1 * np.cos(np.linspace(0, 50, len(h)))
+    want = np.linalg.solve(J.T @ J + w * np.eye(len(h)), J.T @ e)
+    got = learn.NormOptimal(learn.lifted(s, plant, model_parameters(plant.params, 0.0)), w)(e)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9 * np.max(np.abs(want)), err_msg="Riccati against the dense normal equations")
+
+
+FRICTIONLESS = ["notes-pd-order2", "notes-pd-order3", "flex-order4-acc-ff", "handbook-delay-k1-ff", "handbook-delay-k3-ff",
+                "handbook-delay-k7-ff", "shaping-none"]
+
+
+@pytest.mark.parametrize("name", FRICTIONLESS)
+def test_frictionless_loops_converge_monotonically(name):
+    """Issue 19's bar: converged, each trial at most 1.05x the one before (until 1e-7 of the first), the last at most 1e-3 of
+    the first within 10 trials; the model's predicted ratio per trial is the one MuJoCo's loop measures."""
+    r = learn.learn(ffbench.load(SCENARIOS / f"{name}.toml"), trials=10)
+    norms = [t.rms_error for t in r.trials]
+    first = norms[0]
+    assert r.state == "converged", (r.state, r.reason, norms)
+    for a, b in zip(norms, norms[1:]):
+        assert b <= 1.05 * a or a <= 1e-7 * first, f"not monotone: {norms}"
+    assert norms[-1] <= 1e-3 * first, norms
+    for t in r.trials[1:]:
+        if t.rms_error > 1e-6 * first:  # above the loop's integration error, the linear model is the physics
+            assert t.predicted_ratio == pytest.approx(t.measured_ratio, rel=1e-3), (t.index, t.predicted_ratio, t.measured_ratio)
+    assert r.contraction["guaranteed"] and r.contraction["worst"] <= 1.0 + 1e-9, r.contraction
+    assert r.gains, "a converged learn's force is fitted on the basis"
+
+
+def _stable(s) -> bool:
+    return max(abs(md.z) for md in linear.closed_loop_modes(build(s), s)) < 1.0
+
+
+LUMPED = sorted(p.stem for p in SCENARIOS.glob("*.toml") if build(ffbench.load(p)).lumped)
+
+
+@pytest.mark.parametrize("name", LUMPED)
+def test_no_shipped_scenario_diverges(name):
+    """Every shipped lumped scenario learns without diverging where its feedback loop is stable (three trials each)."""
+    s = ffbench.load(SCENARIOS / f"{name}.toml")
+    if not _stable(s):
+        pytest.skip("the feedback loop is unstable")
+    r = learn.learn(s, trials=3)
+    assert not r.diverged, r.reason
+    assert r.trials[-1].rms_error <= r.trials[0].rms_error * (1 + learn.SETTLED_CHANGE) or r.best == 0, [t.rms_error for t in r.trials]
+    assert math.isfinite(r.improvement) and r.improvement >= 1
