@@ -1155,13 +1155,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gain", type=float, default=1.0, help="learning gain alpha (default 1)")
     p.add_argument("--lead", type=int, metavar="SAMPLES", help="no model: L = gain times the error this many samples ahead (with the Q filter)")
     p.add_argument("--cutoff", type=float, metavar="HZ", help="Q filter cut-off (default: none for norm-optimal and inverse; a twentieth of the control rate for lq and --lead)")
-    p.add_argument("--model-error", type=float, help="relative error of the model the learner is designed on, and the range it must tolerate "
+    p.add_argument("--model-error", type=float, metavar="E", help="relative error of the model the learner is designed on, and the range it must tolerate "
                                                      "(default: the scenario's feedforward.model_error)")
     p.add_argument("--rrd", metavar="PATH", help="recording of the trials (default runs/<name>-learn.rrd)")
     p.add_argument("--no-rrd", action="store_true", help="do not record")
-    p.add_argument("--json", metavar="PATH", help="write the trials' rms and max errors, the state, the best trial, the fitted gains and the fit's rms as JSON")
-    p.add_argument("--plot", metavar="PATH.png", help="write a figure: the max error per trial (log axis), the first and the best trial's errors")
-    p.add_argument("--write", metavar="PATH.toml", help="write the scenario with the gains fitted on the best trial")
+    p.add_argument("--json", metavar="PATH", help="write the settings, the predicted contraction, the trials' rms and max errors with the measured and "
+                                                  "predicted ratio, the state, the best trial, the fitted gains and the fit's rms as JSON")
+    p.add_argument("--plot", metavar="PATH.png", help="write a figure: the error per trial (log axis), the measured and predicted ratio per trial, "
+                                                      "the first and the best trial's errors, the learned force against the plant's exact inverse")
+    p.add_argument("--write", metavar="PATH.toml", help="write the scenario with the gains fitted on the best trial (a converged or stalled learn)")
     p.set_defaults(func=cmd_learn)
 
     p = sub.add_parser("sweep", help="grids and Monte Carlo over tolerances and gains: percentiles and an error budget")

@@ -27,15 +27,20 @@ Methods (L):
   spectral radius 1.8-2.1 on notes-pd-order2).
 - `lead` (no model): L = gain times the error `lead` samples ahead, with Q.
 
-Before the first learned trial the trial map's contraction is predicted:
-sup over frequency of |Q (1 - alpha L J)| (the interior of the trial, on the
-model and at worst over the model-error range: the design must tolerate
-plants whose parameters are the model's divided by 1 +- |model_error|, all
-together and one at a time), and for lq / lead the spectral radius of the
-lifted map of the learned force, Q (I - alpha L J), end effects included.
-Where the norm-optimal condition fails over the range the weight is raised
-(`FALLBACK`) until it holds; where it cannot, the learner says so. Beside each
-trial: the measured ratio rms_j / rms_(j-1) and the ratio the model predicted
+Before the first learned trial the trial map's contraction is predicted (see
+`Design`): its norm on the model and at worst over the model-error range (the
+design must tolerate plants whose parameters are the model's divided by
+1 +- |model_error|, all together and one at a time): the lifted map's for
+short trials, sup over frequency of |Q (1 - alpha L J)| for long ones; for lq
+and lead also the spectral radius of the lifted map of the learned force,
+Q (I - alpha L J), the trial's ends included. Where the norm-optimal
+condition fails over the range the weight is raised (`FALLBACK`) until it
+holds; where no weight makes it hold, the learner says so, and a trial that
+makes the error worse than the best sends it back to the best trial with a
+quarter of the step (`BACKOFFS`). Each update's step is the one that
+minimises the model's predicted error (at most 1). Beside each trial: the
+measured ratio rms_j / rms_base (base: the trial the update was computed
+from, the one before unless backing off) and the ratio the model predicted
 for it (worst over the range too).
 
 States, by one norm (rms of the error):
@@ -59,13 +64,14 @@ gains that carry over to other moves, with the fit's rms residual.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from . import inverse, linear, runner, setpoint as setpoint_mod
+from . import feedforward, inverse, linear, runner, setpoint as setpoint_mod
 from .errors import InputError
 from .plant import Plant, build as build_plant
 from .scenario import Scenario
@@ -101,7 +107,8 @@ ROUNDING_FLOOR = 1e-12
 class Trial:
     """One trial: its error norm, maximum error, the learned signal it ran with, and its rate.
 
-    `measured_ratio` is rms_j / rms_(j-1); `predicted_ratio` what the model predicted for it
+    `measured_ratio` is rms_j / rms_base (the trial its update was computed from: the one before, unless
+    the learner backed off to the best); `predicted_ratio` what the model predicted for it
     (`predicted_worst`: at worst over the model-error range); NaN for trial 0.
     """
 
@@ -384,10 +391,12 @@ def _q_filter(rate: float, cutoff: float) -> Callable[[np.ndarray], np.ndarray]:
 class Design:
     """The learning operator: the update f -> f_next from the trial's error, and its predicted contraction.
 
-    contraction: "nominal" and "worst" sup over frequency of |Q (1 - alpha L J)| in the trial's interior, on the
-    model and over the model-error range (None where the feedback loop is unstable: no frequency-domain bound);
-    "halving_below_hz": up to which frequency the model's error halves per trial; "radius": the lifted map's
-    spectral radius (lq and lead: end effects included); "guaranteed": worst <= 1; "note": what the design did.
+    contraction: "nominal" and "worst": the trial map's norm on the model and at worst over the model-error
+    range (`lifted`: the dense lifted map, for trials of at most `DENSE_TICKS`, past the first ticks no force
+    reaches; else sup over frequency of |Q (1 - alpha L J)|; None where the feedback loop is unstable and the
+    trial long); "halving_below_hz": up to which frequency the error halves per trial on the model;
+    "radius": the spectral radius of the lifted map of the learned force (lq and lead: the trial's ends
+    included); "guaranteed": the worst norm is at most 1; "note": what the design did, or could not do.
     """
 
     update: Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -440,37 +449,37 @@ def _design(s: Scenario, plant: Plant, method: str, weight: float | None, gain: 
     delta = np.zeros(N)
     delta[N // 2] = 1.0
 
-    def operators(w: float, fc: float | None):
-        Q = _q_filter(rate, fc) if fc else (lambda x: x)
-        L = NormOptimal(model, w) if model_based else _lq_operator(s, plant, p, lead)
-        return Q, L
+    Q = _q_filter(rate, fc) if fc else (lambda x: x)
+    lq = None if model_based else _lq_operator(s, plant, p, lead)
+    mats = [m.matrix() for m in [model] + family] if dense else []
 
-    def rates(w: float, fc: float | None, Q, L) -> tuple[list[float], float, float | None]:
+    def rates(w: float) -> tuple[list[float], float, float | None]:
         """The trial map's norm on the model and each plant of the range, its halving band, the lifted radius (lq, lead)."""
         from scipy import signal
 
         radius = None
-        if not model_based:
+        if lq is not None:
             from scipy.sparse.linalg import LinearOperator, eigs
 
-            op = LinearOperator((N, N), matvec=lambda f: Q(np.ravel(f) - gain * L(model @ np.ravel(f))), dtype=float)
+            op = LinearOperator((N, N), matvec=lambda f: Q(np.ravel(f) - gain * lq(model @ np.ravel(f))), dtype=float)
             radius = float(abs(eigs(op, k=1, which="LM", return_eigenvectors=False, tol=1e-6, maxiter=5000, v0=np.ones(N))[0]))
         if dense:
             I = np.eye(N)
-            QL = np.column_stack([Q(gain * L(col)) for col in I])
-            mats = [m.matrix() for m in [model] + family]
+            J = mats[0]
+            Lm = gain * np.linalg.solve(J.T @ J + w * I, J.T) if lq is None else np.column_stack([gain * lq(col) for col in I])
+            Qm = np.column_stack([Q(col) for col in I]) if fc else I
             if fc:  # the learned force's map Q (I - alpha L J): its convergence
-                maps = [np.column_stack([Q(col) for col in I]) - QL @ J for J in mats]
+                maps = [Qm - Qm @ Lm @ J for J in mats]
             else:  # the error's map I - alpha J L, past the first ticks that nothing reaches
-                maps = [(I - J @ QL)[lag:, lag:] for J in mats]
+                maps = [(I - J @ Lm)[lag:, lag:] for J in mats]
             norms = [_power_norm(lambda v, M=M: M @ v, lambda v, M=M: M.T @ v, len(M)) for M in maps]
             return norms, math.nan, radius
         if not G:
             return [], math.nan, radius
-        if model_based:
+        if lq is None:
             Lw = gain * np.conj(G[0]) / (np.abs(G[0]) ** 2 + w)
         else:
-            k = L(delta)
+            k = lq(delta)
             buf = np.zeros(size)
             buf[: N - N // 2], buf[size - N // 2 :] = k[N // 2 :], k[: N // 2]
             Lw = gain * np.fft.rfft(buf)
@@ -478,31 +487,30 @@ def _design(s: Scenario, plant: Plant, method: str, weight: float | None, gain: 
         mags = [np.abs(Qw * (1 - Lw * g)) for g in G]
         return [float(m.max()) for m in mags], _halving(omega, mags[0], rate), radius
 
-    note, tried = "", []
-    Q, L = operators(w, fc)
-    norms, band, radius = rates(w, fc, Q, L)
+    note = ""
+    norms, band, radius = rates(w)
 
     def holds(norms, radius) -> bool:
         return (not norms or max(norms) <= 1.0 + 1e-9) and (radius is None or radius < 1.0)
 
     ok = holds(norms, radius)
     if not ok and model_based:  # the safe design: a larger weight (kept only where it makes the map contract)
-        first = (w, Q, L, norms, band)
+        first = (w, norms, band)
         for _ in range(FALLBACKS):
             w *= FALLBACK
-            Q, L = operators(w, fc)
-            norms, band, radius = rates(w, fc, Q, L)
+            norms, band, radius = rates(w)
             if holds(norms, radius):
                 ok, note = True, f"raised w to {w / norm2:.3g} ||J||^2 so that the trial map contracts over the model-error range"
                 break
         if not ok:
-            w, Q, L, norms, band = first
+            w, norms, band = first
     if not ok:
         note = "the trial map is not predicted to contract" + (f" (norm up to {max(norms):.4g})" if norms else "") + (
             f" (lifted spectral radius {radius:.3g})" if radius is not None and radius >= 1 else "") + (
             "" if lead is not None else "; a trial that makes the error worse sends the learner back to the best trial with a quarter of the step")
     elif not norms:
         note = "the feedback loop is unstable: no frequency-domain bound; the per-trial prediction on the lifted model stands"
+    L = NormOptimal(model, w) if model_based else lq
     contraction = {"nominal": norms[0] if norms else None, "worst": max(norms) if norms else None, "lifted": dense,
                    "halving_below_hz": None if math.isnan(band) else band, "radius": radius, "guaranteed": bool(ok and norms), "note": note}
     settings = {"method": "lead" if lead is not None else method, "weight": w / norm2 if model_based else None, "norm_J": math.sqrt(norm2), "cutoff": fc}
@@ -532,8 +540,6 @@ def fit_basis(s: Scenario, t: np.ndarray, force: np.ndarray, two_mass: bool) -> 
 def inverse_force(s: Scenario, plant: Plant, t: np.ndarray) -> np.ndarray | None:
     """The feedforward the true plant's exact sampled inverse needs in this loop (the feedback acting on r): None where
     the inverse is not exact (zeros left to ZPETC) or cannot be designed."""
-    import dataclasses
-
     c = s.controller
     exact = dataclasses.replace(s, feedforward=dataclasses.replace(s.feedforward, model_error=0.0, zpetc_margin=0.0))
     try:
@@ -648,8 +654,14 @@ def learn(
     state, reason = "stopped", f"the {trials} trials ran out while the error was still improving"
     predicted = worst = math.nan
     scale, backoffs, base = 1.0, 0, 0
+    ready = runner.prepare(s, learned=f)  # planned once: each trial changes only its learned part
+
+    def run(f: np.ndarray):
+        parts = {**ready.plan.ff_parts, "ff_learned": f.reshape(-1, 1)}
+        return runner.whole(runner.run(dataclasses.replace(ready, plan=dataclasses.replace(ready.plan, ff_parts=parts, ff=feedforward.total(parts))))).trace
+
     for j in range(trials):
-        tr = runner.whole(runner.run(s, learned=f)).trace
+        tr = run(f)
         e = tr["setpoint"] - (tr["position_b"] if on_b else tr["sensor_position"])
         finite = len(e) == s.n_ticks
         out.append(Trial(j, _rms(e) if finite else math.inf, float(np.max(np.abs(e))) if finite else math.inf, f.copy(), e, tr.t, tr["force_feedforward"]))
