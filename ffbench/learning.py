@@ -38,7 +38,8 @@ condition fails over the range the weight is raised (`FALLBACK`) until it
 holds; where no weight makes it hold, the learner says so, and a trial that
 makes the error worse than the best sends it back to the best trial with a
 quarter of the step (`BACKOFFS`). Each update's step is the one that
-minimises the model's predicted error (at most 1). Beside each trial: the
+minimises the model's predicted error (at most 1; `lead` keeps its step,
+it has no model). Beside each trial: the
 measured ratio rms_j / rms_base (base: the trial the update was computed
 from, the one before unless backing off) and the ratio the model predicted
 for it (worst over the range too).
@@ -424,6 +425,20 @@ def _power_norm(apply: Callable[[np.ndarray], np.ndarray], apply_t: Callable[[np
     return sigma
 
 
+def _radius(apply: Callable[[np.ndarray], np.ndarray], n: int, steps: int = 300) -> float:
+    """The spectral radius of a linear map: the mean growth per step of its powers, over the second half of `steps`."""
+    v = np.random.default_rng(0).standard_normal(n)
+    logs = []
+    for _ in range(steps):
+        v = apply(v)
+        size = float(np.linalg.norm(v))
+        if not 0 < size < math.inf:
+            return 0.0 if size == 0 else math.inf
+        logs.append(math.log(size))
+        v /= size
+    return math.exp(float(np.mean(logs[steps // 2 :])))
+
+
 def _halving(omega: np.ndarray, mag: np.ndarray, rate: float) -> float:
     """Up to which frequency [Hz] the trial map at least halves the error (0: not even at the lowest)."""
     above = np.nonzero(mag > 0.5)[0]
@@ -459,10 +474,7 @@ def _design(s: Scenario, plant: Plant, method: str, weight: float | None, gain: 
 
         radius = None
         if lq is not None:
-            from scipy.sparse.linalg import LinearOperator, eigs
-
-            op = LinearOperator((N, N), matvec=lambda f: Q(np.ravel(f) - gain * lq(model @ np.ravel(f))), dtype=float)
-            radius = float(abs(eigs(op, k=1, which="LM", return_eigenvectors=False, tol=1e-6, maxiter=5000, v0=np.ones(N))[0]))
+            radius = _radius(lambda f: Q(f - gain * lq(model @ f)), N)
         if dense:
             I = np.eye(N)
             J = mats[0]
@@ -599,16 +611,16 @@ def _verdict(trials: list[Trial], best: int, level: float) -> tuple[str, str] | 
     return None
 
 
-def robust_step(e: np.ndarray, responses: list[np.ndarray]) -> tuple[float, float, float]:
+def robust_step(e: np.ndarray, responses: list[np.ndarray], fixed: bool = False) -> tuple[float, float, float]:
     """The step s in (0, 1] along an update whose error responses J_i df are given (the model's first, then each
-    plant of the model-error range) that minimises the model's predicted error norm ||e - s J df||, with the
-    predicted ratios ||e_next|| / ||e|| on the model and at worst over the range."""
+    plant of the model-error range) that minimises the model's predicted error norm ||e - s J df|| (1 if `fixed`),
+    with the predicted ratios ||e_next|| / ||e|| on the model and at worst over the range."""
     ee = float(e @ e)
     if ee == 0:
         return 1.0, math.nan, math.nan
     coef = [(float(e @ r), float(r @ r)) for r in responses]
     c, d = coef[0]
-    step = min(1.0, max(c / d, 0.0)) if d > 0 else 1.0
+    step = min(1.0, max(c / d, 0.0)) if d > 0 and not fixed else 1.0
     ratios = [math.sqrt(max(ee - 2 * step * c + step * step * d, 0.0) / ee) for c, d in coef]
     return step, ratios[0], max(ratios)
 
@@ -690,7 +702,7 @@ def learn(
         base = best if worse and design.settings["method"] != "lead" else j
         f0, e0 = out[base].learned, out[base].error
         change = design.update(f0, e0) - f0
-        step, predicted, worst = robust_step(e0, [m @ change for m in [design.model] + design.family])
+        step, predicted, worst = robust_step(e0, [m @ change for m in [design.model] + design.family], fixed=design.settings["method"] == "lead")
         f = f0 + scale * step * change
         if scale < 1:
             predicted, worst = math.nan, math.nan
