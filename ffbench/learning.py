@@ -7,7 +7,9 @@ hold, the input delay line, the PD(+I) law) maps the learned force samples f
 to the tracking error samples linearly, e = e0 - J f, with J the N x N
 lower-triangular Toeplitz matrix of its impulse response (`Lifted`). The
 error is the sensor's (r - reading), or the load's (r - x_B) where the
-scenario's feedforward targets B of a two-mass plant.
+scenario's feedforward targets B of a two-mass plant. J feeds back the
+joint's velocity (sensor.velocity = "measured"); with a velocity by
+difference, sensor noise or resolution it is the loop's linear part only.
 
 Methods (L):
 - norm-optimal (default; Amann, Owens and Rogers 1996): each update minimises
@@ -74,7 +76,7 @@ import numpy as np
 
 from . import feedforward, inverse, linear, runner, setpoint as setpoint_mod
 from .errors import InputError
-from .plant import Plant, build as build_plant
+from .plant import Plant
 from .scenario import Scenario
 
 METHODS = ("norm-optimal", "inverse", "lq")
@@ -308,8 +310,11 @@ def lifted(s: Scenario, plant: Plant, p: Mapping[str, float]) -> Lifted:
 
 def error_range(plant: Plant, model: Mapping[str, float], model_error) -> list[dict[str, float]]:
     """The plants the design must tolerate: the model's parameters over 1 +- |error|, all together and one at a time."""
+    from .scenario import INERTIAS
+
     linear_keys = [k for k in model if k != "coulomb"]
-    size = {k: abs(model_error.get(k, 0.0) if isinstance(model_error, Mapping) else model_error) for k in linear_keys}
+    named = {INERTIAS.get(k, k): v for k, v in model_error.items()} if isinstance(model_error, Mapping) else {}
+    size = {k: abs(named.get(k, 0.0) if isinstance(model_error, Mapping) else model_error) for k in linear_keys}
     out = []
     for sign in (1.0, -1.0):
         groups = [linear_keys] + ([[k] for k in linear_keys] if len(linear_keys) > 1 else [])
