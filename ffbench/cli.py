@@ -757,6 +757,8 @@ def cmd_learn(args: argparse.Namespace) -> int:
         data.pop("expect", None)  # the source's bounds are for its own feedforward
         write_atomic(Path(args.write), tomli_w.dumps(data))
         print(f"scenario with the fitted gains: {_shown(args.write)}")
+    elif args.write:
+        print(f"--write: nothing written to {_shown(args.write)} (no gains fitted)")
     return 1 if result.diverged else 0
 
 def cmd_sweep(args: argparse.Namespace) -> int:
