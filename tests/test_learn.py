@@ -56,8 +56,9 @@ def test_norm_optimal_update_is_the_lifted_formula():
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-9 * np.max(np.abs(want)), err_msg="Riccati against the dense normal equations")
 
 
-FRICTIONLESS = ["notes-pd-order2", "notes-pd-order3", "flex-order4-acc-ff", "handbook-delay-k1-ff", "handbook-delay-k3-ff",
-                "handbook-delay-k7-ff", "shaping-none"]
+# The handbook's delay cases with and without feedforward (K = 7: an unstable loop, learned over its finite trial), two-mass plants.
+FRICTIONLESS = ["notes-pd-order2", "notes-pd-order3", "flex-order4-acc-ff", "handbook-delay-k1", "handbook-delay-k1-ff", "handbook-delay-k3",
+                "handbook-delay-k3-ff", "handbook-delay-k7", "handbook-delay-k7-ff", "shaping-none"]
 
 
 @pytest.mark.parametrize("name", FRICTIONLESS)
