@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 import ffbench
-from ffbench import frequency
+from ffbench.analysis import frequency
 
 SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "frf-pd-delay.toml"
 

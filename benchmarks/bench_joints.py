@@ -33,7 +33,7 @@ import numpy as np
 from mujoco import rollout
 
 import ffbench
-from ffbench import robot
+from ffbench.plant import robot
 
 SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "scara-inverse-dynamics.toml"
 

@@ -73,7 +73,7 @@ smooth = ffbench.run(notes, feedforward=lambda sp, plant: cogging_feedforward(sp
 print(f"the same with the Coulomb term smoothed (tanh over 0.5 mm/s): max error {smooth.metrics['max_abs_error']:.3g} m")
 
 
-# %% Your own setpoint: anything with .end [s] and .sample(t) -> ffbench.setpoint.Samples (position and 4 derivatives).
+# %% Your own setpoint: anything with .end [s] and .sample(t) -> ffbench.plan.setpoint.Samples (position and 4 derivatives).
 @dataclasses.dataclass(frozen=True)
 class Wave:
     """r(t) = amplitude (1 - cos(2 pi frequency t)): starts at rest, never comes to rest."""
@@ -83,7 +83,7 @@ class Wave:
     end: float = float("inf")
 
     def sample(self, t):
-        from ffbench.setpoint import Samples
+        from ffbench.plan.setpoint import Samples
 
         w = 2 * np.pi * self.frequency
         s, c = np.sin(w * t), np.cos(w * t)

@@ -12,7 +12,7 @@ ends (the minimum-snap rest-to-rest move),
 
 so the whole job is continuous up to its jerk and only its snap jumps.
 ffbench's kind = "file" trajectory interpolates the samples with a quintic
-spline (see ffbench.setpoint.Sampled). `profile` is the exact job, for the
+spline (see ffbench.plan.setpoint.Sampled). `profile` is the exact job, for the
 tests to compare against.
 """
 

@@ -4,17 +4,18 @@ from __future__ import annotations
 
 from importlib import import_module
 
-#: Public name -> the module that defines it. Imported on first use (PEP 562), so that
+#: Public name -> the module that defines it (the subpackages follow the data: scenario -> plant -> plan ->
+#: sim -> results -> analysis -> sweeps -> outputs -> cli). Imported on first use (PEP 562), so that
 #: `import ffbench.cli` does not load MuJoCo before a command needs it.
 _PUBLIC = {
     "InputError": "errors",
-    "UserCodeError": "usercode",
-    "Result": "runner",
-    "Prepared": "runner",
-    "from_dict": "runner",
-    "load": "runner",
-    "prepare": "runner",
-    "run": "runner",
+    "UserCodeError": "sim.usercode",
+    "Result": "sim.runner",
+    "Prepared": "sim.runner",
+    "from_dict": "sim.runner",
+    "load": "sim.runner",
+    "prepare": "sim.runner",
+    "run": "sim.runner",
     "check": "api",
     "modes": "api",
     "tune": "api",
@@ -25,7 +26,7 @@ _PUBLIC = {
     "frf": "api",
     "shaper_selection": "api",
     "Scenario": "scenario",
-    "Trace": "trace",
+    "Trace": "results.trace",
     "Controller": "protocols",
     "Reading": "protocols",
     "RunInfo": "protocols",

@@ -29,7 +29,7 @@ def records(argv: Sequence[str]) -> bool:
 
 def main(argv: Sequence[str] | None = None) -> int:
     if records(sys.argv[1:] if argv is None else argv):
-        from .recording import Writer
+        from .outputs.recording import Writer
 
         Writer.start_early()
     from .cli import main as cli_main

@@ -52,7 +52,7 @@ def _real(call: str, name: str, value: Any, optional: bool = False) -> None:
 
 
 def _measurement_options(call: str, options: dict[str, Any]) -> None:
-    """The types of `ffbench.frequency.Options` given as keywords (their ranges: `frequency.check_options`)."""
+    """The types of `ffbench.analysis.frequency.Options` given as keywords (their ranges: `frequency.check_options`)."""
     for name, value in options.items():
         if name in ("amplitude", "period"):
             _real(call, name, value)
@@ -72,13 +72,14 @@ def _measurement_options(call: str, options: dict[str, Any]) -> None:
 
 
 def check(result_or_scenario: Any, sweeps: bool = True) -> list:
-    """Every `[expect]` bound of a run, plus "did not diverge": a list of `ffbench.checks.Check`.
+    """Every `[expect]` bound of a run, plus "did not diverge": a list of `ffbench.results.checks.Check`.
 
     Args:
         result_or_scenario: a `Result`, or a `Scenario` (then it is run first).
         sweeps: also run the scenario's `[sweep]` for its percentile bounds (p95_... ).
     """
-    from . import checks as check_mod, runner
+    from .results import checks as check_mod
+    from .sim import runner
 
     result = result_or_scenario
     if isinstance(result, Scenario):
@@ -97,7 +98,7 @@ class Modes:
 
     Attributes:
         scenario: the scenario.
-        plant: the plant's poles (friction removed), `ffbench.linear.Mode`.
+        plant: the plant's poles (friction removed), `ffbench.analysis.linear.Mode`.
         closed_loop: the sampled closed loop's poles, largest |z| first.
         max_abs_z: the largest discrete pole magnitude.
         stable: every closed-loop pole inside the unit circle.
@@ -114,7 +115,8 @@ class Modes:
 
 def modes(s: Scenario) -> Modes:
     """The plant's natural frequencies and the closed loop's poles (MuJoCo's linearisation)."""
-    from . import linear, plant as plant_mod
+    from .analysis import linear
+    from . import plant as plant_mod
 
     s = _scenario(s, "modes")
     p = plant_mod.build(s)
@@ -128,8 +130,8 @@ def modes(s: Scenario) -> Modes:
 
 
 def tune(s: Scenario, max_runs: int = 10):
-    """The course notes' tuning experiment on the scenario's loop: `ffbench.tuning.Tuning` (gains, scores, verdict)."""
-    from . import tuning
+    """The course notes' tuning experiment on the scenario's loop: `ffbench.analysis.tuning.Tuning` (gains, scores, verdict)."""
+    from .analysis import tuning
 
     s = _scenario(s, "tune")
     _whole("tune", "max_runs", max_runs, 1)
@@ -137,8 +139,8 @@ def tune(s: Scenario, max_runs: int = 10):
 
 
 def learn(s: Scenario, trials: int = 10, **options: Any):
-    """Iterative learning control on the scenario's move: `ffbench.learning.Learning` (options as `ffbench.learning.learn`)."""
-    from . import learning
+    """Iterative learning control on the scenario's move: `ffbench.analysis.learning.Learning` (options as `ffbench.analysis.learning.learn`)."""
+    from .analysis import learning
 
     s = _scenario(s, "learn")
     _whole("learn", "trials", trials, 1)
@@ -202,8 +204,8 @@ def sweep(s: Scenario, grid: Sequence[str] = (), vary: Sequence[str] = (), sampl
 
 def record(results: Sequence[Any], path: str | Path) -> Path:
     """Write a rerun recording of one or more results (as `ffbench run` records them) to `path`."""
-    from . import runner
-    from .recording import Recorder
+    from .sim import runner
+    from .outputs.recording import Recorder
 
     if isinstance(results, runner.Result):
         results = [results]
@@ -229,7 +231,8 @@ def record(results: Sequence[Any], path: str | Path) -> Path:
 
 def plot(results: Sequence[Any], path: str | Path | None = None):
     """A matplotlib figure of one result, or an overlay of several (and a PNG at `path` if given)."""
-    from . import plots, runner
+    from .outputs import plots
+    from .sim import runner
 
     if isinstance(results, runner.Result):
         results = [results]
@@ -241,34 +244,34 @@ def plot(results: Sequence[Any], path: str | Path | None = None):
 
 
 def frf(s: Scenario, **options: Any):
-    """Measure the scenario's loop in the frequency domain (`ffbench frf`): `ffbench.frequency.Measurement`.
+    """Measure the scenario's loop in the frequency domain (`ffbench frf`): `ffbench.analysis.frequency.Measurement`.
 
-    Options as `ffbench.frequency.Options`: kind ("multisine", "noise", "sweep"), band (low, high) [Hz],
+    Options as `ffbench.analysis.frequency.Options`: kind ("multisine", "noise", "sweep"), band (low, high) [Hz],
     amplitude (RMS) [N], period [s], periods, realisations, seed, transient (periods), move.
     """
-    from . import frequency
+    from .analysis import frequency
 
     s = _scenario(s, "frf")
     _measurement_options("frf", options)
     try:
         opts = frequency.Options(**options)
     except TypeError as exc:
-        raise TypeError(f"ffbench.frf: {exc}; the options are those of ffbench.frequency.Options") from None
+        raise TypeError(f"ffbench.frf: {exc}; the options are those of ffbench.analysis.frequency.Options") from None
     return frequency.measure(s, opts)
 
 
 def shaper_selection(s: Scenario, source: str = "frf", threshold: float = 0.05, frequency_error: float = 0.1, **options: Any):
-    """Shaper selection (`ffbench shaper`): `ffbench.selection.Selection` (the mode, every kind scored, the recommendation).
+    """Shaper selection (`ffbench shaper`): `ffbench.analysis.selection.Selection` (the mode, every kind scored, the recommendation).
 
     Args:
         source: "frf" (the mode fitted to the measured FRF) or "modes" (the linearised closed loop's).
         threshold: the vibration allowed, a fraction of an unshaped move's.
         frequency_error: the recommendation keeps below the threshold over the mode's frequency +- this fraction.
-        options: the measurement's (`ffbench.frequency.Options`), over `ffbench.selection.SHAPER_MEASUREMENT`.
+        options: the measurement's (`ffbench.analysis.frequency.Options`), over `ffbench.analysis.selection.SHAPER_MEASUREMENT`.
     """
     import dataclasses
 
-    from . import selection
+    from .analysis import selection
 
     s = _scenario(s, "shaper_selection")
     _real("shaper_selection", "threshold", threshold)
@@ -279,5 +282,5 @@ def shaper_selection(s: Scenario, source: str = "frf", threshold: float = 0.05, 
     try:
         opts = dataclasses.replace(selection.SHAPER_MEASUREMENT, **options)
     except TypeError as exc:
-        raise TypeError(f"ffbench.shaper_selection: {exc}; the options are those of ffbench.frequency.Options") from None
+        raise TypeError(f"ffbench.shaper_selection: {exc}; the options are those of ffbench.analysis.frequency.Options") from None
     return selection.shaper_selection(s, source=source, threshold=threshold, band=frequency_error, options=opts)

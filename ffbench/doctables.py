@@ -1,8 +1,8 @@
 """The reference tables of the docs, generated from the schema so that the docs cannot drift.
 
 Each table is derived from the one place that defines it: the scenario keys from the
-dataclasses of `ffbench.scenario`, the metrics from `ffbench.metrics.METRICS` and
-`JOINT_METRICS`, the trace columns from `ffbench.trace.COLUMNS`, `JOINT_COLUMNS` and
+dataclasses of `ffbench.scenario`, the metrics from `ffbench.results.metrics.METRICS` and
+`JOINT_METRICS`, the trace columns from `ffbench.results.trace.COLUMNS`, `JOINT_COLUMNS` and
 `TIP_COLUMNS`, and the command line from the argparse parser of `ffbench.cli`.
 
 A docs page holds a table between two markers::
@@ -89,7 +89,7 @@ def top_level_table() -> str:
 
 def metric_table() -> str:
     """Every metric (`[expect]`, `--json`), then the per-joint ones of a plant with several joints."""
-    from .metrics import JOINT_METRICS, METRICS
+    from .results.metrics import JOINT_METRICS, METRICS
 
     rows = [(f"`{name}`", unit, meaning) for name, (unit, meaning) in METRICS.items()]
     rows += [(f"`{name}_<joint>`", unit, f"several joints: {meaning}") for name, (unit, meaning) in JOINT_METRICS.items()]
@@ -98,7 +98,7 @@ def metric_table() -> str:
 
 def column_table() -> str:
     """Every trace column of a one-joint plant and the tool point's, and a user's recorded signals."""
-    from .trace import COLUMNS, TIP_COLUMNS, USER_PREFIX
+    from .results.trace import COLUMNS, TIP_COLUMNS, USER_PREFIX
 
     rows = [(f"`{name}`", unit, ("several joints: " if name in TIP_COLUMNS else "") + meaning) for name, (unit, meaning) in COLUMNS.items()]
     rows.append((f"`{USER_PREFIX}<name>`", "", "a signal your controller recorded with `info.record(name, value)` (NaN where it did not)"))
@@ -107,7 +107,7 @@ def column_table() -> str:
 
 def joint_column_table() -> str:
     """The per-joint columns of a plant with several joints (`<column>_<joint>`)."""
-    from .trace import JOINT_COLUMNS, unit_of
+    from .results.trace import JOINT_COLUMNS, unit_of
 
     return _table(("column", "unit", "meaning"), ((f"`{name}_<joint>`", f"{unit} or {unit_of(name, 'rad')}", meaning)
                                                    for name, (unit, meaning) in JOINT_COLUMNS.items()))

@@ -12,7 +12,7 @@ Python (`ffbench.run(scenario, controller=..., feedforward=...)`):
 - a **feedforward function** (`FeedforwardFunction`): called once before the
   run with the whole setpoint, it returns the feedforward force at every
   control tick [N] (zero cost in the loop).
-- a **setpoint** (`ffbench.setpoint.Setpoint`): any object with ``end`` [s]
+- a **setpoint** (`ffbench.plan.setpoint.Setpoint`): any object with ``end`` [s]
   and ``sample(t) -> Samples``.
 
 Units are SI: positions in m, velocities in m/s, forces in N, times in s.
@@ -25,7 +25,7 @@ from typing import Any, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
-from .setpoint import Samples
+from .plan.setpoint import Samples
 
 
 class Reading:

@@ -100,7 +100,7 @@ def _shown(path: Path) -> str:
 def _one_line(exc: BaseException, path: Path) -> str:
     """An InputError's (or UserCodeError's) line, naming the file as the user would."""
     from .errors import InputError
-    from .usercode import UserCodeError
+    from .sim.usercode import UserCodeError
 
     if isinstance(exc, InputError) and exc.source == str(path):
         return ": ".join(part for part in (_shown(path), exc.key, exc.message) if part)
@@ -188,7 +188,7 @@ class ScenarioItem(pytest.Item):
 
     def runtest(self) -> None:
         import ffbench
-        from .usercode import guard_prepared
+        from .sim.usercode import guard_prepared
 
         result = ffbench.run(guard_prepared(ffbench.prepare(self.scenario)))
         cut = result.trace.interrupted_at
@@ -209,7 +209,7 @@ class ScenarioItem(pytest.Item):
 
     def repr_failure(self, excinfo: pytest.ExceptionInfo[BaseException], style: Any = None) -> Any:
         from .errors import InputError
-        from .usercode import UserCodeError
+        from .sim.usercode import UserCodeError
 
         exc = excinfo.value
         if isinstance(exc, BoundsFailed):

@@ -22,7 +22,7 @@ from types import MappingProxyType
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from .errors import InputError
-from .metrics import METRIC_NAMES, SWEEP_METRIC_NAMES, is_metric, is_sweep_metric
+from .results.metrics import METRIC_NAMES, SWEEP_METRIC_NAMES, is_metric, is_sweep_metric
 
 # -- field helpers --------------------------------------------------------------
 

@@ -19,7 +19,7 @@ import ffbench
 from ffbench.cli import summary
 from reference import SCENARIOS
 
-from ffbench import tuning as tune  # noqa: E402
+from ffbench.analysis import tuning as tune  # noqa: E402
 
 SHIPPED = sorted(SCENARIOS.glob("*.toml"))
 

@@ -113,7 +113,7 @@ def test_an_xy_stage_with_every_feature_on_is_two_one_joint_runs(tmp_path):
     tr = r.trace
     assert tr.joints == ("x", "y") and not r.diverged
     assert r.scenario.sensor.seed == 5
-    from ffbench.setpoint import JointMove, joint_space
+    from ffbench.plan.setpoint import JointMove, joint_space
 
     tr_ = raw["trajectory"]
     base = joint_space([JointMove(3, np.zeros(2), np.array(tr_["target"]), np.array(tr_["max_velocity"]), np.array(tr_["max_acceleration"]),
@@ -135,7 +135,7 @@ def test_an_xy_stage_with_every_feature_on_is_two_one_joint_runs(tmp_path):
         for metric in ("max_abs_error", "overshoot", "settling_time", "max_abs_error_accelerating"):
             assert r.metrics[f"{metric}_{name}"] == pytest.approx(single.metrics[metric], rel=1e-6, abs=1e-12), f"{metric}_{name}"
     # The shaper stretched each joint's move by its own impulses' span; the longest is the run's.
-    from ffbench import shaper
+    from ffbench.plan import shaper
 
     assert r.metrics["shaper_duration"] == pytest.approx(max(shaper.impulses("zvd", f, z).duration for f, z in ((2.0, 0.1), (3.0, 0.05))), rel=1e-12)
 
@@ -177,7 +177,7 @@ def test_scara_with_shaper_sensor_and_a_measured_disturbance():
     base = ["trajectory.order=2"]
     plain = ffbench.run(_scara("scara-inverse-dynamics", *base))
     shaped = ffbench.run(_scara("scara-inverse-dynamics", *base, "shaper.kind='zv'", "shaper.frequency=[4.3, 4.3, 3.1]", "shaper.damping=[0.64, 0.64, 0.93]"))
-    from ffbench import shaper
+    from ffbench.plan import shaper
 
     zv = [shaper.impulses("zv", f, z) for f, z in ((4.3, 0.64), (4.3, 0.64), (3.1, 0.93))]
     assert shaped.metrics["shaper_duration"] == pytest.approx(max(i.duration for i in zv), rel=1e-12)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import fitlogs
-from ffbench import fit as fit_mod
+from ffbench.analysis import fit as fit_mod
 from ffbench.cli import main
 
 STAGE = {"mass": 2.0, "viscous": 5.0, "coulomb": 3.0}
@@ -54,7 +54,8 @@ def test_stage_recovers_the_independent_truth(stage):
 def test_written_scenario_runs_and_replays_the_log(stage, capsys):
     """The written scenario loads and runs; the log's forces replayed into its plant give a % fit above 95 (the whole log)."""
     d, log, out, _ = stage
-    from ffbench import plant as plant_mod, runner
+    from ffbench import plant as plant_mod
+    from ffbench.sim import runner
 
     s = runner.load(d / "fitted.toml")
     for name in STAGE:

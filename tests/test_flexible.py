@@ -12,9 +12,11 @@ import pytest
 from scipy import signal
 
 import ffbench
-from ffbench import inverse, linear, plant, setpoint, shaper
-from ffbench.metrics import compute
-from ffbench.trace import Trace
+from ffbench.plan import inverse, setpoint, shaper
+from ffbench.analysis import linear
+from ffbench import plant
+from ffbench.results.metrics import compute
+from ffbench.results.trace import Trace
 from reference import SCENARIOS, sliding_mass, two_mass, zoh
 
 

@@ -250,7 +250,7 @@ def test_the_recording_has_the_excitation(tmp_path):
 
 
 def test_progress_reports_the_simulated_time_up_to_the_whole_measurement():
-    from ffbench import frequency
+    from ffbench.analysis import frequency
 
     seen = []
     m = frequency.measure(ffbench.load(DEMO), frequency.Options(period=0.5, periods=2, realisations=1), lambda done, total: seen.append((done, total)))

@@ -53,7 +53,7 @@ def test_a_small_excitation_gets_the_friction_caveat_and_the_suggested_one_measu
     suggested = causes["friction"].suggested_amplitude
     assert suggested is not None and suggested > small and f"--amplitude {suggested:g}" in causes["friction"].message
     if path == NOTES:  # the figure says it too
-        from ffbench import plots
+        from ffbench.outputs import plots
 
         fig = plots.frf_figure(low)
         assert "NOT LINEAR" in fig._suptitle.get_text() and f"--amplitude {suggested:g}" in fig._suptitle.get_text()
@@ -71,7 +71,7 @@ def test_the_equivalent_damping_explains_the_measured_open_loop_between_stick_sl
     # damping. The damping that brings the exact loop closest to the measurement is of the predicted size, a little
     # below it (the velocity of 500 lines is not quite Gaussian; measured here: 0.75 of it), so the suggested
     # amplitude, which rests on the prediction, errs on the safe side; with it the deviation mostly goes.
-    from ffbench import frequency
+    from ffbench.analysis import frequency
 
     m = ffbench.frf(ffbench.load(NOTES), amplitude=20.0)
     f = m.frf.frequency_hz

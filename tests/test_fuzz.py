@@ -55,7 +55,7 @@ from hypothesis import HealthCheck, Phase, example, given, note, settings, strat
 import ffbench  # noqa: E402
 from ffbench import scenario as scenario_mod  # noqa: E402
 from ffbench.errors import InputError  # noqa: E402
-from ffbench.metrics import METRIC_NAMES, SWEEP_METRIC_NAMES  # noqa: E402
+from ffbench.results.metrics import METRIC_NAMES, SWEEP_METRIC_NAMES  # noqa: E402
 from ffbench.scenario import SECTIONS, TOP_LEVEL, schema_keys  # noqa: E402
 
 KEYS = schema_keys()

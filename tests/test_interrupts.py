@@ -162,7 +162,7 @@ def test_a_law_that_calls_sys_exit_fails_check_and_run(tmp_path, what, call):
 
 
 def test_a_law_that_calls_sys_exit_in_the_python_api_is_reported_as_its_failure(tmp_path):
-    from ffbench.usercode import guard_prepared
+    from ffbench.sim.usercode import guard_prepared
 
     path = _scenario(tmp_path, "exits", law="exit")
     with pytest.raises(ffbench.UserCodeError, match=r"tick 500 \(t = 0\.5 s\): called sys\.exit\(\)") as info:
@@ -264,7 +264,8 @@ def test_a_signal_during_learn_exits_with_no_gains_and_nothing_written(tmp_path,
 
 
 def test_a_metric_that_is_not_a_number_fails_its_bound_and_is_not_ok(tmp_path):
-    from ffbench import checks, cli, pytest_plugin
+    from ffbench.results import checks
+    from ffbench import cli, pytest_plugin
 
     result = ffbench.run(ffbench.load(_scenario(tmp_path, "nan-metric")))
     assert all(r.passed for r in checks.check(result)), "the run itself is within its bound"

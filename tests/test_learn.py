@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 import ffbench
-from ffbench import learning as learn, linear, runner
-from ffbench.inverse import model_parameters
+from ffbench.analysis import learning as learn, linear
+from ffbench.sim import runner
+from ffbench.plan.inverse import model_parameters
 from ffbench.plant import build
 from reference import SCENARIOS, sampled_loop, sliding_mass, two_mass
 

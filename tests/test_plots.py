@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 import ffbench
-from ffbench import plots
-from ffbench.metrics import METRICS
+from ffbench.outputs import plots
+from ffbench.results.metrics import METRICS
 from reference import SCENARIOS
 
 _RUNS: dict[tuple, ffbench.Result] = {}
@@ -85,7 +85,7 @@ def test_target_a_figure_shows_the_fed_back_mass():
 def test_every_bounded_metric_has_its_line():
     # Bound every metric at once (values far from the measured ones, so that each line is told apart).
     # (The tool point's metrics are a robot's: a one-joint scenario may not bound them.)
-    from ffbench.metrics import TIP_METRICS
+    from ffbench.results.metrics import TIP_METRICS
 
     bounds = {m: 0.5 + 0.01 * i for i, m in enumerate(METRICS) if m not in TIP_METRICS}
     res = run("shaping-zv", *(f"expect.{m}={v}" for m, v in bounds.items()))
@@ -284,7 +284,7 @@ def test_robot_overlay_a_colour_per_run_and_a_style_per_joint():
 
 
 def test_frf_figure_labels_every_frequency_axis():
-    from ffbench import frequency
+    from ffbench.analysis import frequency
 
     m = frequency.measure(ffbench.load(SCENARIOS / "frf-pd-delay.toml"), frequency.Options(period=1.0, periods=2, realisations=1))
     fig = plots.frf_figure(m)

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 
-from ffbench.metrics import JOINT_METRICS, METRIC_NAMES
+from ffbench.results.metrics import JOINT_METRICS, METRIC_NAMES
 from ffbench.scenario import LISTS, SECTIONS, TOP_LEVEL
-from ffbench.trace import COLUMNS, JOINT_COLUMNS
+from ffbench.results.trace import COLUMNS, JOINT_COLUMNS
 from reference import ROOT, SCENARIOS
 
 README = (ROOT / "README.md").read_text()

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 import ffbench
-from ffbench.recording import PALETTE, SERIES, Recorder, RecordingError, record_learning
-from ffbench.trace import Trace
+from ffbench.outputs.recording import PALETTE, SERIES, Recorder, RecordingError, record_learning
+from ffbench.results.trace import Trace
 from reference import SCENARIOS
 from rrd import blueprint_contents, blueprint_views, entities, scalars, static_component, static_text, time_panel_timeline, timelines
 
@@ -31,7 +31,7 @@ def record(tmp_path, *names, overrides=()):
     results = []
     for s in scenarios:
         ready = ffbench.prepare(s)  # as `ffbench run` streams it: what is zero by construction left out
-        from ffbench.runner import zero_columns
+        from ffbench.sim.runner import zero_columns
 
         res = ffbench.run(ready, on_chunk=rec.stream(s.name, zero_columns(ready)))
         rec.finish(res)
@@ -199,7 +199,7 @@ def test_compare_view_shows_the_load(tmp_path):
 
 def test_learning_recording_opens_on_its_panels(tmp_path):
     """The max error per trial is a static bar chart (shown whatever the timeline); the rest is on sim_time."""
-    from ffbench.learning import learn
+    from ffbench.analysis.learning import learn
 
     r = learn(ffbench.load(SCENARIOS / "notes-friction-no-ff.toml"), trials=3)
     path = tmp_path / "l.rrd"

@@ -13,7 +13,7 @@ import pytest
 
 import ffbench
 from ffbench._entry import records
-from ffbench.recording import Recorder, Writer
+from ffbench.outputs.recording import Recorder, Writer
 from reference import SCENARIOS
 from rrd import scalars
 
@@ -71,7 +71,7 @@ def test_the_early_writer_is_taken_once_and_records(tmp_path):
 
 def test_an_unused_early_writer_ends_with_the_process(tmp_path):
     # `ffbench run --no-r...` guessed wrong would leave one unused; so does any early start that is not taken.
-    code = "from ffbench.recording import Writer; Writer.start_early(); print(Writer._early._proc.pid, flush=True)"
+    code = "from ffbench.outputs.recording import Writer; Writer.start_early(); print(Writer._early._proc.pid, flush=True)"
     proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     pid = int(proc.stdout)
@@ -120,7 +120,7 @@ def test_python_m_ffbench_starts_the_writer_before_the_cli_loads(tmp_path):
     hook = tmp_path / "hook.py"
     hook.write_text(
         "import sys, runpy\n"
-        "import ffbench.recording as r\n"
+        "import ffbench.outputs.recording as r\n"
         "seen = []\n"
         "orig = r.Writer.start_early.__func__\n"
         "def spy(cls):\n"

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ffbench import robot
-from ffbench.recording import JOINT_ROLES, SERIES
+from ffbench.plant import robot
+from ffbench.outputs.recording import JOINT_ROLES, SERIES
 from rrd import blueprint_contents, scalars, static_component, translations, view_properties
 from test_recording import record
 

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 import ffbench
-from ffbench import robot as robot_mod
-from ffbench.setpoint import JointMove, joint_space
+from ffbench.plant import robot as robot_mod
+from ffbench.plan.setpoint import JointMove, joint_space
 from reference import ROOT, SCENARIOS
 
 from rrd import entities, scalars
@@ -181,7 +181,7 @@ def test_a_users_xy_stage_is_two_sliding_masses():
                                  "controller": {"kp": common["controller"]["kp"][j], "kv": common["controller"]["kv"][j]},
                                  "feedforward": {"kfa": common["feedforward"]["kfa"][j]}})
         ready = ffbench.prepare(one)
-        from ffbench import loop, runner
+        from ffbench.sim import loop, runner
 
         ref = r.trace
         reference = np.asarray(sp)

@@ -17,9 +17,11 @@ import numpy as np
 import pytest
 
 import ffbench
-from ffbench import cli, linear, plant, plots, tuning
-from ffbench.metrics import metric_unit
-from ffbench.trace import column_unit, rotary_unit
+from ffbench import cli, plant
+from ffbench.analysis import linear, tuning
+from ffbench.outputs import plots
+from ffbench.results.metrics import metric_unit
+from ffbench.results.trace import column_unit, rotary_unit
 from reference import ROOT, SCENARIOS, ruckig_profile, ruckig_sample, sampled_loop, sliding_mass, two_mass
 
 JA, JB, K, C = 3.1e-3, 7.7e-3, 80.0, 4e-3

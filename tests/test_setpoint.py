@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from ffbench import setpoint
+from ffbench.plan import setpoint
 from ffbench.scenario import Trajectory
-from ffbench.trace import PHASES
+from ffbench.results.trace import PHASES
 from reference import ruckig_profile, ruckig_sample
 
 T = np.linspace(0.0, 20.0, 20001)
@@ -143,7 +143,7 @@ def test_the_csv_hermite_interpolant_is_scipys_from_derivatives(derivatives):
     """`setpoint.hermite` builds all intervals at once; scipy's BPoly.from_derivatives (one interval at a time) is the reference."""
     from scipy.interpolate import BPoly
 
-    from ffbench.setpoint import hermite
+    from ffbench.plan.setpoint import hermite
 
     rng = np.random.default_rng(derivatives)
     t = np.cumsum(rng.uniform(0.5, 1.5, 300)) * 1e-3

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 import ffbench
-from ffbench import selection, shaper
+from ffbench.analysis import selection
+from ffbench.plan import shaper
 from reference import SCENARIOS, two_mass, zoh
 
 UNSHAPED = SCENARIOS / "shaping-none.toml"  # the shipped shaping scenario without a shaper

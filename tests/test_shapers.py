@@ -27,7 +27,10 @@ import pytest
 from scipy.optimize import brentq, minimize_scalar
 
 import ffbench
-from ffbench import linear, plant, runner, shaper
+from ffbench.analysis import linear
+from ffbench import plant
+from ffbench.sim import runner
+from ffbench.plan import shaper
 from reference import SCENARIOS
 
 SQ2 = math.sqrt(2.0)
@@ -313,14 +316,14 @@ def test_absurd_shaper_keys_are_input_errors(key, value, words):
 def test_shapers_that_cannot_be_built_are_refused_before_the_run(keys, where, words):
     s = shaped_scenario(**keys)
     with pytest.raises(ffbench.InputError, match=f"{where}: .*{words}") as info:
-        runner.shaped(s, plant.build(s), ffbench.setpoint.build(s))
+        runner.shaped(s, plant.build(s), ffbench.plan.setpoint.build(s))
     assert "\n" not in str(info.value)
 
 
 def test_frequency_at_the_nyquist_limit_and_undamped_ei_with_a_large_tolerance_are_accepted():
     for keys in ({"frequency": 50.0, "damping": 0.0}, {"kind": "ei", "frequency": 2.0, "damping": 0.0, "tolerance": 0.5}):
         s = shaped_scenario(**keys)
-        _, imp = runner.shaped(s, plant.build(s), ffbench.setpoint.build(s))
+        _, imp = runner.shaped(s, plant.build(s), ffbench.plan.setpoint.build(s))
         assert imp.frequency == keys["frequency"]
 
 

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import ffbench
-from ffbench import plots, sweeps
+from ffbench.outputs import plots
+from ffbench import sweeps
 from reference import SCENARIOS
 
 

@@ -15,8 +15,8 @@ from reference import SCENARIOS
 from rrd import entities, scalars
 
 # The modules behind the API calls ffbench.tune and ffbench.learn.
-from ffbench import tuning as tune  # noqa: E402
-from ffbench import learning as learn  # noqa: E402
+from ffbench.analysis import tuning as tune  # noqa: E402
+from ffbench.analysis import learning as learn  # noqa: E402
 
 NOISY = ["sensor.noise=1e-6", "sensor.resolution=1e-6", 'sensor.velocity="difference"', "sensor.seed=7"]
 
@@ -204,7 +204,7 @@ def test_learn_bad_values_are_one_line_exit_2(tmp_path, flag, value):
 def test_learning_recording(tmp_path):
     s = ffbench.load(SCENARIOS / "notes-friction-no-ff.toml")
     r = learn.learn(s, trials=3)
-    from ffbench.recording import record_learning
+    from ffbench.outputs.recording import record_learning
 
     path = tmp_path / "l.rrd"
     record_learning(r, path)

@@ -248,7 +248,7 @@ def test_a_setpoint_object_from_python():
         end = 2.0
 
         def sample(self, t):
-            from ffbench.setpoint import Samples
+            from ffbench.plan.setpoint import Samples
 
             t = np.asarray(t, dtype=float)
             p = np.clip(t - 1.0, 0.0, 1.0) * 0.1

@@ -16,15 +16,15 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Sequence
 
-from . import __version__, files, resources
-from .errors import InputError
-from .usercode import UserCodeError
+from .. import __version__, files, resources
+from ..errors import InputError
+from ..sim.usercode import UserCodeError
 
 if TYPE_CHECKING:
-    from .checks import Check
-from .files import check_writable, json_safe, write_atomic
-from .metrics import unit as metric_unit_of
-from .scenario import Scenario, read_toml
+    from ..results.checks import Check
+from ..files import check_writable, json_safe, write_atomic
+from ..results.metrics import unit as metric_unit_of
+from ..scenario import Scenario, read_toml
 
 
 def _lazy(name: str):
@@ -46,7 +46,7 @@ def _lazy(name: str):
     return module
 
 
-runner = _lazy("ffbench.runner")
+runner = _lazy("ffbench.sim.runner")
 SCENARIOS_DIR = resources.SCENARIOS_DIR
 
 
@@ -76,8 +76,8 @@ def _table(rows: list[list[str]], header: list[str]) -> str:
 
 def _units(s: Scenario, *units: str) -> list[str]:
     """Linear units as the scenario's plant has them: rad and N m for a rotary plant (hinge joints)."""
-    from .plant import is_rotary
-    from .trace import rotary_unit
+    from ..plant import is_rotary
+    from ..results.trace import rotary_unit
 
     rotary = is_rotary(s)
     return [rotary_unit(u) if rotary else u for u in units]
@@ -147,7 +147,7 @@ def _g(value) -> str:
 
 def _delays(s: Scenario) -> str:
     """The input delay in ticks: one number, or one per joint ([10, 2, 2])."""
-    from .scenario import joint_values
+    from ..scenario import joint_values
 
     ticks = [round(d * s.controller.rate) for d in joint_values(s.controller.delay)]
     return str(ticks[0]) if len(ticks) == 1 else "[" + ", ".join(map(str, ticks)) + "]"
@@ -201,7 +201,7 @@ def summary(result: runner.Result, failed: bool = False) -> str:
         rows.append([name, _fmt(value), metric_unit_of(name, result.trace, s.plant.rotary), _fmt(bound) if bound is not None else "", verdict])
     lines = [head, info, _table(rows, ["metric", "value", "unit", "bound", ""])]
     if result.metrics.get("max_abs_force_feedforward") and len(result.trace):
-        from .tuning import overcompensation
+        from ..analysis.tuning import overcompensation
 
         oc = overcompensation(result.trace, s)
         if oc.flagged:
@@ -315,7 +315,7 @@ def _convergence(result, fine, tight) -> dict[str, dict[str, float]]:
 
 def _tighter_friction(s: Scenario) -> Scenario:
     """The scenario with ten times the noslip passes (at least 200) run to the end (tolerance 0): how far stiction is converged."""
-    from .scenario import MAX_NOSLIP
+    from ..scenario import MAX_NOSLIP
 
     passes = min(MAX_NOSLIP, max(200, 10 * s.physics.noslip_iterations))
     return s.replace(physics=dataclasses.replace(s.physics, noslip_iterations=passes, noslip_tolerance=0.0))
@@ -335,7 +335,7 @@ def _convergence_table(conv: dict[str, dict[str, float]], s: Scenario) -> str:
 def cmd_run(args: argparse.Namespace) -> int:
     writer = None
     if not args.no_rrd or args.spawn or args.connect or args.serve:
-        from .recording import Writer  # first: its process imports rerun while this one loads and simulates
+        from ..outputs.recording import Writer  # first: its process imports rerun while this one loads and simulates
 
         writer = Writer.take()  # the one `ffbench._entry` started before this module loaded, if it did
     scenarios = _load_all(_scenario_files(args.scenarios), args.set)
@@ -356,7 +356,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     _check_outputs(args, {"--trace": list(trace_paths.values()), "--json": [Path(args.json)] if args.json else [],
                           "--plot": [Path(args.plot)] if args.plot else [], "--rrd": [rrd] if rrd is not None else []})
     # Everything that can fail (models, setpoints, shapers, designs) fails here, before anything runs or is written.
-    from .usercode import guard_prepared
+    from ..sim.usercode import guard_prepared
 
     prepared = [guard_prepared(runner.prepare(s)) for s in scenarios]
     fine = []
@@ -368,7 +368,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     outputs = files.Outputs()
     recorder = None
     connect = args.connect
-    from .recording import reachable
+    from ..outputs.recording import reachable
 
     if connect and not reachable(connect):
         # Said here, where it is known whether a file is written at all (with --no-rrd and no other sink: nothing is recorded).
@@ -378,7 +378,7 @@ def cmd_run(args: argparse.Namespace) -> int:
               + (", ".join(also) if also else "with --no-rrd nothing is recorded (start the viewer first, or drop --no-rrd)"), file=sys.stderr, flush=True)
         connect = None
     if rrd is not None or args.spawn or connect or args.serve:
-        from .recording import Recorder  # rerun is imported only by the writer process
+        from ..outputs.recording import Recorder  # rerun is imported only by the writer process
 
         recorder = Recorder(scenarios, path=outputs.stage(rrd) if rrd is not None else None, staged_for=rrd, spawn=args.spawn, connect=connect,
                             serve=args.serve, grpc_port=args.grpc_port, web_port=args.web_port, writer=writer)
@@ -468,7 +468,7 @@ def _stage_run_outputs(args, outputs, results, failed, notes, convergence) -> No
             payload.append(data)
         outputs.write(Path(args.json), json.dumps(payload[0] if len(payload) == 1 else payload, indent=2) + "\n")
     if args.plot:
-        from . import plots
+        from ..outputs import plots
 
         with outputs.writing(Path(args.plot)) as tmp:
             plots.save(results, tmp, staged_for=Path(args.plot))
@@ -493,9 +493,9 @@ def check_table(rows: Sequence["Check"]) -> str:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from .checks import check as check_result, check_sweep
+    from ..results.checks import check as check_result, check_sweep
 
-    from .usercode import guard_prepared
+    from ..sim.usercode import guard_prepared
 
     scenarios = _load_all(_scenario_files(args.paths or [str(SCENARIOS_DIR)]), args.set)
     prepared = [guard_prepared(runner.prepare(s)) for s in scenarios]  # everything that can fail, before anything runs
@@ -527,7 +527,8 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_modes(args: argparse.Namespace) -> int:
-    from . import linear, plant as plant_mod
+    from ..analysis import linear
+    from .. import plant as plant_mod
 
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
@@ -594,7 +595,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     """Exit codes: 0 reliable gains, 1 no reliable gains (nothing to paste, nothing written), 2 bad input."""
     import tomli_w
 
-    from . import tuning as tune_mod
+    from ..analysis import tuning as tune_mod
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
     if args.runs < 1:
@@ -667,7 +668,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         data = s.to_dict()
         data["feedforward"] = {**data["feedforward"], "mode": "gains", **{k: round(v, 6) for k, v in gains.items()}, **extra}
         data["name"] = Path(args.write).stem
-        from .scenario import from_dict
+        from ..scenario import from_dict
 
         after = runner.run(from_dict(data, source=s.source, default_name=data["name"])).metrics.get("max_abs_error")
         own = f"; on this scenario's move the max error is {after:.3g} {m_}" if after is not None else ""
@@ -686,7 +687,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
     """Exit codes: 0 converged, stalled or stopped, 1 diverged, 2 bad input."""
     import tomli_w
 
-    from . import learning as learn_mod
+    from ..analysis import learning as learn_mod
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
     if args.plot and Path(args.plot).suffix.lower() != ".png":
@@ -752,12 +753,12 @@ def cmd_learn(args: argparse.Namespace) -> int:
         write_atomic(Path(args.json), json.dumps(result.to_json(), indent=2) + "\n")
         print(f"learning: {_shown(args.json)}")
     if args.plot:
-        from . import plots
+        from ..outputs import plots
 
         plots.save_learning(result, Path(args.plot))
         print(f"plot: {_shown(args.plot)}")
     if rrd is not None:
-        from .recording import record_learning
+        from ..outputs.recording import record_learning
 
         record_learning(result, rrd)
         print(f"recording: {_shown(rrd)}, {_size(rrd)}   (open it with: rerun {_shown(rrd)})")
@@ -779,7 +780,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Exit codes: 0 done, 1 an [expect] bound failed, 2 bad input, 3 a sample failed to run, 130/143 Ctrl-C/SIGTERM."""
-    from . import sweeps as sweep
+    from .. import sweeps as sweep
 
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
@@ -851,8 +852,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if out:
         written = sweep.write_outputs(out, rows, summary, p.base, p.grid, p.vary)
         if args.worst:
-            from .recording import Recorder
-            from .scenario import from_dict
+            from ..outputs.recording import Recorder
+            from ..scenario import from_dict
 
             combined = [r for r in rows if r["group"] == "combined"]
             worst = sorted(combined, key=lambda r: -(math.inf if r["diverged"] else (r[main] or 0)))[: args.worst]
@@ -885,7 +886,7 @@ def _band(text: str | None) -> tuple[float, float] | None:
 
 
 def _frf_options(args: argparse.Namespace, defaults):
-    """The measurement's options from the flags (unset ones: `defaults`, an `ffbench.frequency.Options`)."""
+    """The measurement's options from the flags (unset ones: `defaults`, an `ffbench.analysis.frequency.Options`)."""
     pick = lambda name, field=None: getattr(args, name) if getattr(args, name) is not None else getattr(defaults, field or name)  # noqa: E731
     return dataclasses.replace(defaults, kind=pick("excitation", "kind"), band=_band(args.band) if args.band is not None else defaults.band,
                                amplitude=pick("amplitude"), period=pick("period"), periods=pick("periods"), realisations=pick("realisations"),
@@ -946,7 +947,7 @@ def frf_summary(m) -> str:
     """The table of ``ffbench frf``: the margins (measured and model) and the plant's FRF at a few lines."""
     import numpy as np
 
-    from .frequency import phase_deg
+    from ..analysis.frequency import phase_deg
 
     s, ex, fr = m.scenario, m.excitation, m.frf
     o = ex.options
@@ -1015,7 +1016,7 @@ def frf_summary(m) -> str:
 
 
 def cmd_frf(args: argparse.Namespace) -> int:
-    from . import frequency
+    from ..analysis import frequency
 
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
@@ -1037,12 +1038,12 @@ def cmd_frf(args: argparse.Namespace) -> int:
         if args.trace:
             outputs.write(Path(args.trace), m.result.trace.to_csv())
         if args.plot:
-            from . import plots
+            from ..outputs import plots
 
             with outputs.writing(Path(args.plot)) as tmp:
                 plots.save_frf(m, tmp, staged_for=Path(args.plot))
         if args.rrd:
-            from .recording import Recorder
+            from ..outputs.recording import Recorder
 
             rec = Recorder([m.scenario], path=outputs.stage(Path(args.rrd)), staged_for=Path(args.rrd))
             try:
@@ -1063,7 +1064,7 @@ def cmd_shaper(args: argparse.Namespace) -> int:
     """Exit codes: 0 a shaper recommended, 1 none keeps below the threshold or the measurement is not linear (nothing written), 2 bad input."""
     import tomli_w
 
-    from . import selection
+    from ..analysis import selection
 
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
@@ -1077,7 +1078,7 @@ def cmd_shaper(args: argparse.Namespace) -> int:
     selection.check_options(args.threshold, args.frequency_error)
     options = _frf_options(args, selection.SHAPER_MEASUREMENT)
     if args.source == "frf":
-        from . import frequency
+        from ..analysis import frequency
 
         frequency.check_options(options, s.controller.rate)
     show, clear = _simulated("shaper")
@@ -1119,7 +1120,7 @@ def cmd_shaper(args: argparse.Namespace) -> int:
         if args.json:
             outputs.write(Path(args.json), json.dumps(sel.to_json(), indent=2) + "\n")
         if args.plot:
-            from . import plots
+            from ..outputs import plots
 
             with outputs.writing(Path(args.plot)) as tmp:
                 plots.save_selection(sel, tmp, staged_for=Path(args.plot))
@@ -1173,8 +1174,8 @@ def cmd_list(args: argparse.Namespace) -> int:
 def cmd_fit(args: argparse.Namespace) -> int:
     import tomli_w
 
-    from . import fit as fit_mod
-    from .scenario import from_dict
+    from ..analysis import fit as fit_mod
+    from ..scenario import from_dict
 
     mjcf = args.plant not in fit_mod.PLANTS
     if mjcf and not args.plant.endswith(".xml"):
@@ -1231,7 +1232,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from . import experiment
+    from ..analysis import experiment
 
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
@@ -1428,7 +1429,7 @@ def _interrupted_line(what: str) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     import signal
 
-    from . import files
+    from .. import files
 
     global _TERMINATED, _SIGNALLED
     _TERMINATED = _SIGNALLED = False

@@ -34,7 +34,7 @@ from typing import Callable
 import mujoco
 import numpy as np
 
-from .plant import mujoco_warnings
+from ..plant import mujoco_warnings
 from .usercode import describe
 
 #: Every MuJoCo warning of a running simulation (state, control, constraint or contact overflow) ends the run as diverged.

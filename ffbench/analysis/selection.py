@@ -1,6 +1,6 @@
 """Shaper selection in the spirit of Klipper's ``calibrate_shaper``: the mode to cancel, every shaper's cost and robustness.
 
-The mode comes from a measured frequency response (`ffbench.frequency`): the
+The mode comes from a measured frequency response (`ffbench.analysis.frequency`): the
 process sensitivity of the load (excitation to the load's position: mass B of
 a two-mass plant, else the measured mass), whose poles are the closed loop's,
 the ones a shaped reference excites. Around each of its largest peaks (half to twice its frequency) a
@@ -10,14 +10,14 @@ known input delay is removed), and the least damped oscillatory pole near a
 peak is the mode. Or it comes from ``modes``: the least damped oscillatory
 pole of the linearised sampled closed loop (the shaper's default).
 
-For every shaper kind (`ffbench.shaper.KINDS`), designed for that mode: its
+For every shaper kind (`ffbench.plan.shaper.KINDS`), designed for that mode: its
 duration (the move-time penalty), its residual vibration at the mode and its
 worst over a band of frequency error (+-10 % and +-20 % by default, the
 mode's damping kept), relative to an unshaped move (Singer and Seering's
 percentage vibration). The recommendation is the shortest shaper whose worst
 vibration over the chosen band stays below the threshold (ties: the lower
 vibration). There is none when the measurement is not the linear loop's
-(`ffbench.frequency.Caveat`), or when the model's closed loop contradicts the
+(`ffbench.analysis.frequency.Caveat`), or when the model's closed loop contradicts the
 fitted mode (no lightly damped mode, or one outside the frequency-error band).
 """
 
@@ -30,8 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from . import shaper as shaper_mod
-from .errors import InputError
+from ..plan import shaper as shaper_mod
+from ..errors import InputError
 
 #: The fit around a peak at f uses the lines from f / WINDOW to f x WINDOW, and keeps the poles there (a damped
 #: mode's peak lies below its natural frequency: at sqrt(1 - 2 zeta^2) of it).
@@ -112,7 +112,8 @@ LIGHT_DAMPING = 0.4
 
 def mode_from_modes(s: Any, light: bool = True) -> Mode | None:
     """The least damped oscillatory pole of the linearised sampled closed loop (`ffbench modes`); with `light`, None unless lightly damped."""
-    from . import linear, plant as plant_mod
+    from . import linear
+    from .. import plant as plant_mod
 
     try:
         md = linear.least_damped_oscillatory(linear.closed_loop_modes(plant_mod.build(s), s))
@@ -123,7 +124,7 @@ def mode_from_modes(s: Any, light: bool = True) -> Mode | None:
 
 def mode_caveat(s: Any, sel: "Selection") -> tuple[Mode | None, float | None, Any]:
     """The model's least damped closed-loop mode, the residual vibration the would-be recommendation of `sel` leaves on it,
-    and a `ffbench.frequency.Caveat` when the model contradicts the fit: no lightly damped mode, or that vibration above
+    and a `ffbench.analysis.frequency.Caveat` when the model contradicts the fit: no lightly damped mode, or that vibration above
     the threshold (a shaper for the fitted mode that does not calm the model's); else None."""
     from .frequency import Caveat
 
@@ -184,10 +185,10 @@ class Selection:
         mode: the mode to cancel.
         threshold: the vibration allowed (fraction of an unshaped move's).
         band: the frequency error the recommendation must tolerate (fraction).
-        candidates: every kind, in `ffbench.shaper.KINDS` order.
+        candidates: every kind, in `ffbench.plan.shaper.KINDS` order.
         recommended: the chosen kind, or None if none keeps below the threshold or there are caveats.
-        measurement: the `ffbench.frequency.Measurement` the mode was found in (None from modes).
-        caveats: why the measured FRF, or the mode fitted to it, is not the linear loop's (`ffbench.frequency.Caveat`);
+        measurement: the `ffbench.analysis.frequency.Measurement` the mode was found in (None from modes).
+        caveats: why the measured FRF, or the mode fitted to it, is not the linear loop's (`ffbench.analysis.frequency.Caveat`);
             with any, nothing is recommended.
         model_mode: the model's least damped closed-loop mode, beside a fitted one (None without a model).
         on_model_mode: the residual vibration the recommendation (or, with caveats, the would-be one) leaves on it.
@@ -208,7 +209,7 @@ class Selection:
         return next((c for c in self.candidates if c.kind == self.recommended), None)
 
     def to_json(self) -> dict[str, Any]:
-        from .files import json_safe
+        from ..files import json_safe
 
         return json_safe({"mode": {"frequency": self.mode.frequency, "damping": self.mode.damping, "source": self.mode.source,
                                    "peak_hz": self.mode.peak_hz},
@@ -255,9 +256,9 @@ def shaper_selection(s: Any, source: str = "frf", threshold: float = 0.05, band:
     """The mode of scenario `s` (measured, or from modes) and the shaper for it.
 
     Args:
-        source: "frf" (measure the loop, `ffbench.frequency.measure` with `options`) or "modes".
-        options: `ffbench.frequency.Options` for the measurement (default: `SHAPER_MEASUREMENT`).
-        progress: the measurement's (`ffbench.frequency.measure`).
+        source: "frf" (measure the loop, `ffbench.analysis.frequency.measure` with `options`) or "modes".
+        options: `ffbench.analysis.frequency.Options` for the measurement (default: `SHAPER_MEASUREMENT`).
+        progress: the measurement's (`ffbench.analysis.frequency.measure`).
     """
     from . import frequency
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from .runner import Result
+from ..sim.runner import Result
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,7 @@ def check_sweep(s, workers: int | None = None) -> list[Check]:
     Every sample is validated before any runs (`sweep.plan`); a sample's bad input is an `InputError`
     naming it, any other failure a `sweep.SampleError` (one line).
     """
-    from . import sweeps as sweep
+    from .. import sweeps as sweep
 
     wanted = sweep.bounds(s)
     if not wanted:

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from .plant import Plant, mujoco_warnings
-from .scenario import Scenario
+from ..plant import Plant, mujoco_warnings
+from ..scenario import Scenario
 
 
 @dataclass(frozen=True)
@@ -188,7 +188,7 @@ def closed_loop(plant: Plant, s: Scenario, tick: tuple[np.ndarray, np.ndarray] |
     force applied over period k is u_(k-n_j), n_j its delay in ticks. `tick` replaces the
     plant's own one-period map (Phi, Gam) (a model's, as `ffbench learn` designs on); Bf has a column per channel.
     """
-    from .robot import per_joint
+    from ..plant.robot import per_joint
 
     c = s.controller
     Phi, Gam = tick if tick is not None else tick_matrices(plant, s.steps_per_tick)

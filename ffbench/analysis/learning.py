@@ -74,10 +74,12 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from . import feedforward, inverse, linear, runner, setpoint as setpoint_mod
-from .errors import InputError
-from .plant import Plant
-from .scenario import Scenario
+from ..plan import feedforward, inverse, setpoint as setpoint_mod
+from . import linear
+from ..sim import runner
+from ..errors import InputError
+from ..plant import Plant
+from ..scenario import Scenario
 
 METHODS = ("norm-optimal", "inverse", "lq")
 STATES = ("converged", "stalled", "stopped", "diverged")
@@ -177,7 +179,7 @@ class Learning:
 
     def to_json(self) -> dict[str, Any]:
         """The JSON layout of ``ffbench learn --json`` (non-finite numbers as "inf"/null)."""
-        from .files import json_safe
+        from ..files import json_safe
 
         return json_safe({
             "name": self.scenario.name,
@@ -225,7 +227,7 @@ class Lifted:
     """The lifted model of one trial: (J f)_k = C x_k, x_(k+1) = A x_k + B f_k from x_0 = 0.
 
     Attributes:
-        A, B, C: the sampled closed loop (`ffbench.linear.closed_loop` on the model's one-period map),
+        A, B, C: the sampled closed loop (`ffbench.analysis.linear.closed_loop` on the model's one-period map),
             the feedforward force in, the target body's position out.
         h: J's first column, the impulse response (h_0 = 0: the hold; a delay of n ticks adds n more zeros).
     """
@@ -310,7 +312,7 @@ def lifted(s: Scenario, plant: Plant, p: Mapping[str, float]) -> Lifted:
 
 def error_range(plant: Plant, model: Mapping[str, float], model_error) -> list[dict[str, float]]:
     """The plants the design must tolerate: the model's parameters over 1 +- |error|, all together and one at a time."""
-    from .scenario import INERTIAS
+    from ..scenario import INERTIAS
 
     linear_keys = [k for k in model if k != "coulomb"]
     named = {INERTIAS.get(k, k): v for k, v in model_error.items()} if isinstance(model_error, Mapping) else {}
@@ -655,7 +657,7 @@ def learn(
     feedforward.model_error); the design must tolerate that much. weight: norm-optimal's w over ||J||^2.
     report: called with the `Design` before the first trial, then with each `Trial` as it ends.
     """
-    from .plant import build_lumped
+    from ..plant import build_lumped
 
     plant = build_lumped(s, "ffbench learn")
     model_error = s.feedforward.model_error if model_error is None else model_error

@@ -72,10 +72,11 @@ from typing import Callable
 
 import numpy as np
 
-from . import runner, setpoint as setpoint_mod
-from .errors import InputError
-from .scenario import Feedforward, Scenario, Shaper, Trajectory
-from .trace import Trace
+from ..sim import runner
+from ..plan import setpoint as setpoint_mod
+from ..errors import InputError
+from ..scenario import Feedforward, Scenario, Shaper, Trajectory
+from ..results.trace import Trace
 
 GAINS = ("kfa", "kfv", "kfc")
 FLEX_GAINS = ("kfj", "kfs")
@@ -124,7 +125,8 @@ def loop_timing(s: Scenario) -> LoopTiming | None:
     """The closed loop's timing, or None for a user's own feedback law (not the PD that it is computed for)."""
     if s.controller.law:
         return None
-    from . import linear, plant as plant_mod
+    from . import linear
+    from .. import plant as plant_mod
 
     modes = linear.closed_loop_modes(plant_mod.build(s), s)
     rho = max(abs(m.z) for m in modes)
@@ -704,7 +706,7 @@ def tune(s: Scenario, max_runs: int = 10, progress: Callable[[str], None] | None
 
     `progress` is called with a line after each run (the CLI prints them on stderr as they come).
     """
-    from .plant import build_lumped
+    from ..plant import build_lumped
 
     if max_runs < 1:
         raise InputError("tune", "max_runs", f"must be at least 1 (got {max_runs})")

@@ -1,7 +1,7 @@
 """Static figures (matplotlib): what a scenario is about, with every bound of its ``[expect]``.
 
 One figure for every plant: one joint is the N = 1 case of several (its columns are ``<base>``, a
-joint's of several ``<base>_<joint>``: `ffbench.recording.joint_column`). Stacked panels on one time
+joint's of several ``<base>_<joint>``: `ffbench.outputs.recording.joint_column`). Stacked panels on one time
 axis, one panel per quantity and unit (joints in rad and joints in m never share an axis): the tool
 point's error (several joints with a tool site), positions (the setpoint, the masses; for a scenario
 about the load B, B first), the error of the mass the scenario is about (B's, not A's designed lead,
@@ -35,12 +35,12 @@ import numpy as np
 matplotlib.use("Agg")  # files only: no display needed
 import matplotlib.pyplot as plt  # noqa: E402
 
-from .files import atomic_path  # noqa: E402
-from .metrics import unit as metric_unit_of  # noqa: E402
-from .plant import target_is_b  # noqa: E402
+from ..files import atomic_path  # noqa: E402
+from ..results.metrics import unit as metric_unit_of  # noqa: E402
+from ..plant import target_is_b  # noqa: E402
 from .recording import JOINT_PALETTE, PALETTE, channels, joint_column  # noqa: E402  (no rerun: the recording's names and colours)
-from .runner import Result  # noqa: E402
-from .trace import PHASES, rotary_unit  # noqa: E402
+from ..sim.runner import Result  # noqa: E402
+from ..results.trace import PHASES, rotary_unit  # noqa: E402
 
 
 #: Where each run metric's [expect] bound is drawn: the trace column (or panel) it bounds (one joint's names).
@@ -74,7 +74,7 @@ class _Subject:
     res: Result
     color: Any
     name: str  # "" for a single scenario, else the variant's name (legend prefix)
-    load: bool  # about the load B (see `ffbench.recording.target_is_b`)
+    load: bool  # about the load B (see `ffbench.outputs.recording.target_is_b`)
     main: list[str]  # error columns of the error panel (one joint)
     other: list[str]  # error columns of the other mass's panel (one joint)
     rest: tuple[int, int] | None  # first moving tick and first tick of the final rest
@@ -460,7 +460,7 @@ def save(results: Sequence[Result], path: Path, staged_for: Path | None = None) 
 
 
 def save_learning(learning: Any, path: Path) -> None:
-    """Write the figure of an ILC run (`ffbench.learning.Learning`) as a PNG, atomically.
+    """Write the figure of an ILC run (`ffbench.analysis.learning.Learning`) as a PNG, atomically.
 
     Top left: the rms and max error of each trial on a log axis (the best trial ringed). Top right: the
     measured ratio rms_j / rms_(j-1) per trial beside the model's prediction (and its worst case over the
@@ -468,7 +468,7 @@ def save_learning(learning: Any, path: Path) -> None:
     the best trial's feedforward against the force the plant's exact sampled inverse needs (where known):
     where they differ is what the learning has not found, or what the basis misses.
     """
-    from .plant import is_rotary
+    from ..plant import is_rotary
 
     trials = learning.trials
     best = learning.best_trial
@@ -547,7 +547,7 @@ def frf_figure(m: Any):
     Right: the open loop L (magnitude, phase) with its margins, and its Nyquist plot with the
     modulus-margin circle (centre -1, radius min |1 + L|).
     """
-    from .frequency import phase_deg
+    from ..analysis.frequency import phase_deg
 
     fr = m.frf
     f = fr.frequency_hz
@@ -625,7 +625,7 @@ def save_frf(m: Any, path: Path, staged_for: Path | None = None) -> None:
 
 def selection_figure(sel: Any):
     """The residual vibration of every shaper kind against the mode's frequency, with the threshold and the band."""
-    from .selection import vibration_curve
+    from ..analysis.selection import vibration_curve
 
     md = sel.mode
     ratio = np.linspace(0.5, 1.5, 501)
@@ -665,11 +665,11 @@ def _legend_outside(ax, **kw) -> None:
 
 def _sweep_unit(base: Any, metric: str) -> str:
     """A sweep metric's unit: a joint's (rad, m; N m, N) from the robot's model for a per-joint one."""
-    from .metrics import joint_of, unit
+    from ..results.metrics import joint_of, unit
 
     joint = joint_of(metric)
     if joint is not None:
-        from . import robot
+        from ..plant import robot
 
         r = robot.build(base)
         u = dict(zip(r.joints, r.units)).get(joint, "m")
@@ -694,7 +694,7 @@ _PERCENTILE_STYLES = {"p50": "-", "p95": "--", "p99": "-.", "pmax": ":"}
 def histogram_figure(rows: Sequence[dict], summary: Any, base: Any):
     """The combined samples' distribution of the sweep's metric (`ffbench.sweeps.headline`), in its unit, with every [expect]
     bound on a percentile of that metric and the measured percentile beside it (None: no finite sample)."""
-    from .sweeps import _values, headline
+    from ..sweeps import _values, headline
 
     combined = [r for r in rows if r["group"] == "combined"]
     main = headline(combined, base)
@@ -746,7 +746,7 @@ def grid_figure(rows: Sequence[dict], base: Any, grid: Sequence[tuple[str, list[
     Monte Carlo draws (solid, with markers), its worst sample dashed beside it when the point has several.
     Every [expect] bound on a percentile of the metric is drawn across all panels.
     """
-    from .sweeps import headline, percentiles
+    from ..sweeps import headline, percentiles
 
     if not grid:
         return None
@@ -811,7 +811,7 @@ def sweep_figures(out: Path, rows: Sequence[dict], summary: Any, base: Any, grid
     Returns:
         the files written.
     """
-    from .sweeps import headline
+    from ..sweeps import headline
 
     combined = [r for r in rows if r["group"] == "combined"]
     figures = (("histogram.png", lambda: histogram_figure(rows, summary, base)),

@@ -9,12 +9,15 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from . import loop, metrics, plant as plant_mod, scenario as scenario_mod, shaper as shaper_mod
-from .plan import Plan, design_notes, per_channel, plant_parameters, read_only, safe_plan, shaped, squeezed  # noqa: F401 (shaped: public)
-from .errors import InputError
-from .files import json_safe
-from .scenario import Scenario
-from .trace import Trace
+from . import loop
+from ..results import metrics
+from .. import plant as plant_mod, scenario as scenario_mod
+from ..plan import shaper as shaper_mod
+from ..plan import Plan, design_notes, per_channel, plant_parameters, read_only, safe_plan, shaped, squeezed  # noqa: F401 (shaped: public)
+from ..errors import InputError
+from ..files import json_safe
+from ..scenario import Scenario
+from ..results.trace import Trace
 
 
 @dataclass(frozen=True)
@@ -47,7 +50,7 @@ class Result:
 
     def plot(self):
         """A matplotlib figure of the run: position, error with its bounds, forces (as ``ffbench run --plot``)."""
-        from . import plots
+        from ..outputs import plots
 
         return plots.figure([self])
 
@@ -137,7 +140,7 @@ def _columns(ready: "Prepared", data: loop.LoopData, k0: int, k1: int, signals: 
         xa, xb = (y, x) if c.measure == "b" else (x, y)
         cols.update(position_a=xa, position_b=xb, error_a=r - xa, error_b=r - xb)
     if plan.tip_setpoint is not None:
-        from . import robot
+        from ..plant import robot
 
         full = None if data.qpos is None else data.qpos[sl]
         tip = robot.tool_positions(plant.model, plant.home, plant.qpos, data.x[sl], plant.tool, full)
@@ -250,7 +253,7 @@ def prepare(s: Scenario, learned: np.ndarray | None = None, controller: Any = No
     if not isinstance(s, Scenario):
         raise TypeError(f"expected an ffbench Scenario (ffbench.load(path) or ffbench.from_dict(data) makes one), got {type(s).__name__}")
     if setpoint is not None and not (hasattr(setpoint, "sample") and hasattr(setpoint, "end")):
-        raise TypeError(f"setpoint: expected an object with .end [s] and .sample(t) -> Samples (see ffbench.setpoint.Setpoint), got {type(setpoint).__name__}")
+        raise TypeError(f"setpoint: expected an object with .end [s] and .sample(t) -> Samples (see ffbench.plan.setpoint.Setpoint), got {type(setpoint).__name__}")
     if feedforward is not None and not callable(feedforward):
         raise TypeError(f"feedforward: expected a callable fn(setpoint, plant, **params) -> forces, got {type(feedforward).__name__}")
     if on_chunk is not None and not callable(on_chunk):
@@ -281,7 +284,7 @@ def prepare(s: Scenario, learned: np.ndarray | None = None, controller: Any = No
 
 def _extras(ready: Prepared) -> tuple[loop.Extras | None, Any]:
     """The loop's extras for a prepared run (a law, disturbances), and the law's RunInfo."""
-    from .protocols import Reading, RunInfo
+    from ..protocols import Reading, RunInfo
     from .usercode import UserCodeError, describe
 
     s, plan, dist, plant = ready.scenario, ready.plan, ready.plan.disturbance, ready.plant
@@ -328,9 +331,9 @@ def run(s: Scenario | Prepared, on_chunk: OnChunk | None = None, learned: np.nda
         learned: an extra feedforward force at each tick [N] ((ticks,) for one joint, (ticks, N) for several).
         controller: your own feedback law (`ffbench.protocols.Controller`), instead of the PD(+I).
         feedforward: your own feedforward function (`ffbench.protocols.FeedforwardFunction`).
-        setpoint: your own setpoint (`ffbench.setpoint.Setpoint`), instead of [trajectory].
+        setpoint: your own setpoint (`ffbench.plan.setpoint.Setpoint`), instead of [trajectory].
         excitation: a force added to the command at each tick before the delay line [N]
-            ((ticks,) or (ticks, N); `ffbench.frequency`'s excitation; trace column ``force_excitation``).
+            ((ticks,) or (ticks, N); `ffbench.analysis.frequency`'s excitation; trace column ``force_excitation``).
 
     Raises:
         InputError: for a scenario that cannot run.
@@ -402,7 +405,7 @@ def whole(result: Result) -> Result:
 
 def load(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:
     """Load a scenario file, or a shipped scenario by name (see `ffbench.scenario.load`)."""
-    from . import resources
+    from .. import resources
 
     if isinstance(path, str) and not Path(path).exists() and (shipped := resources.shipped_scenario(path)) is not None:
         path = shipped

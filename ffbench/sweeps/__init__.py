@@ -61,11 +61,12 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from .errors import InputError
-from .files import check_writable, json_safe, write_atomic
-from . import metrics as metrics_mod, robot
-from .metrics import METRIC_NAMES
-from .scenario import MODEL_PARAMETERS, Scenario, _coerce, parse_override, schema_keys
+from ..errors import InputError
+from ..files import check_writable, json_safe, write_atomic
+from ..results import metrics as metrics_mod
+from ..plant import robot
+from ..results.metrics import METRIC_NAMES
+from ..scenario import MODEL_PARAMETERS, Scenario, _coerce, parse_override, schema_keys
 
 PERCENTILES = {"p50": 50.0, "p95": 95.0, "p99": 99.0, "pmax": 100.0}
 
@@ -171,7 +172,7 @@ def grid_values(key: str, values: Sequence[Any], source: str) -> list[Any]:
 def _check_key(key: str, source: str) -> None:
     known = list(schema_keys())
     if key not in known:
-        from .scenario import _suggest
+        from ..scenario import _suggest
 
         raise InputError(source, key, "unknown key" + _suggest(key, known))
     if key.startswith("sweep."):
@@ -220,7 +221,7 @@ def _absolute(key: str, value: Any, source: str) -> Any:
             return value  # "module:Name", or already absolute
         return f"{folder / where}:{name}"
     if key == "plant.model":
-        from .plant import BUILTIN
+        from ..plant import BUILTIN
 
         if value in BUILTIN or Path(value).is_absolute():
             return value
@@ -231,7 +232,7 @@ def _absolute(key: str, value: Any, source: str) -> Any:
 
 def files_of(samples: Sequence[Sample]) -> list[Path]:
     """Every file the samples read when they run (a law, a feedforward function, an MJCF model, a setpoint CSV), once each."""
-    from .plant import BUILTIN, MODELS_DIR
+    from ..plant import BUILTIN, MODELS_DIR
 
     found: list[Path] = []
     for s in samples:
@@ -334,7 +335,7 @@ def build(
 
 def build_plant(s: Scenario):
     """The plant of a scenario, of one joint or several (each is checked as its run would)."""
-    from . import plant as plant_mod
+    from .. import plant as plant_mod
 
     if robot.actuator_count(s) > 1:
         return robot.build(s)
@@ -347,7 +348,7 @@ def validate(samples: Sequence[Sample]) -> None:
     Raises:
         InputError: for the first bad sample, naming it and the value.
     """
-    from .scenario import from_dict
+    from ..scenario import from_dict
 
     built: set = set()
     for sample in samples:
@@ -360,8 +361,8 @@ def validate(samples: Sequence[Sample]) -> None:
 
 def run_sample(sample: Sample) -> dict[str, Any]:
     """Run one sample (in any process): its row of the per-sample table."""
-    from . import runner
-    from .scenario import from_dict
+    from ..sim import runner
+    from ..scenario import from_dict
 
     result = runner.run(from_dict(sample.scenario, source=sample.label, default_name=sample.scenario["name"]))
     if result.trace.interrupted_at is not None:
@@ -521,7 +522,7 @@ def columns(samples: Sequence[Sample]) -> list[str]:
                 keys.append(k)
     joints: tuple[str, ...] = ()
     if samples and isinstance(samples[0].scenario, dict):  # a robot's rows add its joints' metrics
-        from .scenario import from_dict
+        from ..scenario import from_dict
 
         first = samples[0]
         try:
@@ -793,7 +794,7 @@ def headline(rows: Sequence[dict], base: Scenario | None = None) -> str:
     """The metric a sweep is judged by: the tool point's max error for a plant with several joints (without a tool
     site, its first joint's); the load's (max_abs_error_b) where the scenario `base` is about the load B
     (`ffbench.plant.target_is_b`); else max_abs_error."""
-    from .plant import target_is_b
+    from ..plant import target_is_b
 
     if any(r.get("max_tip_error") is not None for r in rows):
         return "max_tip_error"
@@ -1020,7 +1021,7 @@ def write_outputs(out: Path, rows: Sequence[dict], summary: Summary, base: Scena
 
 
 def _plots(out: Path, rows, summary: Summary, base: Scenario, grid) -> list[Path]:
-    from . import plots  # matplotlib is imported only when a sweep draws its figures
+    from ..outputs import plots  # matplotlib is imported only when a sweep draws its figures
 
     return plots.sweep_figures(out, rows, summary, base, grid)
 
@@ -1062,7 +1063,7 @@ def plan(base: Scenario, grid_args: Sequence[str] = (), vary_args: Sequence[str]
         InputError: a bad grid value or Monte Carlo source, or a sample that is not a valid scenario
             (a drawn negative gain: named with its sample and value).
     """
-    from . import plant as plant_mod
+    from .. import plant as plant_mod
 
     src = base.source
     grid: dict[str, list[Any]] = {}

@@ -15,12 +15,13 @@ import math
 
 import numpy as np
 
-from .scenario import Scenario
+from ..scenario import Scenario
 
 
 def band(s: Scenario) -> tuple[float, float]:
     """The excited band [Hz]: 0.5 Hz up to 5x the loop's bandwidth and 2x the plant's fastest mode, at most a quarter of the rate."""
-    from . import linear, plant as plant_mod
+    from . import linear
+    from .. import plant as plant_mod
 
     p = plant_mod.build(s)
     mass = sum(v for k, v in vars(p.params.generic()).items() if k in ("mass", "mass_a", "mass_b") and v)
@@ -40,7 +41,7 @@ def plan(s: Scenario, duration: float = 20.0, rms: float | None = None, seed: in
     setpoint = 0.5 * distance * (1 - np.cos(2 * np.pi * t / period))
     lo, hi = band(s)
     if rms is None:  # enough to move the plant's mass at the move's acceleration, and above the friction level
-        from . import plant as plant_mod
+        from .. import plant as plant_mod
 
         pp = plant_mod.build(s).params.generic()
         mass = sum(v for k, v in vars(pp).items() if k in ("mass", "mass_a", "mass_b") and v)

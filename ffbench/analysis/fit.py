@@ -23,7 +23,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 #: --plant names -> the lumped kind, its built-in model, the fitted [plant] keys.
 PLANTS = {
@@ -148,7 +148,7 @@ def read_log(path: str | Path, joint: str | None = None) -> Log:
 
 def plant_scenario(kind: str, values: dict[str, float], rate: float, delay_ticks: int = 0, duration: float = 1.0, **sections):
     """The scenario of ffbench's lumped plant `kind` with `values` for its [plant] keys, at the log's rate."""
-    from .scenario import from_dict
+    from ..scenario import from_dict
 
     model = PLANTS[kind][1]
     raw = {"duration": duration, "plant": {"model": model, **{k: float(v) for k, v in values.items()}}, "physics": {"friction": "stiff"},
@@ -166,7 +166,7 @@ class Simulator:
 
 
     def model(self, theta: np.ndarray):
-        from . import plant as plant_mod
+        from .. import plant as plant_mod
 
         return plant_mod.build(plant_scenario(self.kind, dict(zip(self.keys, theta)), self.rate))
 
@@ -211,7 +211,7 @@ class MjcfSimulator(Simulator):
     def __init__(self, path: str, params: Sequence[str], rate: float):
         import mujoco
 
-        from .plant import check_motor
+        from ..plant import check_motor
 
         self.kind, self.rate, self.measured_b, self.two = "mjcf", rate, False, False
         self.path, self.keys = Path(path), tuple(params)
@@ -240,7 +240,7 @@ class MjcfSimulator(Simulator):
     def model(self, theta: np.ndarray):
         import mujoco
 
-        from .plant import Channel, Plant, stiffen_friction
+        from ..plant import Channel, Plant, stiffen_friction
 
         spec = mujoco.MjSpec.from_file(str(self.path))
         for name, v in zip(self.keys, theta):
@@ -672,10 +672,10 @@ def scenario_dict(result: Fit, log: Log, name: str, source: str) -> dict:
 
 def figure(result: Fit, path: Path) -> None:
     """Measured against simulated positions over the validation part, and the residuals."""
-    from . import plots  # noqa: F401  (the Agg backend)
+    from ..outputs import plots  # noqa: F401  (the Agg backend)
     import matplotlib.pyplot as plt
 
-    from .files import atomic_path
+    from ..files import atomic_path
 
     t, meas, sim, names = result.validation
     fig, axes = plt.subplots(2, 1, sharex=True, figsize=(9, 6))
@@ -703,7 +703,7 @@ def record(result: Fit, path: Path) -> None:
     import rerun as rr
     import rerun.blueprint as rrb
 
-    from .files import atomic_path
+    from ..files import atomic_path
 
     t, meas, sim, names = result.validation
     bp = rrb.Blueprint(rrb.Vertical(rrb.TimeSeriesView(name="position: measured and simulated", origin="/fit/position"),

@@ -15,7 +15,7 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-from .errors import InputError
+from ..errors import InputError
 
 
 class UserCodeError(Exception):
@@ -86,7 +86,7 @@ def guarded(law: Any) -> Any:
 
 
 def guard_prepared(ready: Any) -> Any:
-    """A prepared run (`ffbench.runner.Prepared`) whose user's law is `guarded`; anything else as it is."""
+    """A prepared run (`ffbench.sim.runner.Prepared`) whose user's law is `guarded`; anything else as it is."""
     import dataclasses
 
     law = getattr(ready, "law", None)

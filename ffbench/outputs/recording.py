@@ -44,16 +44,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
-from .files import atomic_path, check_writable
+from ..files import atomic_path, check_writable
 
 if TYPE_CHECKING:  # the calling process never imports rerun
     import numpy as np
     import rerun as rr
     import rerun.blueprint as rrb
 
-    from .runner import Result
-    from .scenario import Scenario
-    from .trace import Trace
+    from ..sim.runner import Result
+    from ..scenario import Scenario
+    from ..results.trace import Trace
 
 TIMELINE = "sim_time"
 WORLD_FPS = 50.0  # the 3D scene is sampled at this rate; the signals at the control rate
@@ -134,7 +134,7 @@ def series_of(chunk, joints: Sequence[str] = (), units: Sequence[str] = (), rota
         joints, units: the joints of a plant with several and their position units (empty: one joint).
         rotary: a plant with one joint that is a hinge (rad, N m).
     """
-    from .trace import column_unit, unit_of
+    from ..results.trace import column_unit, unit_of
 
     out = []
     for k, (j, u) in enumerate(zip(joints, units) if joints else [("", "rad" if rotary else "m")]):
@@ -288,7 +288,7 @@ def blueprint(names: Sequence[str], load: Sequence[bool] = (), robots: Sequence[
 
 
 def metrics_markdown(result: Result) -> str:
-    from .metrics import unit
+    from ..results.metrics import unit
 
     s = result.scenario
     lines = [f"# {s.name}", "", s.description, "", "| metric | value | unit | bound |", "|---|---|---|---|"]
@@ -360,7 +360,7 @@ _WRITER_SIGNALS = {signal.SIGTERM, signal.SIGHUP}
 
 # The cyclic garbage collector is off while the writer imports (rerun's ~500 modules: 7% of their import time);
 # `_writer_main` turns it on again once rerun is in.
-_BOOT = ("import gc; gc.disable(); import sys; sys.path.insert(0, sys.argv[1]); from ffbench.recording import _writer_main; "
+_BOOT = ("import gc; gc.disable(); import sys; sys.path.insert(0, sys.argv[1]); from ffbench.outputs.recording import _writer_main; "
          "_writer_main(*map(int, sys.argv[2:]))")
 
 
@@ -522,7 +522,7 @@ class Recorder:
         self._scenes = {s.name: _scene_of(s) for s in self.scenarios}
         self._zero: dict[str, frozenset] = {}
         robots = [tuple(c[len("position_"):] for _, c in sc.joints) if sc is not None and sc.robot else () for sc in self._scenes.values()]
-        from .plant import target_is_b  # not at the top: the writer process loads this module, and not MuJoCo
+        from ..plant import target_is_b  # not at the top: the writer process loads this module, and not MuJoCo
 
         load = [False if robots[i] else target_is_b(s) for i, s in enumerate(self.scenarios)]
         rotary = [sc is not None and not sc.robot for sc in self._scenes.values()]
@@ -555,7 +555,7 @@ class Recorder:
         """The ``on_chunk`` callback of `ffbench.run` for the scenario `name`.
 
         Args:
-            zero: columns known before the run to be zero at every tick (`ffbench.runner.zero_columns`):
+            zero: columns known before the run to be zero at every tick (`ffbench.sim.runner.zero_columns`):
                 they are not recorded.
         """
         self._zero[name] = frozenset(zero)
@@ -637,7 +637,7 @@ class _Scene:
     Attributes:
         model, home: the compiled (true) model and its start pose.
         joints: (qpos address, trace column) of each joint the trace follows.
-        shapes: the geoms drawn (`ffbench.robot.shapes`).
+        shapes: the geoms drawn (`ffbench.plant.robot.shapes`).
         robot: the plant has several joints (its chunks carry every column and the joints' names).
     """
 
@@ -655,7 +655,7 @@ class _Scene:
         at the scene's frames."""
         import numpy as np
 
-        from .robot import geom_poses
+        from ..plant.robot import geom_poses
 
         if self.robot:
             if self.recorded is None:  # every joint's columns of `SERIES`, the tool point's (what `series_of` logs)
@@ -678,7 +678,8 @@ class _Scene:
 
 def _scene_of(s: Scenario) -> _Scene | None:
     """The geometry scene of a scenario with several joints or a rotary plant (None: the sliding boxes of the linear plants)."""
-    from . import plant as plant_mod, robot
+    from .. import plant as plant_mod
+    from ..plant import robot
 
     if s.plant.model in ("sliding_mass", "two_mass"):
         return None
@@ -710,7 +711,7 @@ def error_bounds(result: Result) -> list[tuple[str, float, bool, str]]:
         if "max_tip_error" in s.expect and "tip_error" in tr:
             out.append(("signals/tip/error_bound", float(s.expect["max_tip_error"]), False, "max_tip_error"))
         return out
-    from .plant import target_is_b
+    from ..plant import target_is_b
 
     metric = _target_metric(s, "error_b" in tr and target_is_b(s, two_mass=True))
     return [] if metric is None else [("signals/error_bound", float(s.expect[metric]), True, metric)]

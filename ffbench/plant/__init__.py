@@ -23,10 +23,10 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from .errors import InputError
-from .scenario import Plant as PlantParams, Scenario
+from ..errors import InputError
+from ..scenario import Plant as PlantParams, Scenario
 
-from .resources import MODELS_DIR
+from ..resources import MODELS_DIR
 BUILTIN = ("sliding_mass", "two_mass", "two_inertia", "scara")
 
 SLIDING_KEYS = ("mass", "viscous", "coulomb")
@@ -302,7 +302,7 @@ def stiffen_friction(model: mujoco.MjModel) -> None:
 
 def _check_one_joint(s: Scenario) -> None:
     """One joint: every per-joint key is one value (lists of several are for models with several actuators)."""
-    from .scenario import PER_JOINT, joint_values
+    from ..scenario import PER_JOINT, joint_values
 
     for key in PER_JOINT:
         section, name = key.split(".")
@@ -311,7 +311,7 @@ def _check_one_joint(s: Scenario) -> None:
             raise InputError(s.source, key, "a joint-space target is for a model with several joints; one joint moves by trajectory.distance")
         if len(joint_values(value)) > 1:
             raise InputError(s.source, key, f"{len(value)} values, but the plant has one joint: give one value")
-    from .scenario import MODEL_PARAMETERS, _suggest
+    from ..scenario import MODEL_PARAMETERS, _suggest
 
     error = s.feedforward.model_error
     if hasattr(error, "items"):

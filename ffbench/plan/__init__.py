@@ -3,7 +3,7 @@
 scenario + plant -> each channel's setpoint (the scenario's moves, or the user's own), shaped per
 joint -> the feedforward design (hand-set gains, the lumped inverse, MuJoCo's inverse dynamics, the
 user's function) -> disturbances -> the commanded tool point: (ticks, N) arrays, one column per
-channel. The loop (`ffbench.loop`) then only orchestrates.
+channel. The loop (`ffbench.sim.loop`) then only orchestrates.
 """
 
 from __future__ import annotations
@@ -14,15 +14,17 @@ from typing import Any, Callable
 
 import numpy as np
 
-from . import feedforward, inverse, linear, plant as plant_mod, scenario as scenario_mod, setpoint as setpoint_mod, shaper as shaper_mod
-from .errors import InputError
-from .scenario import Scenario
+from . import feedforward, inverse, setpoint as setpoint_mod, shaper as shaper_mod
+from ..analysis import linear
+from .. import plant as plant_mod, scenario as scenario_mod
+from ..errors import InputError
+from ..scenario import Scenario
 
 
 def per_channel(s: Scenario, plant: plant_mod.Plant | None, key: str) -> tuple:
     """A per-joint key's values, one per channel (a scalar for a scenario without a plant: one channel)."""
-    from .robot import per_joint
-    from .scenario import joint_values
+    from ..plant.robot import per_joint
+    from ..scenario import joint_values
 
     if plant is None:
         return tuple(float(v) for v in joint_values(getattr(getattr(s, key.split(".")[0]), key.split(".")[1])))[:1]
@@ -153,7 +155,7 @@ def squeezed(plant: plant_mod.Plant, sp: setpoint_mod.Samples) -> setpoint_mod.S
 
 def _user_array(s: Scenario, plant: plant_mod.Plant, key: str, when: str, out: Any, n: int, what: str) -> np.ndarray:
     """User code's array of one `what` (a noun: "force") per tick (and joint): as (ticks, N) floats, or a clear `UserCodeError`."""
-    from .usercode import UserCodeError
+    from ..sim.usercode import UserCodeError
 
     raw = np.asarray(out) if not isinstance(out, (str, bytes)) else np.asarray([out])
     if raw.dtype.kind not in "iuf" or raw.dtype == bool:
@@ -172,8 +174,8 @@ def _user_array(s: Scenario, plant: plant_mod.Plant, key: str, when: str, out: A
 
 def _user_feedforward(s: Scenario, plant: plant_mod.Plant, fn: Callable, at: setpoint_mod.Samples) -> np.ndarray:
     """The user's feedforward function, called once: one finite force per tick (and joint), or a clear error."""
-    from .protocols import Parameters
-    from .usercode import UserCodeError, describe
+    from ..protocols import Parameters
+    from ..sim.usercode import UserCodeError, describe
 
     key = "feedforward.function"
     params = dict(s.feedforward.params or {})
@@ -205,7 +207,7 @@ class _UserSetpoint:
             raise TypeError(f"setpoint: .end must be a time in seconds, got {type(sp.end).__name__}") from None
 
     def sample(self, t: np.ndarray) -> setpoint_mod.Samples:
-        from .usercode import UserCodeError, describe
+        from ..sim.usercode import UserCodeError, describe
 
         t = np.asarray(t, dtype=float)
         try:
@@ -217,7 +219,7 @@ class _UserSetpoint:
             value = getattr(out, f, None)
             if value is None:
                 raise UserCodeError(self.s.source, "setpoint", "sampling it before the run",
-                                    f"sample(t) returned {type(out).__name__} without {f!r}: expected ffbench.setpoint.Samples")
+                                    f"sample(t) returned {type(out).__name__} without {f!r}: expected ffbench.plan.setpoint.Samples")
             if f == "snap" and np.ndim(value) == 0:
                 value = np.full(len(t), float(value))
             values = _user_array(self.s, self.plant, "setpoint", "sampling it before the run", value, len(t), f"{f} value")
@@ -227,7 +229,7 @@ class _UserSetpoint:
 
 def _joint_moves(s: Scenario, plant: plant_mod.Plant) -> tuple[list, list[float]]:
     """The joint-space moves of a scenario (point to point, back and forth, or a sequence of targets) and the pause after each."""
-    from .robot import per_joint, used_limits
+    from ..plant.robot import per_joint, used_limits
 
     tr = s.trajectory
     start = plant.home[list(plant.qpos)]
@@ -320,7 +322,7 @@ def _design(s: Scenario, plant: plant_mod.Plant, sp, ref: setpoint_mod.Samples, 
         gains = {k: np.array(per_channel(s, plant, f"feedforward.{k}")) for k in ("kfa", "kfv", "kfc", "kfj", "kfs")}
         return feedforward.static_terms(at(), gains), ref.position, ref.velocity
     if not plant.lumped:  # mode model on any MJCF: MuJoCo's inverse dynamics of the design model
-        from . import robot
+        from ..plant import robot
 
         x = at()
         ident, coulomb = robot.inverse_dynamics_parts(plant, x.position, x.velocity, x.acceleration)
@@ -355,11 +357,11 @@ def plan(s: Scenario, plant: plant_mod.Plant, learned: np.ndarray | None = None,
     parts = feedforward.complete(parts, (len(t), plant.n))
     tip = hold = None
     if plant.tool is not None:
-        from . import robot
+        from ..plant import robot
 
         tip = robot.tool_positions(plant.design, plant.home, plant.qpos, ref.position, plant.tool)
     if not plant.lumped and ff.mode == "model":
-        from . import robot
+        from ..plant import robot
 
         rest = plant.home[list(plant.qpos)][None, :]
         hold = sum(robot.inverse_dynamics_parts(plant, rest, np.zeros_like(rest), np.zeros_like(rest)))[0]
@@ -382,7 +384,7 @@ def design_notes(s: Scenario, plant: plant_mod.Plant) -> tuple[str, ...]:
 
 def safe_plan(s: Scenario, plant: plant_mod.Plant, *args) -> Plan:
     """The plan, or one line saying what could not be computed: non-finite setpoints or designs are bad input, not runs."""
-    from .usercode import UserCodeError
+    from ..sim.usercode import UserCodeError
 
     try:
         with np.errstate(all="ignore"):

@@ -28,10 +28,10 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from .errors import InputError
-from .metrics import JOINT_METRICS, METRICS
-from .plant import Channel, Plant, check_motor, model_path, physics_options, stiffen_friction
-from .scenario import PER_JOINT, Scenario, joint_values
+from ..errors import InputError
+from ..results.metrics import JOINT_METRICS, METRICS
+from . import Channel, Plant, check_motor, model_path, physics_options, stiffen_friction
+from ..scenario import PER_JOINT, Scenario, joint_values
 
 #: The error motions of the SCARA (handbook Table 10.2), their unit and how they are applied.
 ERROR_MOTIONS: dict[str, tuple[str, str]] = {
@@ -200,7 +200,7 @@ def build(scenario: Scenario) -> Robot:
 
 def _check_names(joints: tuple[str, ...], src: str, path: Path) -> None:
     """The joints' columns and metrics (``<base>_<joint>``) name one thing each: no joint makes another's name or a fixed one."""
-    from .trace import CHANNEL_COLUMNS, COLUMNS
+    from ..results.trace import CHANNEL_COLUMNS, COLUMNS
 
     for bases, fixed, what in ((CHANNEL_COLUMNS, COLUMNS, "trace column"), (JOINT_METRICS, METRICS, "metric")):
         seen: dict[str, str] = {}
@@ -249,7 +249,7 @@ def _joint_list(robot: Robot) -> str:
 
 def _check_lists(s: Scenario, robot: Robot) -> None:
     """Every per-joint key has one value per joint, and what needs a lumped model or one joint is refused by name."""
-    from .plant import require_lumped
+    from . import require_lumped
 
     tr = s.trajectory
     one = robot.n == 1 and tr.target is None and not any("target" in m for m in (tr.moves or ()))  # one joint moved as a one-joint plant is
@@ -406,7 +406,7 @@ def end_pose(scenario: Scenario) -> np.ndarray:
     """The joint positions where the scenario's setpoint ends."""
     tr = scenario.trajectory
     if tr.kind == "sequence":
-        from .scenario import move_trajectories
+        from ..scenario import move_trajectories
 
         return np.array(move_trajectories(scenario)[-1].target, dtype=float)
     if tr.back_and_forth:

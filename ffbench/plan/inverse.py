@@ -37,7 +37,7 @@ from typing import Mapping
 
 import numpy as np
 
-from .scenario import INERTIAS, MODEL_PARAMETERS, Plant as PlantParams, Scenario
+from ..scenario import INERTIAS, MODEL_PARAMETERS, Plant as PlantParams, Scenario
 from .setpoint import Samples, Setpoint
 
 

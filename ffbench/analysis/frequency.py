@@ -1,7 +1,7 @@
 """Frequency responses measured in closed loop, as a drive's FRF tool measures them, beside the exact model's.
 
 The excitation w is added to the controller's output u_k before the delay
-line (`ffbench.loop`): the command entering the line is u_total = u + w.
+line (`ffbench.sim.loop`): the command entering the line is u_total = u + w.
 With x the measured position (the sensor's reading), the three-point method
 gives, line by line,
 
@@ -36,7 +36,7 @@ coherence where a margin is read; saturation.
 The model: the sampled plant as state space (Phi, Gamma and output rows for
 the measured position and velocity) over one control period, the delay as
 z^-n: the exact zero-order-hold discretisation for the sliding mass, MuJoCo's
-linearisation (`ffbench.linear.tick_matrices`) for the other plants. Any
+linearisation (`ffbench.analysis.linear.tick_matrices`) for the other plants. Any
 plant given as those matrices works (`SampledPlant`). Its controller is the
 built-in PD(+I) with the loop's velocity (the joint's, or the backward
 difference of the reading); a user's law has no model (only P's).
@@ -57,8 +57,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .errors import InputError
-from .scenario import Scenario
+from ..errors import InputError
+from ..scenario import Scenario
 
 KINDS = ("multisine", "noise", "sweep")
 
@@ -161,7 +161,7 @@ def check_options(o: Options, rate: float, source: str = "ffbench frf") -> tuple
         raise InputError("--transient", str(o.transient), "must be >= 0")
     if o.seed < 0:
         raise InputError("--seed", str(o.seed), "must be a whole number >= 0")
-    from .scenario import BYTES_PER_TICK, _available_memory
+    from ..scenario import BYTES_PER_TICK, _available_memory
 
     ticks = n * (o.periods + (o.transient if o.transient is not None else MAX_TRANSIENT_PERIODS)) * (o.realisations if o.kind == "multisine" else 1)
     if ticks * BYTES_PER_TICK > 0.5 * _available_memory():
@@ -301,7 +301,7 @@ def sampled_plant(s: Scenario, plant: Any) -> SampledPlant:
     if plant.kind == "sliding_mass":
         from scipy.linalg import expm
 
-        from .inverse import plant_state_space
+        from ..plan.inverse import plant_state_space
 
         A, B = plant_state_space({"mass": plant.params.mass, "viscous": plant.params.viscous}, False)
         M = np.zeros((3, 3))
@@ -731,7 +731,7 @@ class _Rest:
     end: float = 0.0
 
     def sample(self, t):
-        from .setpoint import Samples
+        from ..plan.setpoint import Samples
 
         t = np.asarray(t, dtype=float)
         z = np.zeros_like(t)
@@ -773,7 +773,7 @@ class Measurement:
 
     def to_json(self) -> dict[str, Any]:
         """The layout of ``ffbench frf --json``."""
-        from .files import json_safe
+        from ..files import json_safe
 
         def bode(h: np.ndarray) -> dict[str, list[float]]:
             with np.errstate(divide="ignore"):
@@ -815,7 +815,8 @@ def measure(s: Scenario, options: Options = Options(), progress=None) -> Measure
     Raises:
         InputError: bad options, a closed loop that is not stable, a run that diverges.
     """
-    from . import plant as plant_mod, runner
+    from .. import plant as plant_mod
+    from ..sim import runner
 
     rate = s.controller.rate
     n, _ = check_options(options, rate)

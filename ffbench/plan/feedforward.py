@@ -10,7 +10,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .scenario import Feedforward
+from ..scenario import Feedforward
 from .setpoint import Samples
 
 #: The trace columns of the feedforward parts, in the order they are summed.

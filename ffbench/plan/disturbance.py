@@ -25,10 +25,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import InputError
-from .loop import Ripple
-from .plant import KINDS
-from .scenario import Scenario
+from ..errors import InputError
+from ..sim.loop import Ripple
+from ..plant import KINDS
+from ..scenario import Scenario
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,1 @@
+"""Studies on the loop: modes, frequency responses, shaper selection, tuning, learning, fitting."""

@@ -1,0 +1,1 @@
+"""What a run leaves: the trace, its metrics, the checks against [expect]."""

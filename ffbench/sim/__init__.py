@@ -1,0 +1,1 @@
+"""The sampled loop and the run: prepare, run, user code."""
