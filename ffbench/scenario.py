@@ -96,7 +96,7 @@ def param(
 class Plant:
     """The plant: an MJCF model and the physical parameters that override its values."""
 
-    model: str = param("sliding_mass", str, doc="a model in models/ (sliding_mass, two_mass, two_inertia, scara) or a path to an MJCF file")
+    model: str = param("sliding_mass", str, doc="a model in models/ (sliding_mass, two_mass, hinge, two_inertia, scara) or a path to an MJCF file")
     mass: float | None = param(None, float, "kg", "mass of the carriage (sliding_mass)", _positive_finite, True)
     viscous: float | None = param(None, float, "N s/m", "viscous friction to the ground (on mass A for two_mass; N m s/rad, on the motor, for two_inertia)", _nonnegative_finite, True)
     coulomb: float | None = param(None, float, "N", "Coulomb friction level (on mass A for two_mass; N m, on the motor, for two_inertia)", _nonnegative_finite, True)
@@ -207,7 +207,7 @@ MAX_AUTO_TIMESTEP = 1e-3
 AUTO_TIMESTEP = {"two_inertia": 2.5e-4}
 
 #: The shipped models with one actuated joint (their model_error tables name plant parameters, not bodies).
-ONE_JOINT_MODELS = ("sliding_mass", "two_mass", "two_inertia")
+ONE_JOINT_MODELS = ("sliding_mass", "two_mass", "hinge", "two_inertia")
 MODEL_PARAMETERS = ("mass", "viscous", "coulomb", "mass_a", "mass_b", "stiffness", "damping", "inertia", "inertia_a", "inertia_b")
 #: A rotary plant's inertias and the masses they play in the linear plants' equations (torque for force, angle for position).
 INERTIAS = {"inertia": "mass", "inertia_a": "mass_a", "inertia_b": "mass_b"}

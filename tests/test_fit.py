@@ -177,3 +177,28 @@ def test_mjcf_params_recover_the_stage(tmp_path, capsys):
     assert out["delay"]["ticks"] == STAGE_DELAY
     assert main(["fit", str(log), "--plant", str(xml), "--param", "carriage.inertia", "--no-rrd"]) == 2
     assert "carriage.inertia" in capsys.readouterr().err
+
+
+def test_hinge_recovers_the_independent_truth_in_rad(tmp_path):
+    """--plant hinge: a rotary inertia (the built-in `hinge` model). The independent log is the stage's exact
+    stick-slip simulation with the inertia for the mass (the same equations in rad, N m, kg m^2), scaled by 1/100."""
+    truth = {"inertia": 0.02, "viscous": 0.05, "coulomb": 0.03}
+    cols = fitlogs.stage_log(m=truth["inertia"], b=truth["viscous"], fc=truth["coulomb"], delay=2, duration=12.0, rms=0.06)
+    log = fitlogs.write_log(tmp_path / "hinge.csv", cols, {"rate": 1000, "units": "rad"})
+    code = main(["fit", str(log), "--plant", "hinge", "--json", str(tmp_path / "fit.json"), "--write", str(tmp_path / "fitted.toml"), "--no-rrd"])
+    assert code == 0
+    out = json.loads((tmp_path / "fit.json").read_text())
+    for name, true in truth.items():
+        p = out["parameters"][name]
+        assert abs(p["value"] - true) <= 0.01 * true, f"{name}: fitted {p['value']:.6g}, true {true:g} (1 % bound)"
+        assert p["low"] <= true <= p["high"], f"{name}: the 95 % interval [{p['low']:.6g}, {p['high']:.6g}] misses the truth {true:g}"
+    assert out["delay"]["ticks"] == 2
+    from ffbench import plant as plant_mod
+    from ffbench.sim import runner
+
+    s = runner.load(tmp_path / "fitted.toml")
+    built = plant_mod.build(s)
+    assert s.plant.model == "hinge" and built.rotary and built.units == ("rad",), "the written scenario is on the rotary plant"
+    for key, value in out["parameters"].items():
+        assert getattr(s.plant, key) == pytest.approx(value["value"]), f"the written plant's {key} is the fitted one"
+    assert not runner.run(s).diverged

@@ -10,7 +10,7 @@ import ffbench
 from ffbench import plant
 from reference import ROOT
 
-MODELS = ["sliding_mass", "two_mass", "two_inertia"]
+MODELS = ["sliding_mass", "two_mass", "hinge", "two_inertia"]
 
 
 @pytest.mark.parametrize("name", MODELS)

@@ -28,6 +28,7 @@ from ..errors import InputError
 #: --plant names -> the lumped kind, its built-in model, the fitted [plant] keys.
 PLANTS = {
     "sliding_mass": ("sliding_mass", "sliding_mass", ("mass", "viscous", "coulomb")),
+    "hinge": ("rotary_inertia", "hinge", ("inertia", "viscous", "coulomb")),
     "two_mass": ("two_mass", "two_mass", ("mass_a", "mass_b", "stiffness", "damping", "viscous", "coulomb")),
     "two_inertia": ("two_inertia", "two_inertia", ("inertia_a", "inertia_b", "stiffness", "damping", "viscous", "coulomb")),
 }
@@ -162,7 +163,7 @@ class Simulator:
     def __init__(self, kind: str, rate: float, measured_b: bool):
         self.kind, self.rate, self.measured_b = kind, rate, measured_b
         self.keys = PLANTS[kind][2]
-        self.two = kind != "sliding_mass"
+        self.two = PLANTS[kind][0] in ("two_mass", "two_inertia")
 
 
     def model(self, theta: np.ndarray):
@@ -282,7 +283,7 @@ class Fit:
     """What `fit` found.
 
     Attributes:
-        kind: the plant fitted ("sliding_mass", "two_mass", "two_inertia").
+        kind: the plant fitted ("sliding_mass", "hinge", "two_mass", "two_inertia").
         parameters: name -> `Parameter`, in the [plant] keys' units.
         delay_ticks: the input delay in whole control ticks; rate the control rate [Hz].
         costs: delay candidate (ticks) -> the fit's cost there (half the sum of squared position residuals [m^2 or rad^2]).
@@ -550,7 +551,7 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
 
     Args:
         log: the machine's log (`read_log`).
-        plant: "sliding_mass", "two_mass" or "two_inertia", or an MJCF file with one actuated joint (then `params`).
+        plant: "sliding_mass", "hinge", "two_mass" or "two_inertia", or an MJCF file with one actuated joint (then `params`).
         params: for an MJCF, the parameters to fit, ELEMENT.ATTRIBUTE (a body's mass, a joint's damping, frictionloss, armature).
         validate: a second log for validation (None: the last `VALIDATION_SHARE` of `log`, not used in the fit).
         max_delay: the delay candidates are 0 .. max_delay ticks (or `delays`).
@@ -565,7 +566,7 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
             raise InputError("--plant", plant, "no such MJCF file")
         sim = MjcfSimulator(plant, params, rate)
     w = max(int(round(window * rate)), 20)
-    two = plant in PLANTS and plant != "sliding_mass"
+    two = plant in PLANTS and PLANTS[plant][0] in ("two_mass", "two_inertia")
     measured_b = two and log.position_b is not None
     if plant in PLANTS:
         sim = Simulator(plant, rate, measured_b)

@@ -1367,7 +1367,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("fit", help="fit a plant to a machine's log (force and encoders): parameters with 95 % intervals, the delay, validation % fit")
     p.add_argument("log", metavar="LOG.csv", help="columns t, force, position, optionally position_b and setpoint; '# key = value' lines (rate, units, kp, kv)")
-    p.add_argument("--plant", default="sliding_mass", help="sliding_mass (default), two_mass, two_inertia, or an MJCF file of one actuated joint (with --param)")
+    p.add_argument("--plant", default="sliding_mass", help="sliding_mass (default), hinge, two_mass, two_inertia, or an MJCF file of one actuated joint (with --param)")
     p.add_argument("--param", action="append", default=[], metavar="ELEMENT.ATTRIBUTE", help="an MJCF's parameter to fit: BODY.mass, JOINT.damping, JOINT.frictionloss, JOINT.armature; repeatable")
     p.add_argument("--validate", metavar="LOG2.csv", help="validate on this log (default: the last quarter of LOG, left out of the fit)")
     p.add_argument("--max-delay", type=int, default=10, help="delay candidates 0 .. this many ticks (default 10)")

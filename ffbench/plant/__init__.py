@@ -27,7 +27,7 @@ from ..errors import InputError
 from ..scenario import Plant as PlantParams, Scenario
 
 from ..resources import MODELS_DIR
-BUILTIN = ("sliding_mass", "two_mass", "two_inertia", "scara")
+BUILTIN = ("sliding_mass", "two_mass", "hinge", "two_inertia", "scara")
 
 SLIDING_KEYS = ("mass", "viscous", "coulomb")
 TWO_MASS_KEYS = ("mass_a", "mass_b", "viscous", "coulomb", "stiffness", "damping")
@@ -209,7 +209,7 @@ def is_rotary(s: Scenario) -> bool:
     if s.plant.rotary:
         return True
     if s.plant.model in BUILTIN:
-        return s.plant.model == "two_inertia"
+        return s.plant.model in ("hinge", "two_inertia")
     return build(s).rotary
 
 
@@ -246,7 +246,7 @@ def target_is_b(s: Scenario, two_mass: bool | None = None) -> bool:
     if ff.mode not in ("model", "sampled") or ff.target != "b":
         return False
     if two_mass is None:
-        if s.plant.model in ("two_mass", "sliding_mass", "two_inertia"):
+        if s.plant.model in ("two_mass", "sliding_mass", "hinge", "two_inertia"):
             two_mass = s.plant.model in ("two_mass", "two_inertia")
         else:
             two_mass = build(s).two_mass
