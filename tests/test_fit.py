@@ -202,3 +202,33 @@ def test_hinge_recovers_the_independent_truth_in_rad(tmp_path):
     for key, value in out["parameters"].items():
         assert getattr(s.plant, key) == pytest.approx(value["value"]), f"the written plant's {key} is the fitted one"
     assert not runner.run(s).diverged
+
+
+def test_the_experiment_played_on_ffbenchs_own_plant_is_fitted_back(tmp_path):
+    """The whole loop of #20 inside ffbench: `experiment` plans the move and the multisine, ffbench's own MuJoCo stage
+    (PD at 1 kHz, 3 ticks of delay, a 1 um encoder, exact Coulomb friction) plays it, its trace is the log, and
+    `fit` recovers the stage's parameters and delay."""
+    from ffbench.analysis import experiment
+    from ffbench.sim import runner
+
+    raw = {"duration": 12.0, "plant": {"model": "sliding_mass", **STAGE}, "physics": {"friction": "stiff"},
+           "trajectory": {"distance": 0.1, "max_velocity": 0.2, "max_acceleration": 2.0},
+           "controller": {"rate": 1000.0, "kp": 2 * (2 * np.pi * 8) ** 2, "kv": 2 * 0.7 * 2 * (2 * np.pi * 8) * 2, "delay": 0.003},
+           "sensor": {"resolution": 1e-6}}
+    s = runner.from_dict(raw)
+    t, setpoint, excitation, _ = experiment.plan(s, duration=12.0)
+    path = tmp_path / "setpoint.csv"
+    path.write_text("t,position\n" + "\n".join(f"{a:.9g},{b:.12g}" for a, b in zip(t, setpoint)) + "\n")
+    played = runner.from_dict({**raw, "trajectory": {"kind": "file", "path": str(path)}})
+    r = runner.run(played, excitation=excitation[: played.n_ticks])
+    assert not r.diverged
+    tr = r.trace
+    log = fitlogs.write_log(tmp_path / "log.csv", {"t": tr["t"], "force": tr["force_command"], "position": tr["sensor_position"]},
+                            {"rate": 1000, "units": "m"})
+    assert main(["fit", str(log), "--json", str(tmp_path / "fit.json"), "--no-rrd"]) == 0
+    out = json.loads((tmp_path / "fit.json").read_text())
+    for name, true in STAGE.items():
+        p = out["parameters"][name]
+        assert abs(p["value"] - true) <= 0.01 * true, f"{name}: fitted {p['value']:.6g}, true {true:g} (1 % bound)"
+    assert out["delay"]["ticks"] == 3
+    assert out["fit_percent"] > 95

@@ -589,19 +589,30 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
     coarse = starts[np.linspace(0, len(starts) - 1, min(len(starts), 6)).round().astype(int)]
     costs: dict[int, float] = {}
     thetas: dict[int, np.ndarray] = {}
-    todo = [first - 1, first, first + 1]
+    def coarse_fit(d: int, start: np.ndarray) -> None:
+        prob = _Problem(sim, log, coarse, w, d)
+        res = _solve(prob, start, max_nfev=10)
+        if d not in costs or res.cost < costs[d]:
+            costs[d], thetas[d] = float(res.cost), res.x[: prob.np]
+
+    todo = [first, first - 1, first + 1]
     while todo:
         d = todo.pop(0)
         if d not in candidates or d in costs:
             continue
-        prob = _Problem(sim, log, coarse, w, d)
-        res = _solve(prob, ranked[d][0], max_nfev=10)
-        costs[d], thetas[d] = float(res.cost), res.x[: prob.np]
+        coarse_fit(d, ranked[d][0])
         if progress:
-            progress(f"delay {d} ticks: cost {res.cost:.6g}")
-        best = min(costs, key=costs.get)
-        if best == d:  # a new minimum at an edge: look one further
+            progress(f"delay {d} ticks: cost {costs[d]:.6g}")
+        if min(costs, key=costs.get) == d and d != first:  # a new minimum at an edge: look one further
             todo += [d - 1, d + 1]
+    # The best's neighbours again, started from the best's fit: ten evaluations from the regression's start can
+    # leave the true delay's cost above a neighbour's (seen on ffbench's own stage: 3 ticks read as 4).
+    tried = set()
+    while (best := min(costs, key=costs.get)) not in tried:
+        tried.add(best)
+        for d in (best - 1, best + 1):
+            if d in candidates:
+                coarse_fit(d, thetas[best])
     d = min(costs, key=costs.get)
     theta = thetas[d]
     most = MAX_WINDOWS * 2 // (4 if two else 2)  # a two-body window carries twice the states and both encoders
