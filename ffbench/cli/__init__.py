@@ -391,12 +391,22 @@ def cmd_run(args: argparse.Namespace) -> int:
     failed = None
     try:
         for i, (s, ready) in enumerate(zip(scenarios, prepared)):
+            stream = recorder.stream(s.name, runner.zero_columns(ready)) if recorder else None
+            show, clear = _simulated(f"run {s.name}") if s.n_ticks * s.steps_per_tick >= LONG_RUN_STEPS else (None, lambda: None)
+
+            def on_chunk(chunk, stream=stream, show=show, total=s.duration) -> None:
+                if stream is not None:
+                    stream(chunk)
+                show(float(chunk.t[-1]), total)
+
             try:
-                result = runner.run(ready, on_chunk=recorder.stream(s.name, runner.zero_columns(ready)) if recorder else None)
+                result = runner.run(ready, on_chunk=on_chunk if show is not None else stream)
             except UserCodeError as exc:  # the user's law failed: keep the run up to there, report it as theirs
                 if getattr(exc, "result", None) is None:
                     raise
                 failed, result = exc, exc.result
+            finally:
+                clear()
             prepared[i] = None  # its plan is no longer needed
             if recorder:
                 recorder.finish(result)
@@ -929,6 +939,10 @@ def _unless_interrupted(work):
             return None
         raise
     return None if _SIGNALLED else out
+
+
+#: A run of at least this many physics steps (100 s of the default sliding mass, about 4 s of wall time) shows its progress on a terminal.
+LONG_RUN_STEPS = 100_000
 
 
 def _simulated(what: str):
