@@ -232,3 +232,13 @@ def test_the_experiment_played_on_ffbenchs_own_plant_is_fitted_back(tmp_path):
         assert abs(p["value"] - true) <= 0.01 * true, f"{name}: fitted {p['value']:.6g}, true {true:g} (1 % bound)"
     assert out["delay"]["ticks"] == 3
     assert out["fit_percent"] > 95
+
+
+@pytest.mark.parametrize("model, extra, unit", [("hinge", {"inertia": 0.02}, "rad"), ("two_inertia", {}, "rad"), ("sliding_mass", {}, "m")])
+def test_the_experiment_plan_names_the_plants_unit(model, extra, unit):
+    """The plan's `units` key comes from the plant's joints (a hinge is rad, as fit reads it back)."""
+    from ffbench.analysis import experiment
+    from ffbench.sim import runner
+
+    s = runner.from_dict({"duration": 2.0, "plant": {"model": model, **extra}, "trajectory": {"distance": 0.1, "max_velocity": 0.2, "max_acceleration": 2.0}})
+    assert experiment.plan(s, 4.0)[3]["units"] == unit

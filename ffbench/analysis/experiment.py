@@ -54,7 +54,9 @@ def plan(s: Scenario, duration: float = 20.0, rms: float | None = None, seed: in
     for fi, ph in zip(f, phases):
         u += np.sin(2 * np.pi * fi * t + ph)
     u *= rms / np.sqrt(np.mean(u**2))
-    unit = "rad" if s.plant.rotary or s.plant.model == "two_inertia" else "m"
+    from .. import plant as plant_mod
+
+    unit = "rad" if plant_mod.is_rotary(s) else "m"  # the plant's own joints decide (hinge, two_inertia, a user's MJCF)
     keys = {"rate": f"{rate:g}", "units": unit, "band": f"{lo:g} .. {hi:g} Hz", "excitation_rms": f"{rms:.6g}", "move_period": f"{period:.6g} s"}
     return t, setpoint, u, keys
 

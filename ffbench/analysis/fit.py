@@ -32,6 +32,13 @@ PLANTS = {
     "two_mass": ("two_mass", "two_mass", ("mass_a", "mass_b", "stiffness", "damping", "viscous", "coulomb")),
     "two_inertia": ("two_inertia", "two_inertia", ("inertia_a", "inertia_b", "stiffness", "damping", "viscous", "coulomb")),
 }
+def two_body(kind: str) -> bool:
+    """Whether a --plant name is a two-body plant (its lumped kind's joint B: `ffbench.plant.KINDS`)."""
+    from ..plant import KINDS
+
+    return KINDS[PLANTS[kind][0]][1] is not None
+
+
 #: The window of one shooting segment [s] and the least log the fit takes (windows for the fit and for validation).
 WINDOW = 0.2
 MIN_WINDOWS = 8
@@ -163,7 +170,7 @@ class Simulator:
     def __init__(self, kind: str, rate: float, measured_b: bool):
         self.kind, self.rate, self.measured_b = kind, rate, measured_b
         self.keys = PLANTS[kind][2]
-        self.two = PLANTS[kind][0] in ("two_mass", "two_inertia")
+        self.two = two_body(kind)
 
 
     def model(self, theta: np.ndarray):
@@ -566,7 +573,7 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
             raise InputError("--plant", plant, "no such MJCF file")
         sim = MjcfSimulator(plant, params, rate)
     w = max(int(round(window * rate)), 20)
-    two = plant in PLANTS and PLANTS[plant][0] in ("two_mass", "two_inertia")
+    two = plant in PLANTS and two_body(plant)
     measured_b = two and log.position_b is not None
     if plant in PLANTS:
         sim = Simulator(plant, rate, measured_b)
