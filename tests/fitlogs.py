@@ -123,3 +123,79 @@ def write_log(path: Path, columns: dict, keys: dict | None = None) -> Path:
     lines += [",".join(f"{v:.9g}" for v in row) for row in data]
     Path(path).write_text("\n".join(lines) + "\n")
     return Path(path)
+
+
+#: A planar two-link arm in the horizontal plane (hinges about z, so gravity does no work): link i has its mass
+#: at `com` along the link, a rotational inertia `izz` about its centre of mass, and the joints viscous damping.
+ARM = {"length": 0.3, "com": (0.15, 0.12), "izz": (0.004, 0.002)}
+
+
+def arm_mjcf(m1: float, m2: float, b1: float, b2: float) -> str:
+    """The arm as MJCF (what `ffbench fit --plant arm.xml` is given); the log comes from `arm_log`, not from MuJoCo."""
+    (c1, c2), (i1, i2), length = ARM["com"], ARM["izz"], ARM["length"]
+    return f"""<mujoco model="arm">
+  <option gravity="0 0 -9.81"/>
+  <worldbody>
+    <body name="link1">
+      <joint name="shoulder" type="hinge" axis="0 0 1" damping="{b1}"/>
+      <inertial pos="{c1} 0 0" mass="{m1}" diaginertia="{i1} {i1} {i1}"/>
+      <body name="link2" pos="{length} 0 0">
+        <joint name="elbow" type="hinge" axis="0 0 1" damping="{b2}"/>
+        <inertial pos="{c2} 0 0" mass="{m2}" diaginertia="{i2} {i2} {i2}"/>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor name="shoulder" joint="shoulder"/>
+    <motor name="elbow" joint="elbow"/>
+  </actuator>
+</mujoco>
+"""
+
+
+def _arm_derivative(x: np.ndarray, u: np.ndarray, m1: float, m2: float, b: np.ndarray) -> np.ndarray:
+    """The two-link arm's Lagrange equations M(q) q'' + c(q, q') + b q' = u (the textbook planar 2R arm)."""
+    (c1, c2), (i1, i2), length = ARM["com"], ARM["izz"], ARM["length"]
+    q2, v1, v2 = x[1], x[2], x[3]
+    h = m2 * length * c2
+    m11 = i1 + m1 * c1**2 + i2 + m2 * (length**2 + c2**2) + 2 * h * math.cos(q2)
+    m12 = i2 + m2 * c2**2 + h * math.cos(q2)
+    m22 = i2 + m2 * c2**2
+    c = (-h * math.sin(q2) * (2 * v1 * v2 + v2**2), h * math.sin(q2) * v1**2)
+    r1, r2 = u[0] - c[0] - b[0] * v1, u[1] - c[1] - b[1] * v2
+    det = m11 * m22 - m12 * m12
+    return np.array([v1, v2, (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det])
+
+
+def arm_log(m1=1.2, m2=0.6, b1=0.05, b2=0.03, delay=2, rate=1000.0, duration=8.0, q=1e-6, rms=(0.6, 0.25), substeps=4, seed=5):
+    """The arm's log, PD per joint on 1 urad encoders plus a multisine per joint: t, force_<joint>, position_<joint>
+    (RK4 with `substeps` steps per tick of held force: a reference converged far below the encoder's resolution)."""
+    n = int(duration * rate)
+    t = np.arange(n) / rate
+    sp = np.stack([0.8 * (1 - np.cos(2 * np.pi * 0.3 * t)), -0.6 * (1 - np.cos(2 * np.pi * 0.2 * t))], axis=1)
+    ex = np.stack([multisine(n, rate, rms[j], 0.5, 40.0, seed=seed + j) for j in range(2)], axis=1)
+    wn = 2 * np.pi * 5.0
+    inertia = np.array([0.15, 0.02])  # about the arm's diagonal inertia: the loop's gains, not its model
+    kp, kv = inertia * wn**2, 2 * 0.7 * inertia * wn
+    b = np.array([b1, b2])
+    x = np.zeros(4)
+    h = 1.0 / (rate * substeps)
+    forces = np.zeros((n, 2))
+    applied = np.zeros((n + delay, 2))
+    ys = np.zeros((n, 2))
+    prev = np.zeros(2)
+    for k in range(n):
+        y = quantise(x[:2], q)
+        ys[k] = y
+        rv = (sp[k] - sp[k - 1]) * rate if k else np.zeros(2)
+        forces[k] = kp * (sp[k] - y) + kv * (rv - (y - prev) * rate) + ex[k]
+        prev = y
+        applied[k + delay] = forces[k]
+        u = applied[k]
+        for _ in range(substeps):
+            k1 = _arm_derivative(x, u, m1, m2, b)
+            k2 = _arm_derivative(x + h / 2 * k1, u, m1, m2, b)
+            k3 = _arm_derivative(x + h / 2 * k2, u, m1, m2, b)
+            k4 = _arm_derivative(x + h * k3, u, m1, m2, b)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return {"t": t, "force_shoulder": forces[:, 0], "force_elbow": forces[:, 1], "position_shoulder": ys[:, 0], "position_elbow": ys[:, 1]}

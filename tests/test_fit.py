@@ -242,3 +242,92 @@ def test_the_experiment_plan_names_the_plants_unit(model, extra, unit):
 
     s = runner.from_dict({"duration": 2.0, "plant": {"model": model, **extra}, "trajectory": {"distance": 0.1, "max_velocity": 0.2, "max_acceleration": 2.0}})
     assert experiment.plan(s, 4.0)[3]["units"] == unit
+
+
+ARM_TRUTH = {"link1.mass": 1.2, "link2.mass": 0.6, "shoulder.damping": 0.05, "elbow.damping": 0.03}
+
+
+def test_an_arm_of_two_joints_is_fitted_from_its_log(tmp_path, capsys):
+    """A log of several joints (force_<joint>, position_<joint>): the planar two-link arm of tests/fitlogs.py, simulated
+    independently (its Lagrange equations, RK4), fitted from an MJCF that starts 17-60 % off: both link masses and
+    both joints' damping within 1 % and inside their intervals, the delay exact, each encoder above 95 % fit; --write
+    gives the fitted MJCF beside a scenario that runs it with inverse-dynamics feedforward."""
+    log = fitlogs.write_log(tmp_path / "arm.csv", fitlogs.arm_log(**{"m1": 1.2, "m2": 0.6, "b1": 0.05, "b2": 0.03, "delay": 2}), {"rate": 1000})
+    xml = tmp_path / "arm.xml"
+    xml.write_text(fitlogs.arm_mjcf(1.0, 0.5, 0.02, 0.02))
+    params = [a for k in ARM_TRUTH for a in ("--param", k)]
+    out_dir = tmp_path / "out"
+    t0 = time.perf_counter()
+    code = main(["fit", str(log), "--plant", str(xml), *params, "--max-delay", "5", "--json", str(tmp_path / "fit.json"),
+                 "--write", str(out_dir / "fitted.toml"), "--plot", str(tmp_path / "fit.png"), "--no-rrd"])
+    seconds = time.perf_counter() - t0
+    assert code == 0
+    out = json.loads((tmp_path / "fit.json").read_text())
+    for name, true in ARM_TRUTH.items():
+        p = out["parameters"][name]
+        assert abs(p["value"] - true) <= 0.01 * true, f"{name}: fitted {p['value']:.6g}, true {true:g} (1 % bound)"
+        assert p["low"] <= true <= p["high"], f"{name}: the 95 % interval [{p['low']:.6g}, {p['high']:.6g}] misses the truth {true:g}"
+    assert out["delay"]["ticks"] == 2
+    assert set(out["outputs"]) == {"position_shoulder", "position_elbow"}
+    assert all(o["fit_percent"] > 95 and o["unit"] == "rad" for o in out["outputs"].values()), out["outputs"]
+    assert seconds < 120, f"the fit took {seconds:.0f} s"
+    # the written scenario: the fitted MJCF beside it, with the fitted values, and it runs
+    from ffbench import plant as plant_mod
+    from ffbench.sim import runner
+
+    s = runner.load(out_dir / "fitted.toml")
+    built = plant_mod.build(s)
+    assert built.joints == ("shoulder", "elbow") and s.feedforward.mode == "model"
+    m = built.model
+    assert m.body("link1").mass[0] == pytest.approx(out["parameters"]["link1.mass"]["value"])
+    assert m.dof_damping[m.joint("elbow").dofadr[0]] == pytest.approx(out["parameters"]["elbow.damping"]["value"])
+    assert not runner.run(s).diverged
+    assert "no [sweep]" in capsys.readouterr().out
+    # a log without one joint's column: one line naming it
+    cols = fitlogs.arm_log(duration=2.0)
+    del cols["position_elbow"]
+    bad = fitlogs.write_log(tmp_path / "bad.csv", cols, {"rate": 1000})
+    assert main(["fit", str(bad), "--plant", str(xml), *params, "--no-rrd"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "position_elbow: missing column" in err, err
+
+
+def test_the_experiment_of_an_arm_played_by_ffbench_is_fitted_back(tmp_path):
+    """#20 for several joints inside ffbench: `experiment` plans a move and an uncorrelated multisine per joint,
+    ffbench's own engine plays them on the two-link arm's MJCF (PD per joint, 2 ticks of delay, 1 urad encoders),
+    its trace is the log (force_<joint>, position_<joint>), and `fit` from an MJCF 17-60 % off recovers both
+    link masses and both joints' damping within 1 % and the delay exactly."""
+    from ffbench.analysis import experiment
+    from ffbench.sim import runner
+
+    truth = tmp_path / "arm.xml"
+    truth.write_text(fitlogs.arm_mjcf(1.2, 0.6, 0.05, 0.03))
+    wn = 2 * np.pi * 5.0
+    inertia = np.array([0.15, 0.02])
+    raw = {"duration": 10.0, "plant": {"model": str(truth)}, "physics": {"friction": "stiff"},
+           "trajectory": {"target": [0.8, -0.6], "max_velocity": [1.0, 1.0], "max_acceleration": [4.0, 4.0], "max_jerk": [40.0, 40.0]},
+           "controller": {"rate": 1000.0, "kp": list(inertia * wn**2), "kv": list(2 * 0.7 * inertia * wn), "delay": 0.002},
+           "sensor": {"resolution": 1e-6}}
+    s = runner.from_dict(raw)
+    t, setpoint, excitation, keys = experiment.plan(s, duration=10.0)
+    assert setpoint.shape == excitation.shape == (len(t), 2) and keys["joints"] == "shoulder, elbow"
+    assert abs(np.corrcoef(excitation.T)[0, 1]) < 0.1, "the joints' excitations must be uncorrelated to separate their responses"
+    path = tmp_path / "setpoint.csv"
+    path.write_text("t,position_shoulder,position_elbow\n" + "\n".join(f"{a:.9g},{b:.12g},{c:.12g}" for a, (b, c) in zip(t, setpoint)) + "\n")
+    played = runner.from_dict({**raw, "trajectory": {"kind": "file", "path": str(path)}})
+    r = runner.run(played, excitation=excitation[: played.n_ticks])
+    assert not r.diverged
+    tr = r.trace
+    cols = {"t": tr["t"], **{f"force_{j}": tr[f"force_command_{j}"] for j in ("shoulder", "elbow")},
+            **{f"position_{j}": tr[f"sensor_position_{j}"] for j in ("shoulder", "elbow")}}
+    log = fitlogs.write_log(tmp_path / "log.csv", cols, {"rate": 1000})
+    start = tmp_path / "start.xml"
+    start.write_text(fitlogs.arm_mjcf(1.0, 0.5, 0.02, 0.02))
+    params = [a for k in ARM_TRUTH for a in ("--param", k)]
+    assert main(["fit", str(log), "--plant", str(start), *params, "--max-delay", "5", "--json", str(tmp_path / "fit.json"), "--no-rrd"]) == 0
+    out = json.loads((tmp_path / "fit.json").read_text())
+    for name, true in ARM_TRUTH.items():
+        p = out["parameters"][name]
+        assert abs(p["value"] - true) <= 0.01 * true, f"{name}: fitted {p['value']:.6g}, true {true:g} (1 % bound)"
+    assert out["delay"]["ticks"] == 2
+    assert out["fit_percent"] > 95

@@ -15,6 +15,7 @@ from its initial state fitted to the first window (as MATLAB's compare estimates
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -54,11 +55,13 @@ class Log:
     Attributes:
         path: where it came from, for messages.
         t: the control ticks [s].
-        force: the commanded force at each tick [N or N m].
-        position: the driven joint's encoder [m or rad].
+        force: the commanded force at each tick [N or N m]; (n, channels) for a log of several joints.
+        position: the driven joint's encoder [m or rad]; (n, joints) for a log of several joints.
         position_b: the load encoder (two-body plants; None without one).
         setpoint: the setpoint, if logged (None otherwise).
         keys: the ``# key = value`` lines.
+        joints: the joints of a log of several (`position_<joint>` columns, in the model's order); () for one.
+        driven: the actuated joints among them, one per channel (`force_<joint>` columns, the actuators' order).
     """
 
     path: str
@@ -68,10 +71,12 @@ class Log:
     position_b: np.ndarray | None = None
     setpoint: np.ndarray | None = None
     keys: dict = field(default_factory=dict)
+    joints: tuple[str, ...] = ()
+    driven: tuple[str, ...] = ()
 
     @property
     def rate(self) -> float:
-        return 1.0 / float(np.median(np.diff(self.t)))
+        return float(f"{1.0 / float(np.median(np.diff(self.t))):.9g}")  # 1000, not the 999.9999999999991 of a CSV's rounded ticks
 
     @property
     def n(self) -> int:
@@ -79,11 +84,16 @@ class Log:
 
     def part(self, k0: int, k1: int) -> "Log":
         cut = lambda a: None if a is None else a[k0:k1]  # noqa: E731
-        return Log(self.path, self.t[k0:k1], self.force[k0:k1], self.position[k0:k1], cut(self.position_b), cut(self.setpoint), self.keys)
+        return Log(self.path, self.t[k0:k1], self.force[k0:k1], self.position[k0:k1], cut(self.position_b), cut(self.setpoint), self.keys, self.joints, self.driven)
+
+    def channel(self, c: int) -> "Log":
+        """The one-joint log of channel c (its force and its joint's encoder) of a log of several joints."""
+        return Log(self.path, self.t, self.force[:, c], self.position[:, self.joints.index(self.driven[c])], keys=self.keys)
 
 
-def read_log(path: str | Path, joint: str | None = None) -> Log:
-    """Read and check a log: columns t, force, position (or force_<joint>, position_<joint>), optionally position_b, setpoint.
+def read_log(path: str | Path, joints: Sequence[str] = (), driven: Sequence[str] = ()) -> Log:
+    """Read and check a log: columns t, force, position, optionally position_b, setpoint; for a model of several
+    joints (`joints`, the actuated ones `driven`) position_<joint> for each joint and force_<joint> for each driven one.
 
     Raises `InputError` naming the file, the column or key, and the problem.
     """
@@ -108,10 +118,11 @@ def read_log(path: str | Path, joint: str | None = None) -> Log:
     header = [h.strip() for h in lines[0].split(",")]
     if len(set(header)) != len(header):
         raise InputError(src, "", "a column appears twice in the header")
-    sfx = f"_{joint}" if joint else ""
-    for name in ("t", f"force{sfx}", f"position{sfx}"):
+    forces = [f"force_{j}" for j in driven] if joints else ["force"]
+    positions = [f"position_{j}" for j in joints] if joints else ["position"]
+    for name in ("t", *forces, *positions):
         if name not in header:
-            raise InputError(src, name, f"missing column (the log needs t, force{sfx}, position{sfx}; it has {', '.join(header)})")
+            raise InputError(src, name, f"missing column (the log needs t, {', '.join(forces + positions)}; it has {', '.join(header)})")
     rows = []
     for i, line in enumerate(lines[1:], start=2):
         cells = line.split(",")
@@ -143,43 +154,70 @@ def read_log(path: str | Path, joint: str | None = None) -> Log:
             raise InputError(src, "rate", f"not a number: {keys['rate']!r}") from None
         if not abs(rate * period - 1) < 1e-3:
             raise InputError(src, "rate", f"{rate:g} Hz, but the ticks are {period:g} s apart ({1 / period:g} Hz)")
-    force, pos = col[f"force{sfx}"], col[f"position{sfx}"]
-    if not np.any(force != force[0]) and force[0] == 0:
-        raise InputError(src, f"force{sfx}", "zero throughout: the log shows no force, so nothing to fit")
-    if np.ptp(pos) == 0:
-        raise InputError(src, f"position{sfx}", "never changes: the force never moved the plant, so the log determines nothing")
-    return Log(src, t, force, pos, col.get("position_b"), col.get("setpoint"), keys)
+    for name in forces:
+        if not np.any(col[name] != 0):
+            raise InputError(src, name, "zero throughout: the log shows no force, so nothing to fit")
+    for name in positions:
+        if np.ptp(col[name]) == 0:
+            raise InputError(src, name, "never changes: the force never moved the plant, so the log determines nothing")
+    if not joints:
+        return Log(src, t, col["force"], col["position"], col.get("position_b"), col.get("setpoint"), keys)
+    return Log(src, t, np.column_stack([col[n] for n in forces]), np.column_stack([col[n] for n in positions]), None, None, keys,
+               tuple(joints), tuple(driven))
 
 
 # -- the plant, simulated by MuJoCo -----------------------------------------------------
 
 
-def plant_scenario(kind: str, values: dict[str, float], rate: float, delay_ticks: int = 0, duration: float = 1.0, **sections):
+#: The physics the fit identifies with: the friction constraint "stiff" (stiction holding), the default step.
+FIT_PHYSICS = {"friction": "stiff"}
+
+
+def plant_scenario(kind: str, values: dict[str, float], rate: float, physics: dict | None = None):
     """The scenario of ffbench's lumped plant `kind` with `values` for its [plant] keys, at the log's rate."""
     from ..scenario import from_dict
 
-    model = PLANTS[kind][1]
-    raw = {"duration": duration, "plant": {"model": model, **{k: float(v) for k, v in values.items()}}, "physics": {"friction": "stiff"},
-           "controller": {"rate": rate, "delay": delay_ticks / rate, **sections.pop("controller", {})}, **sections}
-    return from_dict(raw, source="<fit>", default_name="fit")
+    raw = {"duration": 1.0, "plant": {"model": PLANTS[kind][1], **{k: float(v) for k, v in values.items()}}, "controller": {"rate": rate}}
+    return from_dict({**raw, "physics": physics or FIT_PHYSICS}, source="<fit>", default_name="fit")
 
 
 class Simulator:
-    """Open-loop windows of ffbench's plant: initial states and forces in, encoder positions at the ticks out."""
+    """Open-loop windows of ffbench's plant: initial states and forces in, encoder positions at the ticks out.
+
+    The states are the positions of the model's joints, then their velocities; the measured outputs are the
+    first `ny` positions (a lumped plant: A, and B where the log has its encoder; an MJCF: every joint).
+    """
 
     def __init__(self, kind: str, rate: float, measured_b: bool):
         self.kind, self.rate, self.measured_b = kind, rate, measured_b
         self.keys = PLANTS[kind][2]
         self.two = two_body(kind)
-
+        self.names = ("position", "position_b") if self.two and measured_b else ("position",)
+        self.physics = FIT_PHYSICS
 
     def model(self, theta: np.ndarray):
         from .. import plant as plant_mod
 
-        return plant_mod.build(plant_scenario(self.kind, dict(zip(self.keys, theta)), self.rate))
+        return plant_mod.build(plant_scenario(self.kind, dict(zip(self.keys, theta)), self.rate, self.physics))
+
+    def measured(self, log: Log) -> np.ndarray:
+        """The log's encoders this plant is fitted to (n, ny)."""
+        return np.stack([log.position] + ([log.position_b] if self.two and self.measured_b else []), axis=1)
+
+    def states(self, log: Log, starts: np.ndarray) -> np.ndarray:
+        """Each window's initial state from the encoders: the positions, and the slopes of a local quadratic (nwin, nq + nv)."""
+        ys = [log.position] + ([log.position_b if log.position_b is not None else log.position] if self.two else [])
+        return np.stack([y[starts] for y in ys] + [_slope(y, starts, log.rate) for y in ys], axis=1)
+
+    def columns(self, p) -> list[int]:
+        return [p.qpos_a] + ([p.qpos_b] if self.two and self.measured_b else [])
+
+    def units(self, p) -> list[str]:
+        """Each measured output's unit (m or rad)."""
+        return [p.units[0]] * len(self.names)
 
     def run(self, theta: np.ndarray, x0: np.ndarray, forces: np.ndarray) -> np.ndarray:
-        """Positions at ticks 1..W-1 of each window (nwin, W-1, ny) from states x0 (nwin, nq + nv) and applied forces (nwin, W-1)."""
+        """Positions at ticks 1..W-1 of each window (nwin, W-1, ny) from states x0 (nwin, nq + nv) and applied forces (nwin, W-1[, nu])."""
         import mujoco
         from mujoco import rollout
 
@@ -189,7 +227,7 @@ class Simulator:
         d = mujoco.MjData(m)
         spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         size = mujoco.mj_stateSize(m, spec)
-        nwin, w1 = forces.shape
+        nwin, w1 = forces.shape[:2]
         nq = m.nq
         states = np.empty((nwin, size))
         for i in range(nwin):
@@ -197,11 +235,10 @@ class Simulator:
             d.qvel[:] = x0[i, nq:]
             d.time = 0.0
             mujoco.mj_getState(m, d, states[i], spec)
-        ctrl = np.repeat(forces, steps, axis=1)[:, :, None]
+        ctrl = np.repeat(forces.reshape(nwin, w1, -1), steps, axis=1)
         out, _ = rollout.rollout(m, d, states, ctrl, nstep=w1 * steps)
         qpos = out[:, steps - 1 :: steps, 1 : 1 + nq]  # FULLPHYSICS: time, qpos, qvel, ...
-        cols = [p.qpos_a] + ([p.qpos_b] if self.two and self.measured_b else [])
-        return qpos[:, :, cols]
+        return qpos[:, :, self.columns(p)]
 
 
 #: What --param may name in an MJCF: element.attribute -> the MjSpec element list and how to read and set it.
@@ -213,13 +250,20 @@ MJCF_ATTRIBUTES = {
 }
 
 
-class MjcfSimulator(Simulator):
-    """Windows of a user's MJCF with one actuated joint (a plain motor); the parameters are `--param` names, element.attribute."""
+def mjcf_joints(path: str | Path) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The joints an MJCF's log must hold (every joint, in the model's order) and the driven ones (one per actuator), or ((), ()) for a model of one joint."""
+    sim = MjcfSimulator(path, ("-",), 1000.0, check_params=False)
+    return (sim.joints, sim.driven) if len(sim.joints) > 1 else ((), ())
 
-    def __init__(self, path: str, params: Sequence[str], rate: float):
+
+class MjcfSimulator(Simulator):
+    """Windows of a user's MJCF: every joint a hinge or slide, each actuator a plain motor on one (`ffbench.plant.robot`);
+    the parameters are `--param` names, element.attribute."""
+
+    def __init__(self, path: str | Path, params: Sequence[str], rate: float, check_params: bool = True):
         import mujoco
 
-        from ..plant import check_motor
+        from ..plant import build
 
         self.kind, self.rate, self.measured_b, self.two = "mjcf", rate, False, False
         self.path, self.keys = Path(path), tuple(params)
@@ -230,12 +274,22 @@ class MjcfSimulator(Simulator):
             model = spec.compile()
         except Exception as exc:
             raise InputError(str(path), "--plant", f"cannot load the MJCF: {str(exc).strip().splitlines()[0]}") from None
-        if model.nu != 1 or model.nq != 1 or model.nv != 1:
-            raise InputError(str(path), "--plant", f"{model.nu} actuators and {model.nv} degrees of freedom: ffbench fit takes an MJCF of one actuated joint (its log: force, position)")
-        check_motor(model, 0, self.path, str(path))
-        self.joint = model.joint(int(model.actuator_trnid[0, 0])).name
+        slide_or_hinge = (int(mujoco.mjtJoint.mjJNT_SLIDE), int(mujoco.mjtJoint.mjJNT_HINGE))
+        if model.njnt == 0 or any(int(model.jnt_type[j]) not in slide_or_hinge for j in range(model.njnt)):
+            raise InputError(str(path), "--plant", "ffbench fit takes an MJCF whose joints are all hinges or slides (each one's position logged)")
+        self.joints = tuple(model.joint(j).name for j in range(model.njnt))
+        if len(self.joints) > 1 and not all(self.joints):
+            raise InputError(str(path), "--plant", "every joint needs a name: it names the log's position_<joint> column")
+        # The plant as ffbench runs it: its channels checked by the engine's own rules, the fit's physics.
+        self.scenario = mjcf_scenario(self.path.resolve(), rate, model.nu, str(path), **FIT_PHYSICS)
+        try:
+            self.base = build(self.scenario)
+        except InputError as exc:
+            raise InputError(str(path), "--plant", exc.message) from None
+        self.driven = tuple(c.name for c in self.base.channels)
+        self.names = ("position",) if len(self.joints) == 1 else tuple(f"position_{j}" for j in self.joints)
         self.start = []
-        for name in self.keys:
+        for name in self.keys if check_params else ():
             element, _, attr = name.rpartition(".")
             if attr not in MJCF_ATTRIBUTES or not element:
                 raise InputError("--param", name, f"expected ELEMENT.ATTRIBUTE with ATTRIBUTE one of {', '.join(MJCF_ATTRIBUTES)}")
@@ -245,26 +299,41 @@ class MjcfSimulator(Simulator):
                 raise InputError("--param", name, f"{self.path.name} has no {group[:-1]} named {element!r}")
             self.start.append(float(get(found)))
 
-    def model(self, theta: np.ndarray):
+    def spec(self, theta: np.ndarray):
+        """The MJCF's spec with the parameters set to theta."""
         import mujoco
-
-        from ..plant import Channel, Plant, stiffen_friction
 
         spec = mujoco.MjSpec.from_file(str(self.path))
         for name, v in zip(self.keys, theta):
             element, _, attr = name.rpartition(".")
             group, _, put = MJCF_ATTRIBUTES[attr]
             put(next(e for e in getattr(spec, group) if e.name == element), float(v))
-        steps = max(1, math.ceil(1.0 / (self.rate * 1e-3) - 1e-9))
-        spec.option.timestep = 1.0 / (self.rate * steps)
-        spec.option.integrator = mujoco.mjtIntegrator.mjINT_RK4
-        spec.option.noslip_iterations = 3
-        spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
+        return spec
+
+    def model(self, theta: np.ndarray):
+        from ..plant import physics_options, stiffen_friction
+
+        spec = self.spec(theta)
+        physics_options(spec, self.scenario)
         m = spec.compile()
         stiffen_friction(m)
-        j = m.joint(self.joint)
-        ch = Channel(self.joint, "rad" if j.type[0] == mujoco.mjtJoint.mjJNT_HINGE else "m", 0, int(j.qposadr[0]), int(j.dofadr[0]), int(j.qposadr[0]), int(j.dofadr[0]))
-        return Plant(model=m, kind="mjcf", params=None, channels=(ch,), home=np.array(m.qpos0))
+        return dataclasses.replace(self.base, model=m, design=m)
+
+    def measured(self, log: Log) -> np.ndarray:
+        return log.position.reshape(log.n, -1)
+
+    def states(self, log: Log, starts: np.ndarray) -> np.ndarray:
+        y = self.measured(log)
+        return np.concatenate([y[starts], np.stack([_slope(y[:, j], starts, log.rate) for j in range(y.shape[1])], axis=1)], axis=1)
+
+    def columns(self, p) -> list[int]:
+        m = p.model
+        return [int(m.jnt_qposadr[j]) for j in range(m.njnt)]
+
+    def units(self, p) -> list[str]:
+        import mujoco
+
+        return ["rad" if int(p.model.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_HINGE) else "m" for j in range(p.model.njnt)]
 
 
 def _slope(y: np.ndarray, k: np.ndarray, rate: float, half: int = 10) -> np.ndarray:
@@ -341,19 +410,11 @@ class _Problem:
 
     def __init__(self, sim: Simulator, log: Log, starts: np.ndarray, w: int, delay: int):
         self.sim, self.w, self.delay = sim, w, delay
-        ys = [log.position] + ([log.position_b] if sim.two and sim.measured_b else [])
-        self.y = np.stack(ys, axis=1)  # (n, ny)
+        self.y = sim.measured(log)  # (n, ny)
         idx = starts[:, None] + np.arange(w)[None, :]
         self.meas = self.y[idx]  # (nwin, w, ny)
         self.forces = log.force[idx[:, :-1] - delay]  # force commanded at k - delay acts over tick k
-        rate = log.rate
-        xa, va = log.position[starts], _slope(log.position, starts, rate)
-        if sim.two:
-            yb = log.position_b if log.position_b is not None else log.position
-            xb, vb = yb[starts], _slope(yb, starts, rate)
-            self.s0 = np.stack([xa, xb, va, vb], axis=1)
-        else:
-            self.s0 = np.stack([xa, va], axis=1)
+        self.s0 = sim.states(log, starts)
         self.nwin, self.ns = self.s0.shape
         self.np = len(sim.keys)
 
@@ -363,9 +424,7 @@ class _Problem:
     def residuals(self, z: np.ndarray) -> np.ndarray:
         theta, s = self.split(z)
         sim = self.sim.run(theta, s, self.forces)
-        ny = self.meas.shape[2]
-        first = s[:, [0, 1][:ny]] if self.sim.two else s[:, :1]
-        pred = np.concatenate([first[:, None, :], sim], axis=1)
+        pred = np.concatenate([s[:, None, : self.meas.shape[2]], sim], axis=1)  # the measured positions lead each state
         return (pred - self.meas).ravel()
 
     def sparsity(self):
@@ -472,6 +531,21 @@ def _guess(sim: Simulator, log: Log, k0: int, k1: int, delay: int) -> tuple[np.n
     return np.array([ma, mb, stiff, max(damp, 1e-3 * math.sqrt(stiff * mb)), max(b, 1e-3 * mass), max(fc, 1e-3 * mass)]), rms
 
 
+def _mjcf_start(sim: "MjcfSimulator", log: Log, k0: int, k1: int, delay: int) -> tuple[np.ndarray, float]:
+    """An MJCF's starting values and rank at a delay: each channel's rigid regression (`_guess`: mass, viscous,
+    Coulomb) starts the parameters of its joint (damping, frictionloss; a body's mass too where the model has
+    one joint), the MJCF's own values the rest; the rank is the channels' rms force residual."""
+    logs = [log.channel(c) for c in range(len(log.driven))] if log.joints else [log]
+    guesses = {j: _guess(sim, part, k0, k1, delay) for j, part in zip(sim.driven, logs)}
+    role = {"mass": 0, "damping": 1, "frictionloss": 2}
+    theta = []
+    for name, v in zip(sim.keys, sim.start):
+        element, _, attr = name.rpartition(".")
+        g = guesses.get(element) if attr != "mass" else (next(iter(guesses.values())) if len(sim.joints) == 1 else None)
+        theta.append(g[0][role[attr]] if g is not None and attr in role else max(v, 1e-3))
+    return np.array(theta), float(np.sqrt(np.mean([r**2 for _, r in guesses.values()])))
+
+
 def _jacobian(problem: _Problem, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The residuals and their Jacobian at z by forward differences: one rollout per parameter, one per state component (all windows at once)."""
     r0 = problem.residuals(z)
@@ -543,7 +617,7 @@ def replay(kind: str, values: dict[str, float], log: Log, delay: int, measured_b
     prob.s0 = head.s0
     sim_y = sim.run(theta, prob.s0, prob.forces)[0]
     meas = prob.meas[0]
-    simulated = np.vstack([prob.s0[:, : meas.shape[1]] if sim.two else prob.s0[:, :1], sim_y])
+    simulated = np.vstack([prob.s0[:, : meas.shape[1]], sim_y])
     return meas, simulated
 
 
@@ -558,7 +632,7 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
 
     Args:
         log: the machine's log (`read_log`).
-        plant: "sliding_mass", "hinge", "two_mass" or "two_inertia", or an MJCF file with one actuated joint (then `params`).
+        plant: "sliding_mass", "hinge", "two_mass" or "two_inertia", or an MJCF file of hinge and slide joints (then `params`; several joints: a log of force_<joint>, position_<joint>).
         params: for an MJCF, the parameters to fit, ELEMENT.ATTRIBUTE (a body's mass, a joint's damping, frictionloss, armature).
         validate: a second log for validation (None: the last `VALIDATION_SHARE` of `log`, not used in the fit).
         max_delay: the delay candidates are 0 .. max_delay ticks (or `delays`).
@@ -587,11 +661,7 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
     candidates = list(range(0, max_delay + 1)) if delays is None else list(delays)
     # The search: the regression ranks every candidate (cheap); the output-error fit runs at the best and its
     # neighbours on a subset of the windows, and its cost decides; the final fit uses every window (at most MAX_WINDOWS).
-    ranked = {d: _guess(sim, log, k0, n_fit, d) for d in candidates}
-    if plant not in PLANTS:  # an MJCF of one joint: the rigid regression's mass, viscous and Coulomb start its mass, damping, frictionloss
-        role = {"mass": 0, "damping": 1, "frictionloss": 2}
-        ranked = {d: (np.array([g[role[k.rpartition(".")[2]]] if k.rpartition(".")[2] in role else max(v, 1e-3)
-                                for k, v in zip(sim.keys, sim.start)]), r) for d, (g, r) in ranked.items()}
+    ranked = {d: (_guess if plant in PLANTS else _mjcf_start)(sim, log, k0, n_fit, d) for d in candidates}
     first = min(candidates, key=lambda d: ranked[d][1])
     coarse = starts[np.linspace(0, len(starts) - 1, min(len(starts), 6)).round().astype(int)]
     costs: dict[int, float] = {}
@@ -622,7 +692,7 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
                 coarse_fit(d, thetas[best])
     d = min(costs, key=costs.get)
     theta = thetas[d]
-    most = MAX_WINDOWS * 2 // (4 if two else 2)  # a two-body window carries twice the states and both encoders
+    most = MAX_WINDOWS * 2 // sim.states(log, starts[:1]).shape[1]  # a window of a two-body plant or several joints carries more states and encoders
     use = starts if len(starts) <= most else starts[np.linspace(0, len(starts) - 1, most).round().astype(int)]
     prob = _Problem(sim, log, use, w, d)
     res = _solve(prob, theta, max_nfev=30, robust=True)
@@ -632,13 +702,15 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
     for k, v, h in zip(sim.keys, theta, half):
         determined = bool(np.isfinite(h) and h < abs(v))
         params[k] = Parameter(float(v), float(v - h) if np.isfinite(h) else -math.inf, float(v + h) if np.isfinite(h) else math.inf, determined)
+    units = sim.units(sim.model(theta))
     out = Fit(plant, params, d, rate, dict(sorted(costs.items())), rms, windows=len(use), regression={k: v[1] for k, v in ranked.items()},
-              unit="rad" if sim.model(theta).rotary else "m")
+              unit=" or ".join(dict.fromkeys(units)))
     vlog = validate if validate is not None else log.part(n_fit - max(d, 10), log.n)
     meas, simulated = replay(plant, out.values, vlog, d, measured_b, sim)
-    names = ["position"] + (["position_b"] if measured_b else [])
+    names = sim.names
     for j, name in enumerate(names):
-        out.outputs[name] = {"fit_percent": percent_fit(meas[:, j], simulated[:, j]), "max_error": float(np.max(np.abs(meas[:, j] - simulated[:, j])))}
+        out.outputs[name] = {"fit_percent": percent_fit(meas[:, j], simulated[:, j]), "max_error": float(np.max(np.abs(meas[:, j] - simulated[:, j]))),
+                             "unit": units[j]}
     out.fit_percent = min(o["fit_percent"] for o in out.outputs.values())
     out.max_error = max(o["max_error"] for o in out.outputs.values())
     k = max(d, 10)
@@ -650,43 +722,99 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
 # -- outputs: the fitted scenario, the figure, the recording -----------------------------
 
 
-def scenario_dict(result: Fit, log: Log, name: str, source: str) -> dict:
+def fitted_mjcf(path: str | Path, params: Sequence[str], values: dict[str, float], rate: float):
+    """The MJCF with the fitted values (MjSpec.to_xml; its mesh and texture folders made absolute, so that it loads
+    from anywhere) and the fitted plant as the fit simulated it."""
+    sim = MjcfSimulator(path, params, rate)
+    theta = np.array([values[k] for k in sim.keys])
+    spec = sim.spec(theta)
+    here = Path(path).resolve().parent
+    spec.meshdir, spec.texturedir = (str(here / d) for d in (spec.meshdir, spec.texturedir))
+    return spec.to_xml(), sim.model(theta)
+
+
+def _move_limits(y: np.ndarray, rate: float) -> tuple[float, float, float]:
+    """A move as large and fast as an encoder's: its range, its 95th-percentile speed and an acceleration to reach it."""
+    k = np.arange(10, len(y) - 10)
+    vmax = float(max(np.percentile(np.abs(_slope(y, k, rate)), 95), 1e-6))
+    return float(np.ptp(y)), vmax, float(max(4 * vmax, 1e-6) * 2)
+
+
+def scenario_dict(result: Fit, log: Log, name: str, source: str, model: tuple | None = None) -> dict:
     """A scenario on the fitted plant, ready to run: the log's rate and delay, feedforward from the fitted
-    parameters (looking ahead by the delay), a move as large and fast as the log's, and a [sweep] that
-    varies each parameter uniformly over its 95 % interval (determined parameters only)."""
+    parameters (looking ahead by the delay), a move as large and fast as the log's, and for a lumped plant a
+    [sweep] that varies each parameter uniformly over its 95 % interval (determined parameters only).
+
+    model: for an MJCF, the fitted model's file name (beside the scenario) and plant (`fitted_mjcf`); its feedforward
+    is the fitted model's inverse dynamics and its gains come from the mass matrix at the start pose.
+    """
     v = result.values
     rate = result.rate
-    mass = v.get("mass", v.get("mass_a", 0.0) + v.get("mass_b", 0.0)) or v.get("inertia_a", 0.0) + v.get("inertia_b", 0.0)
     def key(k: str) -> float | None:
         try:
             return float(log.keys[k]) if k in log.keys else None
         except ValueError:
             raise InputError(log.path, k, f"not a number: {log.keys[k]!r}") from None
-    wn = 2 * math.pi * min(rate / 50, 20.0)
-    kp, kv = key("kp") or mass * wn**2, key("kv") or 2 * 0.7 * mass * wn
-    k = np.arange(10, log.n - 10)
-    vel = np.abs(_slope(log.position, k, rate))
-    distance = float(np.ptp(log.position))
-    vmax = float(max(np.percentile(vel, 95), 1e-6))
-    amax = float(max(4 * vmax, 1e-6) * 2)
-    duration = round(0.2 + 2 * (distance / vmax + vmax / amax) + 1.0, 3)
-    half = {kk: (p.high - p.value) for kk, p in result.parameters.items() if p.determined and p.high > p.value}
+    # PD at a fiftieth of the rate (at most 20 Hz), slower where the delay (plus the hold's half tick) would take
+    # more than 35 deg of phase at the crossover (about 1.5 wn at damping 0.7)
+    wn = min(2 * math.pi * min(rate / 50, 20.0), 0.4 / (result.delay + 0.5 / rate))
     undetermined = [kk for kk, p in result.parameters.items() if not p.determined]
-    model = PLANTS[result.kind][1]
+    if model is None:
+        # the moving mass (inertia): the whole of a two-body plant's
+        mass = np.array([v.get("mass") or v.get("inertia") or v.get("mass_a", 0.0) + v.get("mass_b", 0.0) or v.get("inertia_a", 0.0) + v.get("inertia_b", 0.0)])
+        ys = [log.position]
+        plant = {"model": PLANTS[result.kind][1], **{kk: float(x) for kk, x in v.items()}}
+        ff = {"mode": "gains", "kfa": float(mass[0]), "kfv": float(v.get("viscous", 0.0)), "kfc": float(v.get("coulomb", 0.0))}
+    else:
+        import mujoco
+
+        file, built = model
+        m, d = built.model, mujoco.MjData(built.model)
+        d.qpos[:] = built.home
+        mujoco.mj_forward(m, d)
+        full = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, full)
+        # the inertia each joint sees with the others free, 1 / (M^-1)_jj (below M_jj on a coupled arm): gains
+        # designed on M_jj would put a joint's crossover higher than designed (3x on a two-link arm), past the delay's margin
+        mass = 1.0 / np.diag(np.linalg.inv(full))[[c.dof_a for c in built.channels]]
+        ys = [log.channel(c).position for c in range(len(log.driven))] if log.joints else [log.position]
+        plant = {"model": file}
+        ff = {"mode": "model", "hold_compensation": True}
+        start = np.array([built.home[c.qpos_a] for c in built.channels])
+    gains = [key("kp"), key("kv")]
+    kp = gains[0] if gains[0] is not None else mass * wn**2
+    kv = gains[1] if gains[1] is not None else 2 * 0.7 * mass * wn
+    limits = np.array([_move_limits(y, rate) for y in ys])  # (channels, 3): distance, vmax, amax
+    duration = round(0.2 + 2 * float(np.max(limits[:, 0] / limits[:, 1] + limits[:, 1] / limits[:, 2])) + 1.0, 3)
+    one = len(ys) == 1
+    if not one:  # several joints move to target positions, from the start pose
+        limits[:, 0] += start
+    joint = (lambda a: float(np.asarray(a).ravel()[0])) if one else (lambda a: [float(x) for x in np.broadcast_to(a, (len(ys),))])
+    half = {kk: (p.high - p.value) for kk, p in result.parameters.items() if p.determined and p.high > p.value} if model is None else {}
+    what = result.kind if model is None else Path(source).name
     return {
         "name": name,
-        "description": (f"Fitted by ffbench fit to {Path(log.path).name} ({result.kind}, delay {result.delay_ticks} ticks): validation fit "
+        "description": (f"Fitted by ffbench fit to {Path(log.path).name} ({what}, delay {result.delay_ticks} ticks): validation fit "
                         f"{result.fit_percent:.1f} %, max error {result.max_error:.3g}." + (f" Not determined by the log: {', '.join(undetermined)}." if undetermined else "")),
         "duration": duration,
-        "plant": {"model": model, **{kk: float(x) for kk, x in v.items()}},
+        "plant": plant,
         "physics": {"friction": "stiff"},  # the friction model the fit identified with
-        "trajectory": {"kind": "point_to_point", "order": 3, "distance": distance, "max_velocity": vmax, "max_acceleration": amax,
-                       "max_jerk": amax * 20, "start": 0.2, "back_and_forth": True, "pause": 0.3},
-        "controller": {"rate": rate, "kp": float(kp), "kv": float(kv), "delay": result.delay},
-        "feedforward": {"mode": "gains", "kfa": float(mass), "kfv": float(v.get("viscous", 0.0)), "kfc": float(v.get("coulomb", 0.0)),
-                        "lookahead": result.delay},
+        "trajectory": {"kind": "point_to_point", "order": 3, ("distance" if one else "target"): joint(limits[:, 0]), "max_velocity": joint(limits[:, 1]),
+                       "max_acceleration": joint(limits[:, 2]), "max_jerk": joint(limits[:, 2] * 20), "start": 0.2, "back_and_forth": True, "pause": 0.3},
+        "controller": {"rate": rate, "kp": joint(kp), "kv": joint(kv), "delay": result.delay},
+        "feedforward": {**ff, "lookahead": result.delay},
         **({"sweep": {"samples": 20, "seed": 0, "vary": {f"plant.{kk}": float(h) for kk, h in half.items()}}} if half else {}),
     }
+
+
+def mjcf_scenario(model: str | Path, rate: float, n: int, source: str = "<fit>", **physics):
+    """A minimal scenario on an MJCF file of n channels (the engine's checks of its actuators, the physics at `rate`)."""
+    from ..scenario import from_dict
+
+    move = {k: [1.0] * n for k in ("target", "max_velocity", "max_acceleration", "max_jerk")} if n > 1 else {}
+    ctrl = {"kp": [1.0] * n, "kv": [1.0] * n} if n > 1 else {}
+    return from_dict({"duration": 1.0, "plant": {"model": str(model)}, "physics": physics, "controller": {"rate": rate, **ctrl}, "trajectory": move},
+                     source=source, default_name="fit")
 
 
 def figure(result: Fit, path: Path) -> None:
@@ -697,18 +825,22 @@ def figure(result: Fit, path: Path) -> None:
     from ..files import atomic_path
 
     t, meas, sim, names = result.validation
-    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(9, 6))
+    units = list(dict.fromkeys(result.outputs[n].get("unit", result.unit) for n in names))  # one pair of axes per unit
+    fig, grid = plt.subplots(2, len(units), sharex=True, figsize=(9 if len(units) == 1 else 6 * len(units), 6), squeeze=False)
     for j, name in enumerate(names):
-        axes[0].plot(t, meas[:, j], label=f"{name} measured")
-        axes[0].plot(t, sim[:, j], "--", label=f"{name} simulated (fitted plant)")
-        axes[1].plot(t, meas[:, j] - sim[:, j], label=f"{name}: {result.outputs[name]['fit_percent']:.1f} % fit")
-    axes[0].set_ylabel("position")
-    axes[1].set_ylabel("measured - simulated")
-    axes[1].set_xlabel("t [s]")
-    for a in axes:
+        unit = result.outputs[name].get("unit", result.unit)
+        top, bottom = grid[:, units.index(unit)]
+        line = top.plot(t, meas[:, j], label=f"{name} measured")[0]
+        top.plot(t, sim[:, j], "--", color=line.get_color(), alpha=0.8, label=f"{name} simulated (fitted plant)")
+        bottom.plot(t, meas[:, j] - sim[:, j], color=line.get_color(), label=f"{name}: {result.outputs[name]['fit_percent']:.1f} % fit")
+    for c, unit in enumerate(units):
+        grid[0, c].set_ylabel(f"position [{unit}]")
+        grid[1, c].set_ylabel(f"measured - simulated [{unit}]")
+        grid[1, c].set_xlabel("t [s]")
+    for a in grid.ravel():
         a.legend(loc="best", fontsize=8)
         a.grid(True, alpha=0.3)
-    axes[0].set_title(f"validation of the fitted {result.kind}: {result.fit_percent:.1f} % fit, delay {result.delay_ticks} ticks")
+    fig.suptitle(f"validation of the fitted {Path(result.kind).name}: {result.fit_percent:.1f} % fit (the worst encoder's), delay {result.delay_ticks} ticks")
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110)

@@ -1196,8 +1196,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
         raise InputError("--plant", args.plant, f"not a plant ffbench fits: one of {', '.join(fit_mod.PLANTS)}, or an MJCF file (.xml) with --param")
     if args.param and not mjcf:
         raise InputError("--param", args.param[0], f"is for an MJCF plant; {args.plant} fits its own parameters ({', '.join(fit_mod.PLANTS[args.plant][2])})")
-    if mjcf and args.write:
-        raise InputError("--write", _shown(args.write), "writes a scenario on a lumped plant; for an MJCF put the fitted values (--json) into the model")
+    if mjcf and not Path(args.plant).is_file():
+        raise InputError("--plant", args.plant, "no such MJCF file")
     if args.write and Path(args.write).suffix != ".toml":
         raise InputError("--write", _shown(args.write), "the fitted scenario is TOML: give a path ending in .toml")
     if args.plot:
@@ -1207,12 +1207,16 @@ def cmd_fit(args: argparse.Namespace) -> int:
         raise InputError("--max-delay", str(args.max_delay), "must be >= 0 ticks")
     if not args.window > 0:
         raise InputError("--window", str(args.window), "must be > 0 s")
-    log = fit_mod.read_log(args.log)
-    validate = fit_mod.read_log(args.validate) if args.validate else None
+    joints = fit_mod.mjcf_joints(args.plant) if mjcf else ((), ())  # a model of several joints: force_<joint>, position_<joint>
+    log = fit_mod.read_log(args.log, *joints)
+    validate = fit_mod.read_log(args.validate, *joints) if args.validate else None
     if validate is not None and abs(validate.rate - log.rate) > 1e-6 * log.rate:
         raise InputError(args.validate, "t", f"sampled at {validate.rate:g} Hz, the fitted log at {log.rate:g} Hz")
     rrd = None if args.no_rrd else Path(args.rrd or Path("runs") / f"{Path(args.log).stem}-fit.rrd")
-    outputs = {"--write": [Path(args.write)] if args.write else [], "--json": [Path(args.json)] if args.json else [],
+    model = Path(args.write).with_suffix(".xml") if mjcf and args.write else None  # the fitted MJCF, beside its scenario
+    if model is not None and model.resolve() == Path(args.plant).resolve():
+        raise InputError("--write", _shown(args.write), f"its fitted model {_shown(model)} would replace the MJCF being fitted: give the scenario another name")
+    outputs = {"--write": [Path(args.write)] + ([model] if model else []) if args.write else [], "--json": [Path(args.json)] if args.json else [],
                "--plot": [Path(args.plot)] if args.plot else [], "--rrd": [rrd] if rrd else []}
     _check_outputs(args, outputs)
     result = fit_mod.fit(log, args.plant, validate=validate, max_delay=args.max_delay, window=args.window, params=args.param)
@@ -1227,7 +1231,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     print(f"\ndelay: {result.delay_ticks} ticks ({result.delay:.6g} s); output-error cost per candidate (ticks: cost):")
     print("  " + ", ".join(f"{k}: {c:.4g}" + (" <- least" if k == result.delay_ticks else "") for k, c in result.costs.items()))
     print(f"\nvalidation ({'on ' + _shown(args.validate) if args.validate else 'on the last quarter of the log, not used in the fit'}): "
-          + "; ".join(f"{n} {o['fit_percent']:.2f} % fit, max error {o['max_error']:.3g} {unit}" for n, o in result.outputs.items()))
+          + "; ".join(f"{n} {o['fit_percent']:.2f} % fit, max error {o['max_error']:.3g} {o['unit']}" for n, o in result.outputs.items()))
     if args.json:
         write_atomic(Path(args.json), json.dumps(json_safe(result.to_json()), indent=2) + "\n")
         print(f"fit: {_shown(args.json)}")
@@ -1238,10 +1242,18 @@ def cmd_fit(args: argparse.Namespace) -> int:
         fit_mod.record(result, rrd)
         print(f"recording: {_shown(rrd)}")
     if args.write:
-        data = fit_mod.scenario_dict(result, log, Path(args.write).stem, args.log)
+        from .. import plant as plant_mod
+
+        xml, fitted = fit_mod.fitted_mjcf(args.plant, args.param, result.values, log.rate) if model else (None, None)
+        data = fit_mod.scenario_dict(result, log, Path(args.write).stem, args.plant if mjcf else args.log, model=(model.name, fitted) if model else None)
         from_dict(data, source=str(args.write), default_name=data["name"])  # what is written must load
+        if model is not None:
+            write_atomic(model, xml)
+            print(f"fitted model: {_shown(model)} ({Path(args.plant).name} with the fitted values)")
+        plant_mod.build(from_dict(data, source=str(args.write), default_name=data["name"]))  # and build
         write_atomic(Path(args.write), tomli_w.dumps(data))
-        print(f"fitted scenario: {_shown(args.write)}")
+        print(f"fitted scenario: {_shown(args.write)}" + ("" if "sweep" in data else
+              "; no [sweep]: a sweep varies a lumped plant's keys, not an MJCF's attributes (the intervals are in --json)" if mjcf else ""))
     return 0
 
 
@@ -1260,7 +1272,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     write_atomic(Path(args.out), experiment.csv_text(t, sp, u, keys))
     print(f"identification experiment for {s.name}: {args.duration:g} s at {s.controller.rate:g} Hz, a move back and forth "
           f"({keys['move_period']} period) plus a multisine of {keys['excitation_rms']} rms over {keys['band']}: {_shown(args.out)}")
-    print("play the setpoint, add the excitation to the controller's force, and log t, force, position (and position_b); then ffbench fit LOG.csv")
+    log = "force_<joint> and position_<joint> for each joint" if "joints" in keys else "force, position (and position_b)"
+    print(f"play the setpoint, add the excitation to the controller's force, and log t, {log}; then ffbench fit LOG.csv")
     return 0
 
 
@@ -1381,7 +1394,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("fit", help="fit a plant to a machine's log (force and encoders): parameters with 95 % intervals, the delay, validation % fit")
     p.add_argument("log", metavar="LOG.csv", help="columns t, force, position, optionally position_b and setpoint; '# key = value' lines (rate, units, kp, kv)")
-    p.add_argument("--plant", default="sliding_mass", help="sliding_mass (default), hinge, two_mass, two_inertia, or an MJCF file of one actuated joint (with --param)")
+    p.add_argument("--plant", default="sliding_mass", help="sliding_mass (default), hinge, two_mass, two_inertia, or an MJCF file (with --param; several joints: log force_<joint>, position_<joint>)")
     p.add_argument("--param", action="append", default=[], metavar="ELEMENT.ATTRIBUTE", help="an MJCF's parameter to fit: BODY.mass, JOINT.damping, JOINT.frictionloss, JOINT.armature; repeatable")
     p.add_argument("--validate", metavar="LOG2.csv", help="validate on this log (default: the last quarter of LOG, left out of the fit)")
     p.add_argument("--max-delay", type=int, default=10, help="delay candidates 0 .. this many ticks (default 10)")

@@ -162,6 +162,19 @@ def build(scenario: Scenario) -> Robot:
     if s.feedforward.mode == "model":
         _scale_masses(design, s.feedforward.model_error, src)
 
+    channels, home = channels_of(model, src, path)
+    tool = None
+    if model.nsite:
+        named = [i for i in range(model.nsite) if model.site(i).name == "tool"]
+        tool = named[0] if named else model.nsite - 1
+    robot = Plant(model=model, kind="mjcf", params=p, channels=channels, home=home, design=design, tool=tool,
+                  coulomb=np.array([design.dof_frictionloss[c.dof_a] for c in channels]), errors=errors)
+    _check_lists(s, robot)
+    return robot
+
+
+def channels_of(model: mujoco.MjModel, src: str, path: Path) -> tuple[tuple[Channel, ...], np.ndarray]:
+    """The channels of a model (one per <motor>, in actuator order) and its start pose; `InputError` for what ffbench cannot drive."""
     channels: list[Channel] = []
     hinge, slide = int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)
     if model.nu == 0:
@@ -188,14 +201,7 @@ def build(scenario: Scenario) -> Robot:
         lo, hi = model.jnt_range[jid]
         if model.jnt_limited[jid] and not lo <= home[c.qpos_a] <= hi:
             raise InputError(src, "plant.model", f"{path}: the start pose puts joint {c.name} at {home[c.qpos_a]:g} {c.unit}, outside its range [{lo:g}, {hi:g}]")
-    tool = None
-    if model.nsite:
-        named = [i for i in range(model.nsite) if model.site(i).name == "tool"]
-        tool = named[0] if named else model.nsite - 1
-    robot = Plant(model=model, kind="mjcf", params=p, channels=tuple(channels), home=home, design=design, tool=tool,
-                  coulomb=np.array([design.dof_frictionloss[c.dof_a] for c in channels]), errors=errors)
-    _check_lists(s, robot)
-    return robot
+    return tuple(channels), home
 
 
 def _check_names(joints: tuple[str, ...], src: str, path: Path) -> None:
