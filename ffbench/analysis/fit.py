@@ -296,7 +296,7 @@ class MjcfSimulator(Simulator):
             group, get, _ = MJCF_ATTRIBUTES[attr]
             found = next((e for e in getattr(spec, group) if e.name == element), None)
             if found is None:
-                raise InputError("--param", name, f"{self.path.name} has no {group[:-1]} named {element!r}")
+                raise InputError("--param", name, f"{self.path.name} has no {dict(bodies='body', joints='joint')[group]} named {element!r}")
             self.start.append(float(get(found)))
 
     def spec(self, theta: np.ndarray):
