@@ -29,7 +29,6 @@ import mujoco
 import numpy as np
 
 from ..errors import InputError
-from ..results.metrics import JOINT_METRICS, METRICS
 from . import Channel, Plant, check_motor, model_path, physics_options, stiffen_friction
 from ..scenario import PER_JOINT, Scenario, joint_values
 
@@ -192,8 +191,6 @@ def channels_of(model: mujoco.MjModel, src: str, path: Path) -> tuple[tuple[Chan
             raise InputError(src, "plant.model", f"{path}: two actuators drive joint {name!r}")
         adr, dof = int(model.jnt_qposadr[jid]), int(model.jnt_dofadr[jid])
         channels.append(Channel(name, "rad" if jtype == hinge else "m", i, adr, dof, adr, dof))
-    if len(channels) > 1:
-        _check_names(tuple(c.name for c in channels), src, path)
     key = next((k for k in range(model.nkey) if model.key(k).name == "home"), None)
     home = np.array(model.key_qpos[key] if key is not None else model.qpos0, dtype=float)
     for c in channels:  # the start pose within each limited joint's range
@@ -202,22 +199,6 @@ def channels_of(model: mujoco.MjModel, src: str, path: Path) -> tuple[tuple[Chan
         if model.jnt_limited[jid] and not lo <= home[c.qpos_a] <= hi:
             raise InputError(src, "plant.model", f"{path}: the start pose puts joint {c.name} at {home[c.qpos_a]:g} {c.unit}, outside its range [{lo:g}, {hi:g}]")
     return tuple(channels), home
-
-
-def _check_names(joints: tuple[str, ...], src: str, path: Path) -> None:
-    """The joints' columns and metrics (``<base>_<joint>``) name one thing each: no joint makes another's name or a fixed one."""
-    from ..results.trace import CHANNEL_COLUMNS, COLUMNS
-
-    for bases, fixed, what in ((CHANNEL_COLUMNS, COLUMNS, "trace column"), (JOINT_METRICS, METRICS, "metric")):
-        seen: dict[str, str] = {}
-        for joint in joints:
-            for base in bases:
-                name = f"{base}_{joint}"
-                other = seen.get(name) or (name if name in fixed else None)
-                if other is not None:
-                    by = f"joint {seen[name]!r}'s" if name in seen else "the plant's"
-                    raise InputError(src, "plant.model", f"{path}: joint {joint!r} would name its {what} {name!r} like {by} {what}: rename the joint")
-                seen[name] = joint
 
 
 #: Per-joint keys whose unit does not depend on the joint's (seconds, hertz, a ratio): a scalar serves joints of mixed units.

@@ -210,3 +210,23 @@ def unit(name: str, trace: Trace | None = None, rotary: bool = False) -> str:
         return metric_unit(name, rotary) if name in METRICS or name.split("_", 1)[0] in SWEEP_PREFIXES else ""
     u = dict(zip(trace.joints, trace.units)).get(joint, "m") if trace is not None else "m"
     return metric_unit(name[: -len(joint) - 1], u == "rad")
+
+
+def check_joint_names(joints: tuple[str, ...], src: str, path) -> None:
+    """The joints' trace columns and metrics (``<base>_<joint>``) name one thing each: no joint makes another's name or a fixed one
+    (checked where a run is prepared: `ffbench.sim.runner.prepare`)."""
+    from ..errors import InputError
+    from .trace import CHANNEL_COLUMNS, COLUMNS
+
+    if len(joints) < 2:
+        return
+    for bases, fixed, what in ((CHANNEL_COLUMNS, COLUMNS, "trace column"), (JOINT_METRICS, METRICS, "metric")):
+        seen: dict[str, str] = {}
+        for joint in joints:
+            for base in bases:
+                name = f"{base}_{joint}"
+                other = seen.get(name) or (name if name in fixed else None)
+                if other is not None:
+                    by = f"joint {seen[name]!r}'s" if name in seen else "the plant's"
+                    raise InputError(src, "plant.model", f"{path}: joint {joint!r} would name its {what} {name!r} like {by} {what}: rename the joint")
+                seen[name] = joint

@@ -259,6 +259,7 @@ def prepare(s: Scenario, learned: np.ndarray | None = None, controller: Any = No
     if on_chunk is not None and not callable(on_chunk):
         raise TypeError(f"on_chunk: expected a callable, called with each new stretch of the trace, got {type(on_chunk).__name__}")
     plant = plant_mod.build(s)
+    metrics.check_joint_names(plant.joints, s.source, plant_mod.model_path(s.plant.model, s.source))
     _check_expect(s, plant)
     if learned is not None:
         raw = np.asarray(learned) if not isinstance(learned, str) else np.asarray([learned])
