@@ -51,6 +51,7 @@ peak of |S|) and `bandwidth_hz` (the first frequency where |L| = 1).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -83,6 +84,7 @@ class Options:
         kind: "multisine" (default), "noise" or "sweep".
         band: lowest and highest excited frequency [Hz] (None: 1 / period to a quarter of the control rate).
         amplitude: RMS of the excitation force [N].
+        amplitudes: each channel's RMS instead, one per joint in actuator order (None: `amplitude` on every channel).
         period: length of one period of the excitation [s], a whole number of ticks; the lines are 1 / period apart.
         periods: measured periods per realisation (at least 2).
         realisations: multisine: sets of random phases, each measured after its own transient.
@@ -94,6 +96,7 @@ class Options:
     kind: str = "multisine"
     band: tuple[float, float] | None = None
     amplitude: float = 1.0
+    amplitudes: tuple[float, ...] | None = None
     period: float = 2.0
     periods: int = 4
     realisations: int = 2
@@ -146,8 +149,9 @@ def check_options(o: Options, rate: float, source: str = "ffbench frf") -> tuple
     """Ticks per period and the band, or an `InputError` naming the flag."""
     if o.kind not in KINDS:
         raise InputError("--excitation", o.kind, f"one of {', '.join(KINDS)}")
-    if not (math.isfinite(o.amplitude) and o.amplitude > 0):
-        raise InputError("--amplitude", f"{o.amplitude:g}", "the excitation's RMS force must be finite and > 0 [N]")
+    for a in (o.amplitude,) + tuple(o.amplitudes or ()):
+        if not (math.isfinite(a) and a > 0):
+            raise InputError("--amplitude", f"{a:g}", "the excitation's RMS force must be finite and > 0 [N]")
     if not (math.isfinite(o.period) and o.period > 0):
         raise InputError("--period", f"{o.period:g}", "must be finite and > 0 [s]")
     n = round(o.period * rate)
@@ -292,9 +296,12 @@ class Controller:
         return u * zi**plant.delay
 
 
-def sampled_plant(s: Scenario, plant: Any) -> SampledPlant:
-    """The scenario's plant over one control period: exact ZOH (sliding mass), else MuJoCo's linearisation."""
+def sampled_plant(s: Scenario, plant: Any, j: int = 0) -> SampledPlant:
+    """Channel j's plant over one control period, as its loop sees it with the other channels' loops closed (`linear.closed_loop`
+    with channel j open; with a user's law, every loop open: the law has no model): exact ZOH for the sliding mass, else
+    MuJoCo's linearisation. One channel: the plant itself."""
     from . import linear
+    from ..plant.robot import per_joint
 
     c = s.controller
     measure_b = c.measure == "b"
@@ -310,21 +317,51 @@ def sampled_plant(s: Scenario, plant: Any) -> SampledPlant:
         e = np.eye(2)
         return SampledPlant(E[:2, :2], E[:2, 2], e[0], e[1], e[0], s.delay_ticks, c.rate, "exact zero-order hold")
     try:
-        phi, gam = linear.tick_matrices(plant, s.steps_per_tick)
+        tick = linear.tick_matrices(plant, s.steps_per_tick)
+        opened = tuple(range(plant.n)) if c.law is not None else (j,)
+        phi, gam = linear.closed_loop(plant, s, tick, open=opened)
     except linear.NotLinearisable as exc:
         raise InputError(s.source, "plant", str(exc)) from None
     nx = phi.shape[0]
     nv = plant.model.nv
     e = np.eye(nx)
-    iq, iv = (plant.qpos_b, plant.qvel_b) if measure_b else (plant.qpos_a, plant.qvel_a)
-    return SampledPlant(phi, gam[:, 0], e[iq], e[nv + iv], e[plant.qpos_b], s.delay_ticks, c.rate, "MuJoCo linearisation", e[nv + plant.qvel_a])
+    ch = plant.channels[j]
+    iq, iv = (ch.qpos_b, ch.dof_b) if measure_b else (ch.qpos_a, ch.dof_a)
+    delay = int(round(per_joint(s, plant, "controller.delay")[j] * c.rate))
+    return SampledPlant(phi, gam[:, j], e[iq], e[nv + iv], e[ch.qpos_b], delay, c.rate, "MuJoCo linearisation", e[nv + ch.dof_a])
 
 
-def controller_of(s: Scenario) -> Controller | None:
+def open_plant(s: Scenario, plant: Any, f: np.ndarray) -> np.ndarray:
+    """The model's plant matrix P[line, i, j] (every loop open): channel j's command entering its delay line to channel i's measured position."""
+    from . import linear
+    from ..plant.robot import per_joint
+
+    c = s.controller
+    try:
+        phi, gam = linear.tick_matrices(plant, s.steps_per_tick)
+    except linear.NotLinearisable as exc:
+        raise InputError(s.source, "plant", str(exc)) from None
+    e = np.eye(phi.shape[0])
+    delays = [int(round(d * c.rate)) for d in per_joint(s, plant, "controller.delay")]
+    out = np.zeros((len(f), plant.n, plant.n), dtype=complex)
+    for i, ci in enumerate(plant.channels):
+        row = e[ci.qpos_b if c.measure == "b" else ci.qpos_a]
+        for j, cj in enumerate(plant.channels):
+            out[:, i, j] = SampledPlant(phi, gam[:, cj.actuator], row, row, row, delays[j], c.rate).response(f)
+    return out
+
+
+def controller_of(s: Scenario, plant: Any = None, j: int = 0) -> Controller | None:
+    """Channel j's built-in controller (None for a user's law)."""
     c = s.controller
     if c.law is not None:
         return None
-    return Controller(c.kp, c.kv, c.ki, c.rate, s.sensor.velocity == "difference")
+    if plant is None:
+        return Controller(c.kp, c.kv, c.ki, c.rate, s.sensor.velocity == "difference")
+    from ..plant.robot import per_joint
+
+    kp, kv, ki = (float(per_joint(s, plant, f"controller.{k}")[j]) for k in ("kp", "kv", "ki"))
+    return Controller(kp, kv, ki, c.rate, s.sensor.velocity == "difference")
 
 
 def transient_periods(s: Scenario, plant: Any, samples: int) -> int:
@@ -380,8 +417,8 @@ def _h1(w_blocks: np.ndarray, y_blocks: np.ndarray) -> tuple[np.ndarray, np.ndar
     return cross / ww, np.clip(coh, 0.0, 1.0)
 
 
-def estimate(ex: Excitation, w: np.ndarray, u: np.ndarray, x: np.ndarray, load: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
-    """Lines, the measured FRFs, the two coherences and the load's process sensitivity from the recorded signals."""
+def response(ex: Excitation, w: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Lines, the H1 estimate of Y / W and its coherence (periodic kinds: over the analysed periods; noise: Welch)."""
     n = ex.samples
     if ex.options.kind == "noise":
         from scipy import signal
@@ -389,24 +426,21 @@ def estimate(ex: Excitation, w: np.ndarray, u: np.ndarray, x: np.ndarray, load: 
         start = ex.blocks[0]
         seg = dict(fs=ex.rate, nperseg=n, noverlap=n // 2, window="hann", detrend=False)
         f, pww = signal.welch(w[start:], **seg)
-        spec = {}
-        for name, y in (("x", x), ("u", u), ("load", load)):
-            _, pwy = signal.csd(w[start:], y[start:], **seg)
-            _, pyy = signal.welch(y[start:], **seg)
-            spec[name] = (pwy / pww, np.abs(pwy) ** 2 / (pww * pyy))
+        _, pwy = signal.csd(w[start:], y[start:], **seg)
+        _, pyy = signal.welch(y[start:], **seg)
         keep = (f >= ex.band[0]) & (f <= ex.band[1]) & (f > 0)
-        f = f[keep]
-        ps, coh_x = spec["x"][0][keep], spec["x"][1][keep]
-        sens, coh_u = spec["u"][0][keep], spec["u"][1][keep]
-        ld = spec["load"][0][keep]
-    else:
-        idx = ex.blocks[:, None] + np.arange(n)[None, :]
-        fft = lambda sig: np.fft.rfft(sig[idx], axis=1)[:, ex.lines]  # noqa: E731
-        W = fft(w)
-        ps, coh_x = _h1(W, fft(x))
-        sens, coh_u = _h1(W, fft(u))
-        ld, _ = _h1(W, fft(load))
-        f = ex.frequency_hz
+        return f[keep], (pwy / pww)[keep], (np.abs(pwy) ** 2 / (pww * pyy))[keep]
+    idx = ex.blocks[:, None] + np.arange(n)[None, :]
+    fft = lambda sig: np.fft.rfft(sig[idx], axis=1)[:, ex.lines]  # noqa: E731
+    h, coh = _h1(fft(w), fft(y))
+    return ex.frequency_hz, h, coh
+
+
+def estimate(ex: Excitation, w: np.ndarray, u: np.ndarray, x: np.ndarray, load: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    """Lines, the measured FRFs, the two coherences and the load's process sensitivity from the recorded signals."""
+    f, ps, coh_x = response(ex, w, x)
+    _, sens, coh_u = response(ex, w, u)
+    _, ld, _ = response(ex, w, load)
     with np.errstate(divide="ignore", invalid="ignore"):
         responses = {
             "plant": ps / sens,
@@ -673,13 +707,14 @@ def friction_caveat(plant: SampledPlant, ctrl: Controller, f: np.ndarray, amplit
 
 
 def caveats(s: Scenario, ex: Excitation, frf: Frf, measured: Margins, model_m: Margins | None, model: SampledPlant,
-            ctrl: Controller | None, coulomb: float, trace: Any, unit: str = "N") -> tuple[Caveat, ...]:
+            ctrl: Controller | None, coulomb: float, trace: Any, unit: str = "N", limit: float | None = None) -> tuple[Caveat, ...]:
     """Every reason the measurement is not the linear loop's (see the linearity section).
 
     Args:
         coulomb: the Coulomb level at the driven joint [N or N m].
-        trace: the measurement's trace (for saturation).
+        trace: the measurement's trace, or the channel's columns under the base names "force" and "force_command" (for saturation).
         unit: the force's unit.
+        limit: the channel's force limit (None: controller.force_limit).
     """
     out = []
     f, L = frf.frequency_hz, frf.responses["open_loop"]
@@ -709,7 +744,7 @@ def caveats(s: Scenario, ex: Excitation, frf: Frf, measured: Margins, model_m: M
         c, q = min(low)
         out.append(Caveat("coherence", f"the coherence is {c:.3g} (below {COHERENCE_FLOOR:g}) where a measured margin is read ({q:.4g} Hz): "
                           "the response there is not the excitation's alone (nonlinearity across the realisations, or noise)", None, c, q))
-    limit = s.controller.force_limit
+    limit = s.controller.force_limit if limit is None else limit
     if math.isfinite(limit) and "force" in trace:
         sat = float(np.mean(np.abs(trace["force"]) >= limit * (1 - 1e-12)))
         if sat > 0:
@@ -726,16 +761,17 @@ def caveats(s: Scenario, ex: Excitation, frf: Frf, measured: Margins, model_m: M
 
 @dataclass(frozen=True)
 class _Rest:
-    """The setpoint of a measurement at rest: the start position, held."""
+    """The setpoint of a measurement at rest: the start position, held (`start`: each joint's home position; None: 0, one joint)."""
 
     end: float = 0.0
+    start: tuple[float, ...] | None = None
 
     def sample(self, t):
         from ..plan.setpoint import Samples
 
         t = np.asarray(t, dtype=float)
-        z = np.zeros_like(t)
-        return Samples(t=t, position=z, velocity=z, acceleration=z, jerk=z, snap=z)
+        z = np.zeros_like(t) if self.start is None else np.zeros((len(t), len(self.start)))
+        return Samples(t=t, position=z if self.start is None else z + np.asarray(self.start), velocity=z, acceleration=z, jerk=z, snap=z)
 
 
 @dataclass(frozen=True)
@@ -751,6 +787,7 @@ class Measurement:
         model: the sampled plant used as the model.
         result: the run (its trace has the column force_excitation).
         caveats: why the measurement is not the linear loop's (empty: it is).
+        joint: the excited channel's joint (its loop's with the other channels' loops closed, on a plant of several).
     """
 
     scenario: Scenario
@@ -761,6 +798,7 @@ class Measurement:
     model: SampledPlant
     result: Any = field(repr=False, default=None)
     caveats: tuple[Caveat, ...] = ()
+    joint: str = ""
 
     @property
     def linear(self) -> bool:
@@ -771,27 +809,128 @@ class Measurement:
     def name(self) -> str:
         return self.scenario.name
 
-    def to_json(self) -> dict[str, Any]:
-        """The layout of ``ffbench frf --json``."""
-        from ..files import json_safe
-
-        def bode(h: np.ndarray) -> dict[str, list[float]]:
-            with np.errstate(divide="ignore"):
-                return {"magnitude_db": (20 * np.log10(np.abs(h))).tolist(), "phase_deg": phase_deg(h).tolist()}
-
+    def frf_json(self) -> dict[str, Any]:
+        """The ``frf`` object of ``ffbench frf --json``: the lines, coherences, every FRF's Bode (and the model's)."""
         fr = self.frf
         frf = {"frequency_hz": fr.frequency_hz.tolist(), "coherence": fr.coherence.tolist(),
                "coherence_position": fr.coherence_position.tolist(), "coherence_command": fr.coherence_command.tolist()}
         frf.update({name: bode(h) for name, h in fr.responses.items()})
         frf["model"] = {name: bode(h) for name, h in fr.model.items()}
+        return frf
+
+    def excitation_json(self) -> dict[str, Any]:
         o = self.excitation.options
-        ex = {"kind": o.kind, "band_hz": list(self.excitation.band), "amplitude": o.amplitude, "period": o.period, "periods": o.periods,
-              "realisations": o.realisations if o.kind == "multisine" else 1, "seed": o.seed, "transient_periods": self.excitation.transient,
-              "duration": self.excitation.duration, "lines": len(fr.frequency_hz), "move": o.move}
-        return json_safe({"name": self.name, "excitation": ex, "model": self.model.source, "frf": frf, "margins": self.margins.to_json(),
-                          "model_margins": None if self.model_margins is None else self.model_margins.to_json(),
+        return {"kind": o.kind, "band_hz": list(self.excitation.band), "amplitude": o.amplitude, "period": o.period, "periods": o.periods,
+                "realisations": o.realisations if o.kind == "multisine" else 1, "seed": o.seed, "transient_periods": self.excitation.transient,
+                "duration": self.excitation.duration, "lines": len(self.frf.frequency_hz), "move": o.move}
+
+    def to_json(self) -> dict[str, Any]:
+        """The layout of ``ffbench frf --json``."""
+        from ..files import json_safe
+
+        return json_safe({"name": self.name, "excitation": self.excitation_json(), "model": self.model.source, "frf": self.frf_json(),
+                          "margins": self.margins.to_json(), "model_margins": None if self.model_margins is None else self.model_margins.to_json(),
                           "linear": self.linear, "caveats": [c.to_json() for c in self.caveats],
                           "diverged": self.result.diverged if self.result is not None else False})
+
+
+def bode(h: np.ndarray) -> dict[str, list[float]]:
+    """Magnitude [dB] and unwrapped phase [deg] as lists (JSON)."""
+    with np.errstate(divide="ignore"):
+        return {"magnitude_db": (20 * np.log10(np.abs(h))).tolist(), "phase_deg": phase_deg(h).tolist()}
+
+
+@dataclass(frozen=True)
+class Coupling:
+    """The N x N responses of a plant of N channels, from N experiments (channel j excited in the j-th).
+
+    With W_j channel j's excitation, X_i channel i's measured position and U_i its command entering the delay line,
+    H1 over the blocks gives the columns PS[:, j] = X / W_j and S[:, j] = U / W_j; X = P U makes the plant matrix
+    P = PS S^-1 at each line (the open plant, whatever the loops closed around it).
+
+    Attributes:
+        joints: the channels' joints.
+        frequency_hz: the lines [Hz].
+        process_sensitivity, sensitivity: measured, [line, i, j] (output i, excitation j).
+        coherence: [line, i, j], the smaller of the position's and the command's.
+        plant: the measured plant matrix P = PS S^-1 [line, i, j].
+        model_plant: the model's (every loop open), [line, i, j].
+    """
+
+    joints: tuple[str, ...]
+    frequency_hz: np.ndarray
+    process_sensitivity: np.ndarray
+    sensitivity: np.ndarray
+    coherence: np.ndarray
+    plant: np.ndarray
+    model_plant: np.ndarray
+
+    @staticmethod
+    def ratio(p: np.ndarray) -> np.ndarray:
+        """Peak over the lines of |P_ij| / |P_jj| [i, j]: how much input j moves axis i against its own axis (1 on the diagonal)."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.nanmax(np.abs(p) / np.abs(np.diagonal(p, axis1=1, axis2=2))[:, None, :], axis=0)
+
+    @property
+    def peak(self) -> np.ndarray:
+        return self.ratio(self.plant)
+
+    @property
+    def model_peak(self) -> np.ndarray:
+        return self.ratio(self.model_plant)
+
+    def to_json(self) -> dict[str, Any]:
+        pairs = lambda r: {f"{a}_from_{b}": float(r[i, j]) for i, a in enumerate(self.joints) for j, b in enumerate(self.joints) if i != j}  # noqa: E731
+        entries = {f"{a}_from_{b}": {**bode(self.plant[:, i, j]), "coherence": self.coherence[:, i, j].tolist(), "model": bode(self.model_plant[:, i, j])}
+                   for i, a in enumerate(self.joints) for j, b in enumerate(self.joints)}
+        return {"joints": list(self.joints), "peak_ratio": pairs(self.peak), "model_peak_ratio": pairs(self.model_peak), "plant": entries}
+
+
+@dataclass(frozen=True)
+class Measurements:
+    """``ffbench frf`` on a plant of N channels: one experiment per channel, each a `Measurement` of its own loop (the others
+    closed), and the N x N `Coupling`. One channel: its `Measurement` is the whole (``to_json`` is its layout)."""
+
+    channels: tuple[Measurement, ...]
+    coupling: Coupling
+
+    @property
+    def joints(self) -> tuple[str, ...]:
+        return self.coupling.joints
+
+    @property
+    def name(self) -> str:
+        return self.channels[0].name
+
+    @property
+    def scenario(self) -> Scenario:
+        return self.channels[0].scenario
+
+    @property
+    def excitation(self) -> Excitation:
+        return self.channels[0].excitation
+
+    @property
+    def linear(self) -> bool:
+        return all(m.linear for m in self.channels)
+
+    def to_json(self) -> dict[str, Any]:
+        """One channel: `Measurement.to_json`. Several: its keys per joint, ``<key>_<joint>``, and ``coupling``."""
+        from ..files import json_safe
+
+        if len(self.channels) == 1:
+            return self.channels[0].to_json()
+        out: dict[str, Any] = {"name": self.name, "joints": list(self.joints), "excitation": self.channels[0].excitation_json(),
+                               "model": self.channels[0].model.source}
+        out["excitation"].update({f"amplitude_{m.joint}": m.excitation.options.amplitude for m in self.channels})
+        out["duration"] = sum(m.excitation.duration for m in self.channels)
+        for m in self.channels:
+            out.update({f"frf_{m.joint}": m.frf_json(), f"margins_{m.joint}": m.margins.to_json(),
+                        f"model_margins_{m.joint}": None if m.model_margins is None else m.model_margins.to_json(),
+                        f"linear_{m.joint}": m.linear, f"caveats_{m.joint}": [c.to_json() for c in m.caveats]})
+        out.update(linear=self.linear, caveats=[{**c.to_json(), "joint": m.joint} for m in self.channels for c in m.caveats],
+                   diverged=any(m.result is not None and m.result.diverged for m in self.channels), coupling=self.coupling.to_json())
+        return json_safe(out)
 
 
 def phase_deg(h: np.ndarray) -> np.ndarray:
@@ -806,39 +945,77 @@ def phase_deg(h: np.ndarray) -> np.ndarray:
     return out
 
 
-def measure(s: Scenario, options: Options = Options(), progress=None) -> Measurement:
-    """Measure the scenario's loop in the frequency domain (see the module docstring).
+def measure(s: Scenario, options: Options = Options(), progress=None) -> Measurement | Measurements:
+    """`measure_all`, squeezed at the edge: a plant of one channel gives its `Measurement`."""
+    out = measure_all(s, options, progress)
+    return out.channels[0] if len(out.channels) == 1 else out
+
+
+def measure_all(s: Scenario, options: Options = Options(), progress=None) -> Measurements:
+    """Measure the scenario's loop in the frequency domain (see the module docstring): one experiment per channel, the
+    excitation on that channel's command, every channel recorded.
 
     Args:
-        progress: called as progress(simulated, total) [s] a few times a second of wall time while the loop runs.
+        progress: called as progress(simulated, total) [s] a few times a second of wall time while the loops run.
 
     Raises:
         InputError: bad options, a closed loop that is not stable, a run that diverges.
     """
     from .. import plant as plant_mod
+    from ..plant.robot import per_joint
     from ..sim import runner
 
     rate = s.controller.rate
     n, _ = check_options(options, rate)
-    plant = plant_mod.build_lumped(s, "ffbench frf")
+    plant = plant_mod.build(s)
+    N = plant.n
     transient = options.transient if options.transient is not None else transient_periods(s, plant, n)
     ex = excitation(options, rate, transient)
     ms = s.replace(duration=(ex.ticks - 1) / rate)
-    model = sampled_plant(ms, plant)
-    ctrl = controller_of(ms)
-    report = None if progress is None else (lambda piece: progress(float(piece.t[-1]) if len(piece.t) else 0.0, ms.duration))
-    result = runner.whole(runner.run(ms, report, setpoint=None if options.move else _Rest(), excitation=ex.force))
-    tr = result.trace
-    if tr.interrupted_at is not None:  # Ctrl-C or SIGTERM during the run: no whole measurement to estimate from
-        raise KeyboardInterrupt
-    if result.diverged:
-        raise InputError(s.source, "--amplitude", f"the measurement diverged at t = {result.diverged_at:g} s ({tr.divergence}): lower the amplitude")
-    load = tr["position_b"] if "position_b" in tr else tr["position"]
-    f, responses, coh_x, coh_u, load_ps = estimate(ex, tr["force_excitation"], tr["force_command"], tr["sensor_position"], load)
-    model_fr, model_load = model_responses(model, ctrl, f)
-    frf = Frf(f, responses, np.minimum(coh_x, coh_u), coh_x, coh_u, load_ps, model_fr, model_load)
-    measured = margins(f, responses["open_loop"])
-    exact = model_margins(model, ctrl, low=min(1e-2, f[0] / 10)) if ctrl is not None else None
-    coulomb = float(plant.coulomb[0]) if plant.coulomb is not None else float(getattr(plant.params, "coulomb", None) or 0.0)
-    notes = caveats(ms, ex, frf, measured, exact, model, ctrl, coulomb, tr, plant.force_unit(0))
-    return Measurement(ms, ex, frf, measured, exact, model, result, notes)
+    limits = per_joint(ms, plant, "controller.force_limit")
+    if options.amplitudes is not None and len(options.amplitudes) != N:
+        raise InputError("--amplitude", ",".join(f"{a:g}" for a in options.amplitudes),
+                         f"{len(options.amplitudes)} amplitudes for {N} joints ({', '.join(plant.joints)}): give one, or one per joint in this order")
+    each = [ex if options.amplitudes is None else excitation(dataclasses.replace(options, amplitude=a, amplitudes=None), rate, transient)
+            for a in (options.amplitudes or (options.amplitude,) * N)]
+    rest = _Rest() if N == 1 else _Rest(start=tuple(float(q) for q in plant.home[list(plant.qpos)]))
+    name = (lambda base, j: base) if N == 1 else (lambda base, j: f"{base}_{plant.joints[j]}")  # noqa: E731
+    channels, ps, sens, coh = [], np.zeros((0,)), None, None
+    for j in range(N):
+        ex = each[j]
+        model = sampled_plant(ms, plant, j)
+        ctrl = controller_of(ms, plant, j)
+        done = j * ms.duration
+        report = None if progress is None else (lambda piece, done=done: progress(done + (float(piece.t[-1]) if len(piece.t) else 0.0), N * ms.duration))
+        force = ex.force if N == 1 else np.zeros((ex.ticks, N))
+        if N > 1:
+            force[:, j] = ex.force
+        result = runner.whole(runner.run(ms, report, setpoint=None if options.move else rest, excitation=force))
+        tr = result.trace
+        if tr.interrupted_at is not None:  # Ctrl-C or SIGTERM during the run: no whole measurement to estimate from
+            raise KeyboardInterrupt
+        if result.diverged:
+            raise InputError(s.source, "--amplitude", f"the measurement diverged at t = {result.diverged_at:g} s ({tr.divergence}): lower the amplitude")
+        col = lambda base, i=j: tr[name(base, i)]  # noqa: E731
+        load = tr["position_b"] if "position_b" in tr else col("position")
+        w = col("force_excitation")
+        f, responses, coh_x, coh_u, load_ps = estimate(ex, w, col("force_command"), col("sensor_position"), load)
+        model_fr, model_load = model_responses(model, ctrl, f)
+        frf = Frf(f, responses, np.minimum(coh_x, coh_u), coh_x, coh_u, load_ps, model_fr, model_load)
+        measured = margins(f, responses["open_loop"])
+        exact = model_margins(model, ctrl, low=min(1e-2, f[0] / 10)) if ctrl is not None else None
+        coulomb = float(plant.model.dof_frictionloss[plant.channels[j].dof_a])  # the true plant's, at the driven joint
+        own = tr if N == 1 else {"force": col("force"), "force_command": col("force_command")}
+        notes = caveats(ms, ex, frf, measured, exact, model, ctrl, coulomb, own, plant.force_unit(j), float(limits[j]))
+        channels.append(Measurement(ms, ex, frf, measured, exact, model, result, notes, plant.joints[j]))
+        if sens is None:
+            ps = np.zeros((len(f), N, N), dtype=complex)
+            sens, coh = np.zeros_like(ps), np.zeros((len(f), N, N))
+        for i in range(N):
+            _, ps[:, i, j], cx = response(ex, w, col("sensor_position", i))
+            _, sens[:, i, j], cu = response(ex, w, col("force_command", i))
+            coh[:, i, j] = np.minimum(cx, cu)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        P = ps @ np.linalg.inv(sens)
+    f = channels[0].frf.frequency_hz
+    return Measurements(tuple(channels), Coupling(plant.joints, f, ps, sens, coh, P, open_plant(ms, plant, f)))

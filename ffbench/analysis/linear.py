@@ -179,7 +179,8 @@ def closed_loop_matrix(plant: Plant, s: Scenario) -> np.ndarray:
     return closed_loop(plant, s)[0]
 
 
-def closed_loop(plant: Plant, s: Scenario, tick: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+def closed_loop(plant: Plant, s: Scenario, tick: tuple[np.ndarray, np.ndarray] | None = None,
+                open: tuple[int, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
     """The sampled closed loop of every channel and where a feedforward force enters it: M, Bf with x+ = M x + Bf f.
 
     State: x (MuJoCo's (qpos, qvel) order), then for each channel j its delay line u_(k-1) .. u_(k-n_j)
@@ -187,6 +188,8 @@ def closed_loop(plant: Plant, s: Scenario, tick: tuple[np.ndarray, np.ndarray] |
     u_k = -kp y_k - kv y'_k + (ki / rate) I_k + f_k, I_k = I_(k-1) - y_k, and the
     force applied over period k is u_(k-n_j), n_j its delay in ticks. `tick` replaces the
     plant's own one-period map (Phi, Gam) (a model's, as `ffbench learn` designs on); Bf has a column per channel.
+    The channels in `open` are left open: no feedback, no delay line, no integral, their force f_j applied directly
+    (the plant as channel j's loop sees it with the other loops closed, `ffbench frf`; M = Phi for one open channel).
     """
     from ..plant.robot import per_joint
 
@@ -196,6 +199,9 @@ def closed_loop(plant: Plant, s: Scenario, tick: tuple[np.ndarray, np.ndarray] |
     nx = Phi.shape[0]
     kp, kv, ki = (per_joint(s, plant, f"controller.{k}") for k in ("kp", "kv", "ki"))
     delays = [int(round(d * c.rate)) for d in per_joint(s, plant, "controller.delay")]
+    for j in open:
+        kp[j] = kv[j] = ki[j] = 0.0
+        delays[j] = 0
     # Where each channel's states are: its delay line, then its integral.
     starts, at = [], nx
     for nd in delays:

@@ -895,11 +895,21 @@ def _band(text: str | None) -> tuple[float, float] | None:
     return lo, hi
 
 
+def _amplitudes(text: str) -> tuple[float, tuple[float, ...] | None]:
+    """--amplitude A (every channel) or A1,A2,... (one per joint, in actuator order): the amplitude and the per-joint ones."""
+    try:
+        values = tuple(float(p) for p in text.split(","))
+    except ValueError:
+        raise InputError("--amplitude", text, "expected an RMS force, or one per joint separated by commas (e.g. 100,30,200)") from None
+    return values[0], (values if len(values) > 1 else None)
+
+
 def _frf_options(args: argparse.Namespace, defaults):
     """The measurement's options from the flags (unset ones: `defaults`, an `ffbench.analysis.frequency.Options`)."""
     pick = lambda name, field=None: getattr(args, name) if getattr(args, name) is not None else getattr(defaults, field or name)  # noqa: E731
+    amplitude, amplitudes = _amplitudes(args.amplitude) if args.amplitude is not None else (defaults.amplitude, defaults.amplitudes)
     return dataclasses.replace(defaults, kind=pick("excitation", "kind"), band=_band(args.band) if args.band is not None else defaults.band,
-                               amplitude=pick("amplitude"), period=pick("period"), periods=pick("periods"), realisations=pick("realisations"),
+                               amplitude=amplitude, amplitudes=amplitudes, period=pick("period"), periods=pick("periods"), realisations=pick("realisations"),
                                seed=pick("seed"), transient=pick("transient"), move=bool(args.move) or defaults.move)
 
 
@@ -957,17 +967,20 @@ def _simulated(what: str):
     return show, lambda: (sys.stderr.write("\r\x1b[K"), sys.stderr.flush())
 
 
-def frf_summary(m) -> str:
-    """The table of ``ffbench frf``: the margins (measured and model) and the plant's FRF at a few lines."""
+def frf_summary(m, j: int | None = None, unit: str = "N") -> str:
+    """The table of ``ffbench frf``: the margins (measured and model) and the plant's FRF at a few lines (of channel `j`'s loop, the others closed)."""
     import numpy as np
 
     from ..analysis.frequency import phase_deg
 
     s, ex, fr = m.scenario, m.excitation, m.frf
     o = ex.options
-    lines = [f"== {s.name}: frequency responses of the closed loop ({s.plant.model}, {s.controller.rate:g} Hz, delay {s.delay_ticks} ticks, "
-             f"kp {s.controller.kp:g}, kv {s.controller.kv:g}, ki {s.controller.ki:g})",
-             f"   excitation {o.kind}, {o.amplitude:g} N rms, {ex.band[0]:g}-{ex.band[1]:g} Hz, period {o.period:g} s ({len(fr.frequency_hz)} lines), "
+    c = s.controller
+    one = lambda v: v if j is None or not isinstance(v, (list, tuple)) else v[j]  # noqa: E731
+    what = "the closed loop" if j is None else f"joint {m.joint}'s loop, excited there, the others closed"
+    lines = [f"== {s.name}: frequency responses of {what} ({s.plant.model}, {c.rate:g} Hz, delay {m.model.delay} ticks, "
+             f"kp {one(c.kp):g}, kv {one(c.kv):g}, ki {one(c.ki):g})",
+             f"   excitation {o.kind}, {o.amplitude:g} {unit} rms, {ex.band[0]:g}-{ex.band[1]:g} Hz, period {o.period:g} s ({len(fr.frequency_hz)} lines), "
              f"{o.periods} periods" + (f" x {o.realisations} realisations" if o.kind == "multisine" else "")
              + f", {ex.transient} discarded per realisation for the transient: {ex.duration:g} s simulated" + (" on the move" if o.move else " at rest"),
              f"   model: {m.model.source} with the delay" + ("" if m.model_margins is not None else " (plant only: your own law has no model)")]
@@ -1029,8 +1042,23 @@ def frf_summary(m) -> str:
     return "\n".join(lines)
 
 
+def coupling_summary(ms) -> str:
+    """The coupling of a plant of several channels: peak |P_ij| / |P_jj| per pair, measured and the model's."""
+    cp = ms.coupling
+    peak, model = cp.peak, cp.model_peak
+    rows = [[a, b, f"{peak[i, j]:.3g}", f"{model[i, j]:.3g}", f"{float(cp.coherence[:, i, j].min()):.3g}"]
+            for j, b in enumerate(cp.joints) for i, a in enumerate(cp.joints) if i != j]
+    return ("== coupling: the plant matrix P = PS S^-1 from the N experiments (the open plant); peak over the lines of |P_ij| / |P_jj|, "
+            "how far joint j's command moves joint i against its own\n" + _table(rows, ["joint i", "excited j", "measured", "model", "min coherence"]))
+
+
+def _per_joint_path(path: Path, joint: str) -> Path:
+    return path.with_name(f"{path.stem}_{joint}{path.suffix}")
+
+
 def cmd_frf(args: argparse.Namespace) -> int:
     from ..analysis import frequency
+    from .. import plant as plant_mod
 
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
@@ -1038,31 +1066,40 @@ def cmd_frf(args: argparse.Namespace) -> int:
     _json_path(args.json)
     if args.trace and Path(args.trace).suffix.lower() != ".csv":
         raise InputError("--trace", _shown(args.trace), "the time series is CSV: give a path ending in .csv")
+    plant = plant_mod.build(s)
+    several = plant.n > 1
+    traces = [Path(args.trace)] if args.trace and not several else [_per_joint_path(Path(args.trace), j) for j in plant.joints] if args.trace else []
     _check_outputs(args, {"--json": [Path(args.json)] if args.json else [], "--plot": [Path(args.plot)] if args.plot else [],
-                          "--trace": [Path(args.trace)] if args.trace else [], "--rrd": [Path(args.rrd)] if args.rrd else []})
+                          "--trace": traces, "--rrd": [Path(args.rrd)] if args.rrd else []})
     show, clear = _simulated("frf")
     try:
-        m = _interruptible(lambda: frequency.measure(s, _frf_options(args, frequency.Options()), show))
+        ms = _interruptible(lambda: frequency.measure_all(s, _frf_options(args, frequency.Options()), show))
     finally:
         clear()
-    print(frf_summary(m), flush=True)
+    for j, m in enumerate(ms.channels):
+        print(("" if j == 0 else "\n") + frf_summary(m, j if several else None, "N" if not several else plant.force_unit(j)), flush=True)
+    if several:
+        print("\n" + coupling_summary(ms), flush=True)
     with files.Outputs() as outputs:
         if args.json:
-            outputs.write(Path(args.json), json.dumps(m.to_json(), indent=2) + "\n")
-        if args.trace:
-            outputs.write(Path(args.trace), m.result.trace.to_csv())
+            outputs.write(Path(args.json), json.dumps(ms.to_json(), indent=2) + "\n")
+        for where, m in zip(traces, ms.channels):
+            outputs.write(where, m.result.trace.to_csv())
         if args.plot:
             from ..outputs import plots
 
             with outputs.writing(Path(args.plot)) as tmp:
-                plots.save_frf(m, tmp, staged_for=Path(args.plot))
+                plots.save_frf(ms.channels[0] if not several else ms, tmp, staged_for=Path(args.plot))
         if args.rrd:
             from ..outputs.recording import Recorder
 
-            rec = Recorder([m.scenario], path=outputs.stage(Path(args.rrd)), staged_for=Path(args.rrd))
+            # one run per excited channel: named <scenario>-<joint> beside each other in one recording
+            runs = [(m.scenario if not several else m.scenario.replace(name=f"{m.name}-{m.joint}"), m.result) for m in ms.channels]
+            rec = Recorder([sc for sc, _ in runs], path=outputs.stage(Path(args.rrd)), staged_for=Path(args.rrd))
             try:
-                rec.stream(m.name)(m.result.trace)
-                rec.finish(m.result)
+                for sc, result in runs:
+                    rec.stream(sc.name)(result.trace)
+                    rec.finish(result if not several else dataclasses.replace(result, scenario=sc))
             except BaseException:
                 rec.close(complete=False)
                 raise
@@ -1070,7 +1107,7 @@ def cmd_frf(args: argparse.Namespace) -> int:
         outputs.commit()
     for flag, what in (("json", "frf"), ("plot", "plot"), ("trace", "trace"), ("rrd", "recording")):
         if getattr(args, flag):
-            print(f"{what}: {_shown(getattr(args, flag))}")
+            print(f"{what}: " + (", ".join(_shown(str(q)) for q in traces) if flag == "trace" and several else _shown(getattr(args, flag))))
     return 0
 
 
@@ -1349,7 +1386,7 @@ def build_parser() -> argparse.ArgumentParser:
         g = p.add_argument_group(f"the measurement (defaults: {defaults})")
         g.add_argument("--excitation", choices=("multisine", "noise", "sweep"), help="periodic multisine with random phases (default), band-limited noise, or a periodic logarithmic sweep")
         g.add_argument("--band", metavar="LOW,HIGH", help="excited band [Hz], up to the Nyquist frequency (default 1 / period to a quarter of the control rate)")
-        g.add_argument("--amplitude", type=float, help="RMS of the excitation force [N, or N m for a rotary plant] (default 1)")
+        g.add_argument("--amplitude", metavar="RMS[,RMS...]", help="RMS of the excitation force [N, or N m for a rotary joint] (default 1); one per joint separated by commas on a plant of several")
         g.add_argument("--period", type=float, help="period of the excitation [s], a whole number of ticks: the lines are 1 / period apart")
         g.add_argument("--periods", type=int, help="measured periods per realisation, at least 2")
         g.add_argument("--realisations", type=int, help="multisine: sets of random phases, each after its own transient (the coherence sees nonlinearity across them)")

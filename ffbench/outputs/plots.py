@@ -618,9 +618,73 @@ def frf_figure(m: Any):
     return fig
 
 
+def frf_channels_figure(ms: Any):
+    """``ffbench frf`` on a plant of several channels (`ffbench.analysis.frequency.Measurements`): each channel's Bode
+    diagrams in its own colour (measured solid, model dashed), its loop's margins, the coherences, and the coupling.
+
+    Left: each channel's plant P_jj as its loop sees it (the others closed), magnitude and phase, and the coherence.
+    Right: each channel's open loop L_j with its bandwidth, its phase, and |P_ij| / |P_jj| of the plant matrix.
+    """
+    from ..analysis.frequency import phase_deg
+
+    db = lambda h: 20 * np.log10(np.maximum(np.abs(h), 1e-300))  # noqa: E731
+    fig = plt.figure(figsize=(13, 11), constrained_layout=True)
+    grid = fig.add_gridspec(3, 2)
+    ex = ms.excitation
+    bad = [m.joint for m in ms.channels if m.caveats]
+    fig.suptitle(f"{ms.name}: frequency responses per joint, {ex.options.kind} over {ex.band[0]:g}-{ex.band[1]:g} Hz, one experiment per joint "
+                 f"({sum(m.excitation.duration for m in ms.channels):g} s measured); model: {ms.channels[0].model.source}"
+                 + ("" if not bad else f"\nNOT LINEAR on {', '.join(bad)}: the measured margins there are not the loop's (see the caveats)"),
+                 fontsize=9, color="firebrick" if bad else "black")
+    p_mag, l_mag = fig.add_subplot(grid[0, 0]), fig.add_subplot(grid[0, 1])
+    p_ph = fig.add_subplot(grid[1, 0], sharex=p_mag)
+    l_ph = fig.add_subplot(grid[1, 1], sharex=p_mag)
+    coh = fig.add_subplot(grid[2, 0], sharex=p_mag)
+    cpl = fig.add_subplot(grid[2, 1], sharex=p_mag)
+    for j, m in enumerate(ms.channels):
+        fr, color = m.frf, f"C{j}"
+        f = fr.frequency_hz
+        for ax_m, ax_p, name in ((p_mag, p_ph, "plant"), (l_mag, l_ph, "open_loop")):
+            ax_m.semilogx(f, db(fr.responses[name]), color=color, lw=1.1, label=f"{m.joint}, measured")
+            ax_p.semilogx(f, phase_deg(fr.responses[name]), color=color, lw=1.1)
+            if name in fr.model:
+                ax_m.semilogx(f, db(fr.model[name]), color=color, ls="--", lw=0.8, label=f"{m.joint}, model")
+                ax_p.semilogx(f, phase_deg(fr.model[name]), color=color, ls="--", lw=0.8)
+        if m.margins.bandwidth_hz is not None:
+            pm = m.margins.phase_margin_deg
+            l_mag.axvline(m.margins.bandwidth_hz, color=color, lw=0.8, ls=":",
+                          label=f"{m.joint}: bandwidth {m.margins.bandwidth_hz:.4g} Hz" + ("" if pm is None else f", PM {pm:.3g} deg"))
+        coh.semilogx(f, fr.coherence, color=color, lw=1.0, label=m.joint)
+    cp = ms.coupling
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for j, b in enumerate(cp.joints):
+            for i, a in enumerate(cp.joints):
+                if i != j and np.any(np.abs(cp.plant[:, i, j]) > 0):
+                    ratio = np.abs(cp.plant[:, i, j]) / np.abs(cp.plant[:, j, j])
+                    cpl.semilogx(cp.frequency_hz, db(ratio), color=f"C{j}", lw=1.0, ls=("-", "-.", ":")[i % 3], label=f"{a} from {b}")
+    l_mag.axhline(0.0, color="0.5", lw=0.6)
+    l_ph.axhline(-180.0, color="0.5", lw=0.6)
+    for ax in (p_mag, l_mag, cpl):
+        ax.set_ylabel("magnitude [dB]")
+    for ax in (p_ph, l_ph):
+        ax.set_ylabel("phase [deg]")
+    coh.set_ylim(-0.02, 1.05)
+    coh.set_ylabel("coherence")
+    for ax in (coh, cpl):
+        ax.set_xlabel("frequency [Hz]")
+    p_mag.set_title("plant P_jj: joint j's command to its measured position (the other loops closed)", fontsize=8, loc="left")
+    l_mag.set_title("open loop L_j: the loop broken at joint j's command, the others closed", fontsize=8, loc="left")
+    coh.set_title("coherence of each joint's own experiment", fontsize=8, loc="left")
+    cpl.set_title("coupling |P_ij| / |P_jj| of the plant matrix P = PS S^-1 (colour: the excited joint j)", fontsize=8, loc="left")
+    for ax in (p_mag, p_ph, l_mag, l_ph, coh, cpl):
+        ax.grid(True, which="both", lw=0.3, alpha=0.6)
+        _legend_outside(ax)
+    return fig
+
+
 def save_frf(m: Any, path: Path, staged_for: Path | None = None) -> None:
-    """Write `frf_figure` as a PNG (as `save`)."""
-    _write_png(frf_figure(m), path, staged_for)
+    """Write `frf_figure` (`frf_channels_figure` for a measurement of several channels) as a PNG (as `save`)."""
+    _write_png(frf_channels_figure(m) if hasattr(m, "channels") else frf_figure(m), path, staged_for)
 
 
 def selection_figure(sel: Any):
