@@ -176,3 +176,52 @@ def test_bad_flags_on_the_scara_one_line_exit_2(flags, needle, tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("ffbench: error:") and needle in lines[0], proc.stderr
     assert not list(tmp_path.iterdir())
+
+
+# -- ffbench shaper on a robot: a mode per joint, one shaper.kind ------------------------------------------------------------
+
+
+def test_shaper_on_the_scara_fits_each_joints_mode_and_writes_a_shaper_per_joint(tmp_path):
+    s = _frictionless_scara(tmp_path)
+    xml = s.plant.model
+    out, write = tmp_path / "sel.json", tmp_path / "shaped.toml"
+    proc = cli("shaper", SCARA, "--set", f"plant.model={xml}", "--set", "controller.kv=[20,6,60]", "--json", out, "--write", write, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    data = json.loads(out.read_text())
+    low = s.replace(controller=s.controller.__class__(**{**s.controller.__dict__, "kv": [20.0, 6.0, 60.0]}))
+    from ffbench import plant as plant_mod
+
+    plant = plant_mod.build(low)
+    fitted = []
+    for j, joint in enumerate(("shoulder", "elbow", "quill")):
+        assert f"joint {joint}: mode" in proc.stdout.replace("scara-pd, joint", "joint")
+        mode = data[f"mode_{joint}"]
+        # The mode fitted to joint j's measured load response is the closed loop's least damped one its joint sees.
+        seen = linear.least_damped_seen_at(plant, low, j)
+        assert mode["frequency"] == pytest.approx(seen.frequency, rel=1e-3) and mode["damping"] == pytest.approx(seen.damping, abs=2e-3)
+        assert data[f"recommended_{joint}"] == "zvd" and data[f"linear_{joint}"]
+        fitted.append(mode)
+    assert data["recommended"] == "zvd" and data["joint"] in ("shoulder", "elbow") and data["without"] == []
+    assert "one shaper.kind for every joint" in proc.stdout
+    shaped = ffbench.load(write)
+    assert shaped.shaper.kind == "zvd"
+    np.testing.assert_allclose(shaped.shaper.frequency, [m["frequency"] for m in fitted], rtol=1e-8)
+    assert not ffbench.run(shaped).diverged
+
+
+def test_shaper_on_the_scara_without_a_lightly_damped_mode_says_so_in_one_line(tmp_path):
+    # Its PD loops damp every mode (damping above 0.6 on every joint, `ffbench modes`): nothing to shape.
+    xml = _frictionless_scara(tmp_path).plant.model
+    proc = cli("shaper", SCARA, "--set", f"plant.model={xml}", "--period", "2", cwd=tmp_path)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no lightly damped oscillatory mode" in lines[0] and "shoulder, elbow, quill" in lines[0], proc.stderr
+
+
+def test_shaper_on_the_scara_with_its_friction_recommends_nothing_and_says_why_per_joint(tmp_path):
+    proc = cli("shaper", SCARA, "--set", "controller.kv=[20,6,60]", "--period", "4", cwd=tmp_path)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    for joint in ("shoulder", "elbow", "quill"):
+        block = proc.stdout.split(f"joint {joint}: mode")[1].split("== ")[0]
+        assert "* not linear (friction)" in block and "no recommendation" in block
+    assert "one shaper.kind for every joint" in proc.stdout and ": none;" in proc.stdout

@@ -266,3 +266,20 @@ def least_damped_of_channel(plant: Plant, s: Scenario, j: int) -> Mode | None:
         if share[j] >= share.max() and share[j] > 0:
             own.append(_discrete_mode(complex(z), period))
     return least_damped_oscillatory(own)
+
+
+#: A mode is seen at a joint when the eigenvector moves that joint at least this fraction as much as the joint it moves most.
+SEEN = 0.05
+
+
+def least_damped_seen_at(plant: Plant, s: Scenario, j: int) -> Mode | None:
+    """The least damped oscillatory mode of the closed loop that channel j's joint sees (moved at least `SEEN` as much as the joint
+    the mode moves most): the modes a response measured at joint j shows (`ffbench shaper`); the loop's least damped one for one channel."""
+    if plant.n == 1:
+        return least_damped_oscillatory(closed_loop_modes(plant, s))
+    period = 1.0 / s.controller.rate
+    values, vectors = np.linalg.eig(closed_loop_matrix(plant, s))
+    rows = [c.qpos_b if s.controller.measure == "b" else c.qpos_a for c in plant.channels]
+    seen = [_discrete_mode(complex(z), period) for z, v in zip(values, vectors.T)
+            if np.abs(v[rows]).max() > 0 and abs(v[rows[j]]) >= SEEN * np.abs(v[rows]).max()]
+    return least_damped_oscillatory(seen)

@@ -110,25 +110,27 @@ def mode_from_frf(f: np.ndarray, h: np.ndarray, rate: float, delay_ticks: int = 
 LIGHT_DAMPING = 0.4
 
 
-def mode_from_modes(s: Any, light: bool = True) -> Mode | None:
-    """The least damped oscillatory pole of the linearised sampled closed loop (`ffbench modes`); with `light`, None unless lightly damped."""
+def mode_from_modes(s: Any, light: bool = True, j: int | None = None) -> Mode | None:
+    """The least damped oscillatory pole of the linearised sampled closed loop (`ffbench modes`); with `light`, None unless lightly damped.
+    With `j`, the least damped that channel j's joint sees (`linear.least_damped_seen_at`; the loop's for one channel)."""
     from . import linear
     from .. import plant as plant_mod
 
     try:
-        md = linear.least_damped_oscillatory(linear.closed_loop_modes(plant_mod.build(s), s))
+        plant = plant_mod.build(s)
+        md = linear.least_damped_oscillatory(linear.closed_loop_modes(plant, s)) if j is None else linear.least_damped_seen_at(plant, s, j)
     except linear.NotLinearisable as exc:
         raise InputError(s.source, "plant", str(exc)) from None
     return None if md is None or (light and md.damping >= LIGHT_DAMPING) else Mode(float(md.frequency), float(md.damping), "modes")
 
 
-def mode_caveat(s: Any, sel: "Selection") -> tuple[Mode | None, float | None, Any]:
+def mode_caveat(s: Any, sel: "Selection", j: int | None = None) -> tuple[Mode | None, float | None, Any]:
     """The model's least damped closed-loop mode, the residual vibration the would-be recommendation of `sel` leaves on it,
     and a `ffbench.analysis.frequency.Caveat` when the model contradicts the fit: no lightly damped mode, or that vibration above
     the threshold (a shaper for the fitted mode that does not calm the model's); else None."""
     from .frequency import Caveat
 
-    md = mode_from_modes(s, light=False)
+    md = mode_from_modes(s, light=False, j=j)
     fit = f"the fitted mode ({sel.mode.frequency:.4g} Hz, damping {sel.mode.damping:.3g}) is not the model's: its linearised closed loop"
     if md is None or md.damping >= LIGHT_DAMPING:
         there = "has no oscillatory mode" if md is None else f"has its least damped mode at {md.frequency:.4g} Hz, damping {md.damping:.3g}: nothing to shape"
@@ -192,6 +194,10 @@ class Selection:
             with any, nothing is recommended.
         model_mode: the model's least damped closed-loop mode, beside a fitted one (None without a model).
         on_model_mode: the residual vibration the recommendation (or, with caveats, the would-be one) leaves on it.
+        joint: the channel whose mode this is (a plant of several: the one with the least damped fitted mode, whose
+            recommendation is the kind for every joint, `shaper.kind` being one).
+        channels: a plant of several: each channel's selection on its own mode (those with a lightly damped one).
+        without: a plant of several: the joints with no lightly damped mode fitted.
     """
 
     mode: Mode
@@ -203,15 +209,27 @@ class Selection:
     caveats: tuple = ()
     model_mode: Mode | None = None
     on_model_mode: float | None = None
+    joint: str = ""
+    channels: tuple["Selection", ...] = ()
+    without: tuple[str, ...] = ()
 
     @property
     def chosen(self) -> Candidate | None:
         return next((c for c in self.candidates if c.kind == self.recommended), None)
 
     def to_json(self) -> dict[str, Any]:
+        """One channel: the selection's keys; several: those of the chosen channel's, ``joint``, and each channel's under ``<key>_<joint>``."""
         from ..files import json_safe
 
-        return json_safe({"mode": {"frequency": self.mode.frequency, "damping": self.mode.damping, "source": self.mode.source,
+        out = self._json()
+        if self.channels:
+            out["joint"], out["without"] = self.joint, list(self.without)
+            for c in self.channels:
+                out.update({f"{k}_{c.joint}": v for k, v in c._json().items() if k not in ("threshold", "band")})
+        return json_safe(out)
+
+    def _json(self) -> dict[str, Any]:
+        return ({"mode": {"frequency": self.mode.frequency, "damping": self.mode.damping, "source": self.mode.source,
                                    "peak_hz": self.mode.peak_hz},
                           "threshold": self.threshold, "band": self.band, "recommended": self.recommended,
                           "linear": not self.caveats, "caveats": [c.to_json() for c in self.caveats],
@@ -269,17 +287,30 @@ def shaper_selection(s: Any, source: str = "frf", threshold: float = 0.05, band:
         if s.controller.law is not None:
             raise InputError(s.source, "controller.law", "your own law has no model: use the measured FRF (--from frf)")
         mode, m = mode_from_modes(s), None
-    else:
-        m = frequency.measure(s, options if options is not None else SHAPER_MEASUREMENT, progress)
-        mode = mode_from_frf(m.frf.frequency_hz, m.frf.load, s.controller.rate, s.delay_ticks)
+        if mode is None:
+            raise InputError(s.source, "--from", f"no lightly damped oscillatory mode (damping ratio below {LIGHT_DAMPING:g}) found ({source}): nothing for a shaper to cancel")
+        return select(mode, threshold, band)
+    ms = frequency.measure_all(s, options if options is not None else SHAPER_MEASUREMENT, progress)
+    several = len(ms.channels) > 1
+    found = [sel for j, m in enumerate(ms.channels) if (sel := _channel_selection(s, m, j, threshold, band)) is not None]
+    if not found:
+        raise InputError(s.source, "--from", f"no lightly damped oscillatory mode (damping ratio below {LIGHT_DAMPING:g}) found ({source}"
+                         + (f" on any of the joints {', '.join(ms.joints)}" if several else "") + "): nothing for a shaper to cancel")
+    if not several:
+        return found[0]
+    top = min(found, key=lambda sel: sel.mode.damping)  # one shaper.kind for every joint: the least damped mode's choice
+    return dataclasses.replace(top, channels=tuple(found), without=tuple(m.joint for m in ms.channels if m.joint not in {c.joint for c in found}))
+
+
+def _channel_selection(s: Any, m: Any, j: int, threshold: float, band: float) -> Selection | None:
+    """Channel j's selection on the mode fitted to its measured load response (None: no lightly damped mode there)."""
+    mode = mode_from_frf(m.frf.frequency_hz, m.frf.load, s.controller.rate, m.model.delay)
     if mode is None:
-        raise InputError(s.source, "--from", f"no lightly damped oscillatory mode (damping ratio below {LIGHT_DAMPING:g}) found ({source}): nothing for a shaper to cancel")
+        return None
     sel = select(mode, threshold, band, m)
-    if m is None:
-        return sel
-    model_mode, left, contradiction = mode_caveat(s, sel) if s.controller.law is None else (None, None, None)
+    model_mode, left, contradiction = mode_caveat(s, sel, j) if s.controller.law is None else (None, None, None)
     notes = m.caveats + ((contradiction,) if contradiction is not None else ())
-    return dataclasses.replace(select(mode, threshold, band, m, notes) if notes else sel, model_mode=model_mode, on_model_mode=left)
+    return dataclasses.replace(select(mode, threshold, band, m, notes) if notes else sel, model_mode=model_mode, on_model_mode=left, joint=m.joint)
 
 
 def _shaper_options():

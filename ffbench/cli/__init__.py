@@ -1111,6 +1111,45 @@ def cmd_frf(args: argparse.Namespace) -> int:
     return 0
 
 
+def plant_joints(s) -> tuple[str, ...]:
+    from .. import plant as plant_mod
+
+    return plant_mod.build(s).joints
+
+
+def _selection_report(sel, title: str) -> None:
+    """Print one channel's shaper selection: its mode, every kind's table, the model's mode, the caveats, the verdict."""
+    md = sel.mode
+    where = (f"fitted to the measured FRF of the load (peak at {md.peak_hz:.4g} Hz, {sel.measurement.excitation.duration:g} s measured)"
+             if md.source == "frf" else "the linearised closed loop's least damped mode (ffbench modes)")
+    print(f"== shaper selection for {title}: mode {md.frequency:.6g} Hz, damping {md.damping:.4g}, {where}")
+    bands = sorted(next(c for c in sel.candidates if c.worst).worst) if any(c.worst for c in sel.candidates) else []
+    rows = []
+    for c in sel.candidates:
+        if c.impulses is None:
+            rows.append([c.kind, "-", "-", *["-" for _ in bands], f"not defined here: {c.note}"])
+            continue
+        below = c.worst[sel.band] <= sel.threshold
+        verdict = "recommended" if c.kind == sel.recommended else ("below, longer" if below and sel.recommended else "below the threshold" if below else "above the threshold")
+        rows.append([c.kind, f"{c.duration:.4g}", f"{100 * c.vibration:.3g} %", *[f"{100 * c.worst[b]:.3g} %" for b in bands], verdict])
+    print(_table(rows, ["shaper", "duration [s]", "at the mode", *[f"worst +-{100 * b:g} %" for b in bands], ""]))
+    chosen = sel.chosen
+    if sel.model_mode is not None:
+        print(f"\nthe model's least damped mode: {sel.model_mode.frequency:.6g} Hz, damping {sel.model_mode.damping:.4g} (ffbench modes)"
+              + ("" if sel.on_model_mode is None else f"; {'the recommended shaper' if chosen else 'the shaper it would recommend'} leaves {100 * sel.on_model_mode:.3g} % there"))
+    for c in sel.caveats:
+        print(f"\n* not linear ({c.cause}): {c.message}" if c.cause != "mode" else f"\n* {c.message}")
+    if sel.caveats:
+        amplitude = next((f"--amplitude {c.suggested_amplitude:g}, or " for c in sel.caveats if c.cause == "friction"), "")
+        print(f"\nno recommendation: the fitted mode is not the linear loop's (see *): try {amplitude}--from modes")
+    elif chosen is None:
+        print(f"\nnone keeps the vibration below {100 * sel.threshold:g} % over +-{100 * sel.band:g} % of frequency error: "
+              "allow a larger threshold or a smaller --frequency-error")
+    else:
+        print(f"\nrecommended: {chosen.kind}, the shortest ({chosen.duration:.4g} s longer moves) keeping the vibration below "
+              f"{100 * sel.threshold:g} % over +-{100 * sel.band:g} % of frequency error (worst {100 * chosen.worst[sel.band]:.3g} %)")
+
+
 def cmd_shaper(args: argparse.Namespace) -> int:
     """Exit codes: 0 a shaper recommended, 1 none keeps below the threshold or the measurement is not linear (nothing written), 2 bad input."""
     import tomli_w
@@ -1138,35 +1177,16 @@ def cmd_shaper(args: argparse.Namespace) -> int:
                                                                 options=options, progress=show))
     finally:
         clear()
-    md = sel.mode
-    where = (f"fitted to the measured FRF of the load (peak at {md.peak_hz:.4g} Hz, {sel.measurement.excitation.duration:g} s measured)"
-             if md.source == "frf" else "the linearised closed loop's least damped mode (ffbench modes)")
-    print(f"== shaper selection for {s.name}: mode {md.frequency:.6g} Hz, damping {md.damping:.4g}, {where}")
-    bands = sorted(next(c for c in sel.candidates if c.worst).worst) if any(c.worst for c in sel.candidates) else []
-    rows = []
-    for c in sel.candidates:
-        if c.impulses is None:
-            rows.append([c.kind, "-", "-", *["-" for _ in bands], f"not defined here: {c.note}"])
-            continue
-        below = c.worst[sel.band] <= sel.threshold
-        verdict = "recommended" if c.kind == sel.recommended else ("below, longer" if below and sel.recommended else "below the threshold" if below else "above the threshold")
-        rows.append([c.kind, f"{c.duration:.4g}", f"{100 * c.vibration:.3g} %", *[f"{100 * c.worst[b]:.3g} %" for b in bands], verdict])
-    print(_table(rows, ["shaper", "duration [s]", "at the mode", *[f"worst +-{100 * b:g} %" for b in bands], ""]))
-    chosen = sel.chosen
-    if sel.model_mode is not None:
-        print(f"\nthe model's least damped mode: {sel.model_mode.frequency:.6g} Hz, damping {sel.model_mode.damping:.4g} (ffbench modes)"
-              + ("" if sel.on_model_mode is None else f"; {'the recommended shaper' if chosen else 'the shaper it would recommend'} leaves {100 * sel.on_model_mode:.3g} % there"))
-    for c in sel.caveats:
-        print(f"\n* not linear ({c.cause}): {c.message}" if c.cause != "mode" else f"\n* {c.message}")
-    if sel.caveats:
-        amplitude = next((f"--amplitude {c.suggested_amplitude:g}, or " for c in sel.caveats if c.cause == "friction"), "")
-        print(f"\nno recommendation: the fitted mode is not the linear loop's (see *): try {amplitude}--from modes")
-    elif chosen is None:
-        print(f"\nnone keeps the vibration below {100 * sel.threshold:g} % over +-{100 * sel.band:g} % of frequency error: "
-              "allow a larger threshold or a smaller --frequency-error")
-    else:
-        print(f"\nrecommended: {chosen.kind}, the shortest ({chosen.duration:.4g} s longer moves) keeping the vibration below "
-              f"{100 * sel.threshold:g} % over +-{100 * sel.band:g} % of frequency error (worst {100 * chosen.worst[sel.band]:.3g} %)")
+    several = bool(sel.channels)
+    for i, one in enumerate(sel.channels or (sel,)):
+        if i:
+            print()
+        _selection_report(one, s.name if not several else f"{s.name}, joint {one.joint}")
+    md, chosen = sel.mode, sel.chosen
+    if several:
+        print(f"\n== one shaper.kind for every joint: the least damped mode's, joint {sel.joint} ({md.frequency:.6g} Hz, damping {md.damping:.4g}): "
+              + (chosen.kind if chosen is not None else "none") + "; each joint its own frequency and damping"
+              + ("" if not sel.without else f"; no lightly damped mode on {', '.join(sel.without)} (its own closed-loop mode, the shaper's default)"))
     with files.Outputs() as outputs:
         if args.json:
             outputs.write(Path(args.json), json.dumps(sel.to_json(), indent=2) + "\n")
@@ -1178,6 +1198,14 @@ def cmd_shaper(args: argparse.Namespace) -> int:
         if args.write and chosen is not None:
             data = s.to_dict()
             data["shaper"] = {**data.get("shaper", {}), "kind": chosen.kind, "frequency": round(md.frequency, 9), "damping": round(md.damping, 9)}
+            if several:  # each joint its own mode: the fitted one, else its channel's closed-loop mode (ffbench modes)
+                joints = plant_joints(s)
+                own = {c.joint: c.mode for c in sel.channels}
+                modes = [own.get(joint) or selection.mode_from_modes(s, light=False, j=j) for j, joint in enumerate(joints)]
+                if any(q is None for q in modes):
+                    raise InputError("--write", _shown(args.write), "joint " + ", ".join(jt for jt, q in zip(joints, modes) if q is None)
+                                     + " has no oscillatory mode to shape for: write the scenario's [shaper] by hand")
+                data["shaper"].update(frequency=[round(q.frequency, 9) for q in modes], damping=[round(q.damping, 9) for q in modes])
             data["name"] = Path(args.write).stem
             data["description"] = (f"{chosen.kind} shaper chosen by ffbench shaper for {s.name}: mode {md.frequency:.6g} Hz, damping {md.damping:.4g} "
                                    f"(from {md.source}); {chosen.duration:.4g} s longer moves, at most {100 * chosen.worst[sel.band]:.3g} % "
