@@ -62,6 +62,12 @@ def _measurement_options(call: str, options: dict[str, Any]) -> None:
             _whole(call, name, value, optional=True)
         elif name == "kind" and not isinstance(value, str):
             raise TypeError(f"ffbench.{call}: kind must be a string (multisine, noise or sweep), got {type(value).__name__} {value!r:.40}")
+        elif name == "amplitudes" and value is not None:
+            if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
+                raise TypeError(f"ffbench.{call}: amplitudes must be one RMS per joint, got {type(value).__name__} {value!r:.40}")
+            for v in value:
+                _real(call, name, v)
+            options[name] = tuple(float(v) for v in value)
         elif name == "move" and not isinstance(value, bool):
             raise TypeError(f"ffbench.{call}: move must be True or False, got {type(value).__name__} {value!r:.40}")
         elif name == "band" and value is not None:
@@ -244,10 +250,11 @@ def plot(results: Sequence[Any], path: str | Path | None = None):
 
 
 def frf(s: Scenario, **options: Any):
-    """Measure the scenario's loop in the frequency domain (`ffbench frf`): `ffbench.analysis.frequency.Measurement`.
+    """Measure the scenario's loop in the frequency domain (`ffbench frf`): `ffbench.analysis.frequency.Measurement`
+    for one joint, `ffbench.analysis.frequency.Measurements` (one per joint in ``.channels``, and ``.coupling``) for several.
 
     Options as `ffbench.analysis.frequency.Options`: kind ("multisine", "noise", "sweep"), band (low, high) [Hz],
-    amplitude (RMS) [N], period [s], periods, realisations, seed, transient (periods), move.
+    amplitude (RMS) [N], amplitudes (one per joint), period [s], periods, realisations, seed, transient (periods), move.
     """
     from .analysis import frequency
 

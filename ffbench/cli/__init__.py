@@ -1049,7 +1049,9 @@ def coupling_summary(ms) -> str:
     rows = [[a, b, f"{peak[i, j]:.3g}", f"{model[i, j]:.3g}", f"{float(cp.coherence[:, i, j].min()):.3g}"]
             for j, b in enumerate(cp.joints) for i, a in enumerate(cp.joints) if i != j]
     return ("== coupling: the plant matrix P = PS S^-1 from the N experiments (the open plant); peak over the lines of |P_ij| / |P_jj|, "
-            "how far joint j's command moves joint i against its own\n" + _table(rows, ["joint i", "excited j", "measured", "model", "min coherence"]))
+            "how far joint j's command moves joint i against its own\n" + _table(rows, ["joint i", "excited j", "measured", "model", "min coherence"])
+            + ("" if ms.linear else "\n   * not linear on " + ", ".join(m.joint for m in ms.channels if not m.linear)
+               + " (see its caveats): the measured coupling is not the linear plant's"))
 
 
 def _per_joint_path(path: Path, joint: str) -> Path:
