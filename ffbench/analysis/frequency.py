@@ -429,7 +429,8 @@ def response(ex: Excitation, w: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, 
         _, pwy = signal.csd(w[start:], y[start:], **seg)
         _, pyy = signal.welch(y[start:], **seg)
         keep = (f >= ex.band[0]) & (f <= ex.band[1]) & (f > 0)
-        return f[keep], (pwy / pww)[keep], (np.abs(pwy) ** 2 / (pww * pyy))[keep]
+        with np.errstate(divide="ignore", invalid="ignore"):  # a joint the excitation does not move: pyy = 0
+            return f[keep], (pwy / pww)[keep], (np.abs(pwy) ** 2 / (pww * pyy))[keep]
     idx = ex.blocks[:, None] + np.arange(n)[None, :]
     fft = lambda sig: np.fft.rfft(sig[idx], axis=1)[:, ex.lines]  # noqa: E731
     h, coh = _h1(fft(w), fft(y))
