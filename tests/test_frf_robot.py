@@ -159,6 +159,7 @@ def test_cli_on_the_scara_table_json_figure_traces_and_per_joint_amplitudes(tmp_
         assert data["excitation"][f"amplitude_{joint}"] == amplitude
         assert set(data[f"frf_{joint}"]) >= {"frequency_hz", "coherence", "plant", "open_loop", "model"}
     assert len(data["coupling"]["peak_ratio"]) == 6 and data["coupling"]["peak_ratio"]["elbow_from_shoulder"] > 1
+    assert set(data["coupling"]["plant"]["elbow_from_shoulder"]) >= {"magnitude_db", "coherence", "model", "process_sensitivity", "sensitivity"}
     assert (tmp_path / "frf.png").stat().st_size > 10_000
     trace = np.genfromtxt(tmp_path / "frf_elbow.csv", delimiter=",", names=True)
     assert np.sqrt(np.mean(trace["force_excitation_elbow"] ** 2)) == pytest.approx(30, rel=1e-9)
@@ -225,3 +226,18 @@ def test_shaper_on_the_scara_with_its_friction_recommends_nothing_and_says_why_p
         block = proc.stdout.split(f"joint {joint}: mode")[1].split("== ")[0]
         assert "* not linear (friction)" in block and "no recommendation" in block
     assert "one shaper.kind for every joint" in proc.stdout and ": none;" in proc.stdout
+
+
+def test_the_recording_has_one_run_per_experiment_with_each_joints_excitation(tmp_path):
+    from rrd import scalars
+
+    rrd, trace = tmp_path / "frf.rrd", tmp_path / "frf.csv"
+    proc = cli("frf", SCARA, "--period", "1", "--periods", "2", "--realisations", "1", "--rrd", rrd, "--trace", trace, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    got = scalars(rrd)
+    for joint in ("shoulder", "elbow", "quill"):
+        data = np.genfromtxt(tmp_path / f"frf_{joint}.csv", delimiter=",", names=True)
+        t, v = got[f"scara-pd-{joint}/signals/{joint}/force/excitation"]
+        np.testing.assert_array_equal(v, data[f"force_excitation_{joint}"])
+        assert np.sqrt(np.mean(v**2)) == pytest.approx(1.0, rel=1e-9)
+        assert np.all(got[f"scara-pd-{joint}/signals/{'quill' if joint != 'quill' else 'elbow'}/force/excitation"][1] == 0)

@@ -882,7 +882,8 @@ class Coupling:
 
     def to_json(self) -> dict[str, Any]:
         pairs = lambda r: {f"{a}_from_{b}": float(r[i, j]) for i, a in enumerate(self.joints) for j, b in enumerate(self.joints) if i != j}  # noqa: E731
-        entries = {f"{a}_from_{b}": {**bode(self.plant[:, i, j]), "coherence": self.coherence[:, i, j].tolist(), "model": bode(self.model_plant[:, i, j])}
+        entries = {f"{a}_from_{b}": {**bode(self.plant[:, i, j]), "coherence": self.coherence[:, i, j].tolist(), "model": bode(self.model_plant[:, i, j]),
+                                     "process_sensitivity": bode(self.process_sensitivity[:, i, j]), "sensitivity": bode(self.sensitivity[:, i, j])}
                    for i, a in enumerate(self.joints) for j, b in enumerate(self.joints)}
         return {"joints": list(self.joints), "peak_ratio": pairs(self.peak), "model_peak_ratio": pairs(self.model_peak), "plant": entries}
 

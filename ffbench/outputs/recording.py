@@ -112,7 +112,7 @@ TIP_SERIES: tuple[Series, ...] = (
 #: The series each joint of a plant with several records (the parts of the forces and the feedback's reference are
 #: a one-joint plant's: on the SCARA they would add a quarter to the encoding of every run).
 JOINT_ROLES = frozenset({"setpoint", "position", "setpoint_velocity", "velocity", "error", "force_feedback", "force_feedforward", "force",
-                         "force_disturbance"})
+                         "force_disturbance", "force_excitation"})
 
 #: How a joint's series of one role shade the joint's colour (+: towards white, -: towards black), so that a
 #: joint's setpoint, feedback and feedforward stay told apart from its measured, error and applied lines.
