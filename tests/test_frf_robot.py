@@ -199,7 +199,7 @@ def test_shaper_on_the_scara_fits_each_joints_mode_and_writes_a_shaper_per_joint
         mode = data[f"mode_{joint}"]
         # The mode fitted to joint j's measured load response is the closed loop's least damped one its joint sees.
         seen = linear.least_damped_seen_at(plant, low, j)
-        assert mode["frequency"] == pytest.approx(seen.frequency, rel=1e-3) and mode["damping"] == pytest.approx(seen.damping, abs=2e-3)
+        assert mode["frequency"] == pytest.approx(seen.frequency, rel=1e-6) and mode["damping"] == pytest.approx(seen.damping, abs=1e-6)
         assert data[f"recommended_{joint}"] == "zvd" and data[f"linear_{joint}"]
         fitted.append(mode)
     assert data["recommended"] == "zvd" and data["joint"] in ("shoulder", "elbow") and data["without"] == []
