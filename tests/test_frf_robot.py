@@ -141,6 +141,10 @@ def test_the_scaras_friction_is_a_caveat_on_every_joint_with_its_own_level():
         fr = next(c for c in m.caveats if c.cause == "friction")
         assert f"Coulomb friction of {level} against an excitation of 1 {unit} rms" in fr.message
         assert fr.suggested_amplitude > 1
+    from ffbench.cli import _suggested_amplitudes
+
+    picks = [next(c.suggested_amplitude for c in m.caveats if c.cause == "friction") for m in ms.channels]
+    assert _suggested_amplitudes(ms).endswith("--amplitude " + ",".join(f"{q:g}" for q in picks))
 
 
 def test_cli_on_the_scara_table_json_figure_traces_and_per_joint_amplitudes(tmp_path):

@@ -1051,7 +1051,15 @@ def coupling_summary(ms) -> str:
     return ("== coupling: the plant matrix P = PS S^-1 from the N experiments (the open plant); peak over the lines of |P_ij| / |P_jj|, "
             "how far joint j's command moves joint i against its own\n" + _table(rows, ["joint i", "excited j", "measured", "model", "min coherence"])
             + ("" if ms.linear else "\n   * not linear on " + ", ".join(m.joint for m in ms.channels if not m.linear)
-               + " (see its caveats): the measured coupling is not the linear plant's"))
+               + " (see its caveats): the measured coupling is not the linear plant's" + _suggested_amplitudes(ms)))
+
+
+def _suggested_amplitudes(ms) -> str:
+    """Every joint's amplitude for a measurement of several: the friction caveat's suggestion, else what was measured with."""
+    picks = [next((c.suggested_amplitude for c in m.caveats if c.cause == "friction"), None) for m in ms.channels]
+    if all(q is None for q in picks):
+        return ""
+    return "\n   * for the friction: --amplitude " + ",".join(f"{q if q is not None else m.excitation.options.amplitude:g}" for q, m in zip(picks, ms.channels))
 
 
 def _per_joint_path(path: Path, joint: str) -> Path:

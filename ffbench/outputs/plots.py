@@ -662,6 +662,9 @@ def frf_channels_figure(ms: Any):
                 if i != j and np.any(np.abs(cp.plant[:, i, j]) > 0):
                     ratio = np.abs(cp.plant[:, i, j]) / np.abs(cp.plant[:, j, j])
                     cpl.semilogx(cp.frequency_hz, db(ratio), color=f"C{j}", lw=1.0, ls=("-", "-.", ":")[i % 3], label=f"{a} from {b}")
+                if i != j and np.any(np.abs(cp.model_plant[:, i, j]) > 0):
+                    model = np.abs(cp.model_plant[:, i, j]) / np.abs(cp.model_plant[:, j, j])
+                    cpl.semilogx(cp.frequency_hz, db(model), color=f"C{j}", lw=0.7, ls="--", alpha=0.7, label=f"{a} from {b}, model")
     l_mag.axhline(0.0, color="0.5", lw=0.6)
     l_ph.axhline(-180.0, color="0.5", lw=0.6)
     for ax in (p_mag, l_mag, cpl):
