@@ -895,11 +895,21 @@ def _band(text: str | None) -> tuple[float, float] | None:
     return lo, hi
 
 
+def _amplitudes(text: str) -> tuple[float, tuple[float, ...] | None]:
+    """--amplitude A (every channel) or A1,A2,... (one per joint, in actuator order): the amplitude and the per-joint ones."""
+    try:
+        values = tuple(float(p) for p in text.split(","))
+    except ValueError:
+        raise InputError("--amplitude", text, "expected an RMS force, or one per joint separated by commas (e.g. 100,30,200)") from None
+    return values[0], (values if len(values) > 1 else None)
+
+
 def _frf_options(args: argparse.Namespace, defaults):
     """The measurement's options from the flags (unset ones: `defaults`, an `ffbench.analysis.frequency.Options`)."""
     pick = lambda name, field=None: getattr(args, name) if getattr(args, name) is not None else getattr(defaults, field or name)  # noqa: E731
+    amplitude, amplitudes = _amplitudes(args.amplitude) if args.amplitude is not None else (defaults.amplitude, defaults.amplitudes)
     return dataclasses.replace(defaults, kind=pick("excitation", "kind"), band=_band(args.band) if args.band is not None else defaults.band,
-                               amplitude=pick("amplitude"), period=pick("period"), periods=pick("periods"), realisations=pick("realisations"),
+                               amplitude=amplitude, amplitudes=amplitudes, period=pick("period"), periods=pick("periods"), realisations=pick("realisations"),
                                seed=pick("seed"), transient=pick("transient"), move=bool(args.move) or defaults.move)
 
 
@@ -957,17 +967,20 @@ def _simulated(what: str):
     return show, lambda: (sys.stderr.write("\r\x1b[K"), sys.stderr.flush())
 
 
-def frf_summary(m) -> str:
-    """The table of ``ffbench frf``: the margins (measured and model) and the plant's FRF at a few lines."""
+def frf_summary(m, j: int | None = None, unit: str = "N") -> str:
+    """The table of ``ffbench frf``: the margins (measured and model) and the plant's FRF at a few lines (of channel `j`'s loop, the others closed)."""
     import numpy as np
 
     from ..analysis.frequency import phase_deg
 
     s, ex, fr = m.scenario, m.excitation, m.frf
     o = ex.options
-    lines = [f"== {s.name}: frequency responses of the closed loop ({s.plant.model}, {s.controller.rate:g} Hz, delay {s.delay_ticks} ticks, "
-             f"kp {s.controller.kp:g}, kv {s.controller.kv:g}, ki {s.controller.ki:g})",
-             f"   excitation {o.kind}, {o.amplitude:g} N rms, {ex.band[0]:g}-{ex.band[1]:g} Hz, period {o.period:g} s ({len(fr.frequency_hz)} lines), "
+    c = s.controller
+    one = lambda v: v if j is None or not isinstance(v, (list, tuple)) else v[j]  # noqa: E731
+    what = "the closed loop" if j is None else f"joint {m.joint}'s loop, excited there, the others closed"
+    lines = [f"== {s.name}: frequency responses of {what} ({s.plant.model}, {c.rate:g} Hz, delay {m.model.delay} ticks, "
+             f"kp {one(c.kp):g}, kv {one(c.kv):g}, ki {one(c.ki):g})",
+             f"   excitation {o.kind}, {o.amplitude:g} {unit} rms, {ex.band[0]:g}-{ex.band[1]:g} Hz, period {o.period:g} s ({len(fr.frequency_hz)} lines), "
              f"{o.periods} periods" + (f" x {o.realisations} realisations" if o.kind == "multisine" else "")
              + f", {ex.transient} discarded per realisation for the transient: {ex.duration:g} s simulated" + (" on the move" if o.move else " at rest"),
              f"   model: {m.model.source} with the delay" + ("" if m.model_margins is not None else " (plant only: your own law has no model)")]
@@ -1029,8 +1042,33 @@ def frf_summary(m) -> str:
     return "\n".join(lines)
 
 
+def coupling_summary(ms) -> str:
+    """The coupling of a plant of several channels: peak |P_ij| / |P_jj| per pair, measured and the model's."""
+    cp = ms.coupling
+    peak, model = cp.peak, cp.model_peak
+    rows = [[a, b, f"{peak[i, j]:.3g}", f"{model[i, j]:.3g}", f"{float(cp.coherence[:, i, j].min()):.3g}"]
+            for j, b in enumerate(cp.joints) for i, a in enumerate(cp.joints) if i != j]
+    return ("== coupling: the plant matrix P = PS S^-1 from the N experiments (the open plant); peak over the lines of |P_ij| / |P_jj|, "
+            "how far joint j's command moves joint i against its own\n" + _table(rows, ["joint i", "excited j", "measured", "model", "min coherence"])
+            + ("" if ms.linear else "\n   * not linear on " + ", ".join(m.joint for m in ms.channels if not m.linear)
+               + " (see its caveats): the measured coupling is not the linear plant's" + _suggested_amplitudes(ms)))
+
+
+def _suggested_amplitudes(ms) -> str:
+    """Every joint's amplitude for a measurement of several: the friction caveat's suggestion, else what was measured with."""
+    picks = [next((c.suggested_amplitude for c in m.caveats if c.cause == "friction"), None) for m in ms.channels]
+    if all(q is None for q in picks):
+        return ""
+    return "\n   * for the friction: --amplitude " + ",".join(f"{q if q is not None else m.excitation.options.amplitude:g}" for q, m in zip(picks, ms.channels))
+
+
+def _per_joint_path(path: Path, joint: str) -> Path:
+    return path.with_name(f"{path.stem}_{joint}{path.suffix}")
+
+
 def cmd_frf(args: argparse.Namespace) -> int:
     from ..analysis import frequency
+    from .. import plant as plant_mod
 
     (path,) = _scenario_files([args.scenario])
     s = runner.load(path, args.set)
@@ -1038,31 +1076,40 @@ def cmd_frf(args: argparse.Namespace) -> int:
     _json_path(args.json)
     if args.trace and Path(args.trace).suffix.lower() != ".csv":
         raise InputError("--trace", _shown(args.trace), "the time series is CSV: give a path ending in .csv")
+    plant = plant_mod.build(s)
+    several = plant.n > 1
+    traces = [Path(args.trace)] if args.trace and not several else [_per_joint_path(Path(args.trace), j) for j in plant.joints] if args.trace else []
     _check_outputs(args, {"--json": [Path(args.json)] if args.json else [], "--plot": [Path(args.plot)] if args.plot else [],
-                          "--trace": [Path(args.trace)] if args.trace else [], "--rrd": [Path(args.rrd)] if args.rrd else []})
+                          "--trace": traces, "--rrd": [Path(args.rrd)] if args.rrd else []})
     show, clear = _simulated("frf")
     try:
-        m = _interruptible(lambda: frequency.measure(s, _frf_options(args, frequency.Options()), show))
+        ms = _interruptible(lambda: frequency.measure_all(s, _frf_options(args, frequency.Options()), show))
     finally:
         clear()
-    print(frf_summary(m), flush=True)
+    for j, m in enumerate(ms.channels):
+        print(("" if j == 0 else "\n") + frf_summary(m, j if several else None, "N" if not several else plant.force_unit(j)), flush=True)
+    if several:
+        print("\n" + coupling_summary(ms), flush=True)
     with files.Outputs() as outputs:
         if args.json:
-            outputs.write(Path(args.json), json.dumps(m.to_json(), indent=2) + "\n")
-        if args.trace:
-            outputs.write(Path(args.trace), m.result.trace.to_csv())
+            outputs.write(Path(args.json), json.dumps(ms.to_json(), indent=2) + "\n")
+        for where, m in zip(traces, ms.channels):
+            outputs.write(where, m.result.trace.to_csv())
         if args.plot:
             from ..outputs import plots
 
             with outputs.writing(Path(args.plot)) as tmp:
-                plots.save_frf(m, tmp, staged_for=Path(args.plot))
+                plots.save_frf(ms.channels[0] if not several else ms, tmp, staged_for=Path(args.plot))
         if args.rrd:
             from ..outputs.recording import Recorder
 
-            rec = Recorder([m.scenario], path=outputs.stage(Path(args.rrd)), staged_for=Path(args.rrd))
+            # one run per excited channel: named <scenario>-<joint> beside each other in one recording
+            runs = [(m.scenario if not several else m.scenario.replace(name=f"{m.name}-{m.joint}"), m.result) for m in ms.channels]
+            rec = Recorder([sc for sc, _ in runs], path=outputs.stage(Path(args.rrd)), staged_for=Path(args.rrd))
             try:
-                rec.stream(m.name)(m.result.trace)
-                rec.finish(m.result)
+                for sc, result in runs:
+                    rec.stream(sc.name)(result.trace)
+                    rec.finish(result if not several else dataclasses.replace(result, scenario=sc))
             except BaseException:
                 rec.close(complete=False)
                 raise
@@ -1070,8 +1117,47 @@ def cmd_frf(args: argparse.Namespace) -> int:
         outputs.commit()
     for flag, what in (("json", "frf"), ("plot", "plot"), ("trace", "trace"), ("rrd", "recording")):
         if getattr(args, flag):
-            print(f"{what}: {_shown(getattr(args, flag))}")
+            print(f"{what}: " + (", ".join(_shown(str(q)) for q in traces) if flag == "trace" and several else _shown(getattr(args, flag))))
     return 0
+
+
+def plant_joints(s) -> tuple[str, ...]:
+    from .. import plant as plant_mod
+
+    return plant_mod.build(s).joints
+
+
+def _selection_report(sel, title: str) -> None:
+    """Print one channel's shaper selection: its mode, every kind's table, the model's mode, the caveats, the verdict."""
+    md = sel.mode
+    where = (f"fitted to the measured FRF of the load (peak at {md.peak_hz:.4g} Hz, {sel.measurement.excitation.duration:g} s measured)"
+             if md.source == "frf" else "the linearised closed loop's least damped mode (ffbench modes)")
+    print(f"== shaper selection for {title}: mode {md.frequency:.6g} Hz, damping {md.damping:.4g}, {where}")
+    bands = sorted(next(c for c in sel.candidates if c.worst).worst) if any(c.worst for c in sel.candidates) else []
+    rows = []
+    for c in sel.candidates:
+        if c.impulses is None:
+            rows.append([c.kind, "-", "-", *["-" for _ in bands], f"not defined here: {c.note}"])
+            continue
+        below = c.worst[sel.band] <= sel.threshold
+        verdict = "recommended" if c.kind == sel.recommended else ("below, longer" if below and sel.recommended else "below the threshold" if below else "above the threshold")
+        rows.append([c.kind, f"{c.duration:.4g}", f"{100 * c.vibration:.3g} %", *[f"{100 * c.worst[b]:.3g} %" for b in bands], verdict])
+    print(_table(rows, ["shaper", "duration [s]", "at the mode", *[f"worst +-{100 * b:g} %" for b in bands], ""]))
+    chosen = sel.chosen
+    if sel.model_mode is not None:
+        print(f"\nthe model's least damped mode: {sel.model_mode.frequency:.6g} Hz, damping {sel.model_mode.damping:.4g} (ffbench modes)"
+              + ("" if sel.on_model_mode is None else f"; {'the recommended shaper' if chosen else 'the shaper it would recommend'} leaves {100 * sel.on_model_mode:.3g} % there"))
+    for c in sel.caveats:
+        print(f"\n* not linear ({c.cause}): {c.message}" if c.cause != "mode" else f"\n* {c.message}")
+    if sel.caveats:
+        amplitude = next((f"--amplitude {c.suggested_amplitude:g}, or " for c in sel.caveats if c.cause == "friction"), "")
+        print(f"\nno recommendation: the fitted mode is not the linear loop's (see *): try {amplitude}--from modes")
+    elif chosen is None:
+        print(f"\nnone keeps the vibration below {100 * sel.threshold:g} % over +-{100 * sel.band:g} % of frequency error: "
+              "allow a larger threshold or a smaller --frequency-error")
+    else:
+        print(f"\nrecommended: {chosen.kind}, the shortest ({chosen.duration:.4g} s longer moves) keeping the vibration below "
+              f"{100 * sel.threshold:g} % over +-{100 * sel.band:g} % of frequency error (worst {100 * chosen.worst[sel.band]:.3g} %)")
 
 
 def cmd_shaper(args: argparse.Namespace) -> int:
@@ -1101,35 +1187,16 @@ def cmd_shaper(args: argparse.Namespace) -> int:
                                                                 options=options, progress=show))
     finally:
         clear()
-    md = sel.mode
-    where = (f"fitted to the measured FRF of the load (peak at {md.peak_hz:.4g} Hz, {sel.measurement.excitation.duration:g} s measured)"
-             if md.source == "frf" else "the linearised closed loop's least damped mode (ffbench modes)")
-    print(f"== shaper selection for {s.name}: mode {md.frequency:.6g} Hz, damping {md.damping:.4g}, {where}")
-    bands = sorted(next(c for c in sel.candidates if c.worst).worst) if any(c.worst for c in sel.candidates) else []
-    rows = []
-    for c in sel.candidates:
-        if c.impulses is None:
-            rows.append([c.kind, "-", "-", *["-" for _ in bands], f"not defined here: {c.note}"])
-            continue
-        below = c.worst[sel.band] <= sel.threshold
-        verdict = "recommended" if c.kind == sel.recommended else ("below, longer" if below and sel.recommended else "below the threshold" if below else "above the threshold")
-        rows.append([c.kind, f"{c.duration:.4g}", f"{100 * c.vibration:.3g} %", *[f"{100 * c.worst[b]:.3g} %" for b in bands], verdict])
-    print(_table(rows, ["shaper", "duration [s]", "at the mode", *[f"worst +-{100 * b:g} %" for b in bands], ""]))
-    chosen = sel.chosen
-    if sel.model_mode is not None:
-        print(f"\nthe model's least damped mode: {sel.model_mode.frequency:.6g} Hz, damping {sel.model_mode.damping:.4g} (ffbench modes)"
-              + ("" if sel.on_model_mode is None else f"; {'the recommended shaper' if chosen else 'the shaper it would recommend'} leaves {100 * sel.on_model_mode:.3g} % there"))
-    for c in sel.caveats:
-        print(f"\n* not linear ({c.cause}): {c.message}" if c.cause != "mode" else f"\n* {c.message}")
-    if sel.caveats:
-        amplitude = next((f"--amplitude {c.suggested_amplitude:g}, or " for c in sel.caveats if c.cause == "friction"), "")
-        print(f"\nno recommendation: the fitted mode is not the linear loop's (see *): try {amplitude}--from modes")
-    elif chosen is None:
-        print(f"\nnone keeps the vibration below {100 * sel.threshold:g} % over +-{100 * sel.band:g} % of frequency error: "
-              "allow a larger threshold or a smaller --frequency-error")
-    else:
-        print(f"\nrecommended: {chosen.kind}, the shortest ({chosen.duration:.4g} s longer moves) keeping the vibration below "
-              f"{100 * sel.threshold:g} % over +-{100 * sel.band:g} % of frequency error (worst {100 * chosen.worst[sel.band]:.3g} %)")
+    several = bool(sel.channels)
+    for i, one in enumerate(sel.channels or (sel,)):
+        if i:
+            print()
+        _selection_report(one, s.name if not several else f"{s.name}, joint {one.joint}")
+    md, chosen = sel.mode, sel.chosen
+    if several:
+        print(f"\n== one shaper.kind for every joint: the least damped mode's, joint {sel.joint} ({md.frequency:.6g} Hz, damping {md.damping:.4g}): "
+              + (chosen.kind if chosen is not None else "none") + "; each joint its own frequency and damping"
+              + ("" if not sel.without else f"; no lightly damped mode on {', '.join(sel.without)} (its own closed-loop mode, the shaper's default)"))
     with files.Outputs() as outputs:
         if args.json:
             outputs.write(Path(args.json), json.dumps(sel.to_json(), indent=2) + "\n")
@@ -1141,6 +1208,14 @@ def cmd_shaper(args: argparse.Namespace) -> int:
         if args.write and chosen is not None:
             data = s.to_dict()
             data["shaper"] = {**data.get("shaper", {}), "kind": chosen.kind, "frequency": round(md.frequency, 9), "damping": round(md.damping, 9)}
+            if several:  # each joint its own mode: the fitted one, else its channel's closed-loop mode (ffbench modes)
+                joints = plant_joints(s)
+                own = {c.joint: c.mode for c in sel.channels}
+                modes = [own.get(joint) or selection.mode_from_modes(s, light=False, j=j) for j, joint in enumerate(joints)]
+                if any(q is None for q in modes):
+                    raise InputError("--write", _shown(args.write), "joint " + ", ".join(jt for jt, q in zip(joints, modes) if q is None)
+                                     + " has no oscillatory mode to shape for: write the scenario's [shaper] by hand")
+                data["shaper"].update(frequency=[round(q.frequency, 9) for q in modes], damping=[round(q.damping, 9) for q in modes])
             data["name"] = Path(args.write).stem
             data["description"] = (f"{chosen.kind} shaper chosen by ffbench shaper for {s.name}: mode {md.frequency:.6g} Hz, damping {md.damping:.4g} "
                                    f"(from {md.source}); {chosen.duration:.4g} s longer moves, at most {100 * chosen.worst[sel.band]:.3g} % "
@@ -1362,7 +1437,7 @@ def build_parser() -> argparse.ArgumentParser:
         g = p.add_argument_group(f"the measurement (defaults: {defaults})")
         g.add_argument("--excitation", choices=("multisine", "noise", "sweep"), help="periodic multisine with random phases (default), band-limited noise, or a periodic logarithmic sweep")
         g.add_argument("--band", metavar="LOW,HIGH", help="excited band [Hz], up to the Nyquist frequency (default 1 / period to a quarter of the control rate)")
-        g.add_argument("--amplitude", type=float, help="RMS of the excitation force [N, or N m for a rotary plant] (default 1)")
+        g.add_argument("--amplitude", metavar="RMS[,RMS...]", help="RMS of the excitation force [N, or N m for a rotary joint] (default 1); one per joint separated by commas on a plant of several")
         g.add_argument("--period", type=float, help="period of the excitation [s], a whole number of ticks: the lines are 1 / period apart")
         g.add_argument("--periods", type=int, help="measured periods per realisation, at least 2")
         g.add_argument("--realisations", type=int, help="multisine: sets of random phases, each after its own transient (the coherence sees nonlinearity across them)")
