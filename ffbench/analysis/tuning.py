@@ -165,8 +165,15 @@ def _setpoint_stretches(s: Scenario) -> dict[tuple[int, int], float]:
 # -- the experiment ---------------------------------------------------------------------
 
 
-def _one_way(move: Trajectory) -> float:
-    return setpoint_mod.point_to_point(dataclasses.replace(move, back_and_forth=False)).end - move.start
+def _one_way(move: Trajectory, s: Scenario) -> float:
+    """How long the move takes one way [s]; a joint-space move (a target per joint) as its time-synchronised joints take it."""
+    there = dataclasses.replace(move, back_and_forth=False)
+    if move.target is None:
+        return setpoint_mod.point_to_point(there).end - move.start
+    from ..plan import _setpoint
+    from .. import plant as plant_mod
+
+    return _setpoint(s.replace(trajectory=there), plant_mod.build(s), None)[0].end - move.start
 
 
 def _slowed(move: Trajectory, lam: float) -> Trajectory:
@@ -176,7 +183,8 @@ def _slowed(move: Trajectory, lam: float) -> Trajectory:
 
 
 def _with_move(s: Scenario, move: Trajectory) -> Scenario:
-    duration = move.start + 2 * _one_way(move) + move.pause + max(1.0, _one_way(move) / 2)
+    one_way = _one_way(move, s)
+    duration = move.start + 2 * one_way + move.pause + max(1.0, one_way / 2)
     return s.replace(trajectory=move, duration=float(math.ceil(duration * s.controller.rate) / s.controller.rate))
 
 
@@ -200,12 +208,18 @@ def experiment(s: Scenario, two_mass: bool = False, warn: Callable[[str], None] 
     identifications converge to them.
     """
     tr = s.trajectory
-    if s.controller.ki:
-        warn(f"{s.source}: controller.ki = {s.controller.ki:g} is switched off for tuning: integral action hides the error profile")
+    from ..scenario import joint_values
+
+    if any(joint_values(s.controller.ki)):
+        ki = s.controller.ki
+        shown = f"{ki:g}" if np.ndim(ki) == 0 else "[" + ", ".join(f"{k:g}" for k in ki) + "]"
+        warn(f"{s.source}: controller.ki = {shown} is switched off for tuning: integral action hides the error profile")
     ff = Feedforward(lookahead=s.delay_ticks / s.controller.rate, hold_compensation=True)
     base = s.replace(name=f"{s.name}-tuning", controller=dataclasses.replace(s.controller, ki=0.0), feedforward=ff, shaper=Shaper(), expect={})
     if own_move(s, two_mass):
         return _with_move(base, tr)
+    if tr.target is not None:  # a joint-space move: the scenario's own, there and back
+        return _with_move(base, tr if tr.back_and_forth else dataclasses.replace(tr, back_and_forth=True, pause=max(tr.pause, 0.3)))
     d = abs(tr.distance) if tr.kind == "point_to_point" else abs(2 * tr.amplitude)
     d = d or 1.0
     # Thirds: d = 2 v T / 3 and a = 3 v / T = 2 v^2 / d, within the scenario's limits.
@@ -259,7 +273,8 @@ def true_gains(s: Scenario, two_mass: bool) -> dict[str, float]:
 def with_gains(s: Scenario, gains: dict[str, float]) -> Scenario:
     """The scenario with these feedforward gains (gains mode; its look-ahead and hold compensation kept)."""
     ff = s.feedforward
-    return s.replace(feedforward=Feedforward(lookahead=ff.lookahead, hold_compensation=ff.hold_compensation, **{k: float(v) for k, v in gains.items()}))
+    value = lambda v: float(v) if np.ndim(v) == 0 else tuple(map(float, v))  # noqa: E731  (a list: one gain per joint)
+    return s.replace(feedforward=Feedforward(lookahead=ff.lookahead, hold_compensation=ff.hold_compensation, **{k: value(v) for k, v in gains.items()}))
 
 
 def measured_error(tr: Trace) -> np.ndarray:
@@ -274,29 +289,31 @@ class _Failed(Exception):
     """A procedure that cannot produce gains from a run (the reason is the message)."""
 
 
-def _basis(s: Scenario, tr: Trace, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+def _basis(s: Scenario, tr: Trace, names: tuple[str, ...], x: setpoint_mod.Samples | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The regressors at the moving ticks (one column per gain) and the mask of those ticks.
 
-    The force applied after tick k is held for a period: it acts, on average, at its middle.
+    The force applied after tick k is held for a period: it acts, on average, at its middle. `x`: the
+    channel's setpoint sampled there (default: the one-joint scenario's, `_mid_samples`).
     """
     mid = tr.t + 0.5 / s.controller.rate
-    x = setpoint_mod.build(s).sample(mid)
+    x = setpoint_mod.build(s).sample(mid) if x is None else x
     columns = {"kfa": x.acceleration, "kfv": x.velocity, "kfc": np.sign(x.velocity), "kfj": x.jerk, "kfs": np.broadcast_to(x.snap, mid.shape)}
     moving = (tr["phase"] != 0) & (np.abs(x.velocity) > 1e-9)
     return np.column_stack([columns[n][moving] for n in names]), moving
 
 
-def _least_squares_step(s: Scenario, tr: Trace, names: tuple[str, ...]) -> dict[str, float]:
-    A, moving = _basis(s, tr, names)
+def _least_squares_step(s: Scenario, tr: Trace, names: tuple[str, ...], x: setpoint_mod.Samples | None = None, hold: float = 0.0) -> dict[str, float]:
+    """One run's gains: the applied force, less the force holding the joint at rest (`hold`), regressed on the basis."""
+    A, moving = _basis(s, tr, names, x)
     if len(A) < len(names):
         raise _Failed("the setpoint hardly moves: nothing to regress")
-    theta, *_ = np.linalg.lstsq(A, tr["force"][moving], rcond=None)
+    theta, *_ = np.linalg.lstsq(A, tr["force"][moving] - hold, rcond=None)
     return dict(zip(names, map(float, theta)))
 
 
-def condition(s: Scenario, tr: Trace, names: tuple[str, ...]) -> tuple[float, tuple[str, str]]:
+def condition(s: Scenario, tr: Trace, names: tuple[str, ...], x: setpoint_mod.Samples | None = None) -> tuple[float, tuple[str, str]]:
     """Condition number of the column-normalised regressors, and the two gains the move separates worst."""
-    A, _ = _basis(s, tr, names)
+    A, _ = _basis(s, tr, names, x)
     norms = np.linalg.norm(A, axis=0)
     if np.any(norms == 0):
         zero = names[int(np.argmin(norms))]
@@ -396,15 +413,26 @@ class Method:
         return {n: (0.0 if n in self.undetermined else g) for n, g in (self.gains or {}).items()}
 
 
-def _iterate(name: str, exp: Scenario, start: dict[str, float], update, max_runs: int, progress: Callable[[str], None] | None = None) -> Method:
+def _iterate(name: str, exp: Scenario, start: dict[str, float], update, max_runs: int, progress: Callable[[str], None] | None = None,
+             play: Callable[[dict[str, float]], Trace] | None = None, shown: str | None = None, error: Callable[[Trace], float] | None = None) -> Method:
+    """Run, update, run again until the max error stops improving; the best run's gains.
+
+    `play`: the trace a run with these gains gives (default: the experiment's, with them); `shown`: the
+    method's name in the progress lines (default `name`); `error`: a whole run's error (default: its max
+    |measured_error|).
+    """
+    if play is None:
+        play = lambda g: runner.whole(runner.run(with_gains(exp, g))).trace  # noqa: E731
+    if error is None:
+        error = lambda tr: float(np.max(np.abs(measured_error(tr))))  # noqa: E731
     gains = dict(start)
     history: list[Run] = []
     best: Run | None = None
     for i in range(max_runs):
-        tr = runner.whole(runner.run(with_gains(exp, gains))).trace
-        err = float(np.max(np.abs(measured_error(tr)))) if len(tr) == exp.n_ticks else math.inf
+        tr = play(gains)
+        err = error(tr) if len(tr) == exp.n_ticks else math.inf
         if progress is not None:
-            progress(f"{name} run {i + 1} (at most {max_runs}): max error {err:.3g}")
+            progress(f"{shown or name} run {i + 1} (at most {max_runs}): max error {err:.3g}")
         try:
             nxt, why = (update(tr, gains), None) if math.isfinite(err) else (None, "the run diverged")
         except _Failed as exc:
@@ -701,16 +729,18 @@ def _cross_check(ls: Method, ph: Method, exp: Scenario, trace_of) -> None:
             return
 
 
-def tune(s: Scenario, max_runs: int = 10, progress: Callable[[str], None] | None = None) -> Tuning:
+def tune(s: Scenario, max_runs: int = 10, progress: Callable[[str], None] | None = None) -> "Tuning | ChannelsTuning":
     """Identify the feedforward gains of a scenario's plant by both methods, judge and score them.
 
     `progress` is called with a line after each run (the CLI prints them on stderr as they come).
     """
-    from ..plant import build_lumped
+    from .. import plant as plant_mod
 
     if max_runs < 1:
         raise InputError("tune", "max_runs", f"must be at least 1 (got {max_runs})")
-    plant = build_lumped(s, "ffbench tune")
+    plant = plant_mod.build(s)
+    if not plant.lumped:  # no true gains to score against: each joint's fit is judged by what its gains do
+        return tune_channels(s, plant, max_runs, progress)
     two = plant.two_mass
     exp = experiment(s, two)
     names = GAINS + (FLEX_GAINS if two else ())
@@ -776,3 +806,261 @@ def tune(s: Scenario, max_runs: int = 10, progress: Callable[[str], None] | None
         problems=problems,
         advice=advice,
     )
+
+
+# -- a plant without a lumped model: each joint's gains on its own basis --------------------------
+
+
+def channel_trace(tr: Trace, j: int) -> Trace:
+    """Channel j of a run as a one-joint trace: its columns under their base names, its phases from its own setpoint.
+
+    A run of one joint is itself.
+    """
+    if not tr.joints:
+        return tr
+    from ..results.trace import CHANNEL_COLUMNS
+
+    suffix = f"_{tr.joints[j]}"
+    cols = {base: tr[base + suffix] for base in CHANNEL_COLUMNS if base + suffix in tr}
+    x = setpoint_mod.Samples(tr.t, *(cols[f"setpoint_{d}" if d != "position" else "setpoint"] for d in setpoint_mod.DERIVATIVES))
+    return Trace({"t": tr.t, "phase": setpoint_mod.phases(x).astype(float), **cols}, tr.rate, tr.diverged_at, tr.divergence, tr.interrupted_at)
+
+
+@dataclass
+class ChannelTuning:
+    """One joint's outcome of ``ffbench tune`` on a plant without a lumped model.
+
+    Attributes:
+        joint, unit: the joint and its position unit ("m" or "rad"; forces in N or N m).
+        least_squares: the fit of the joint's force on its own setpoint's derivatives (`Method`).
+        error_before: its max error on the tuning move under PD alone [m or rad].
+        residual: rms of the force the fit does not explain / rms of the force, on the best run's moving ticks:
+            what the joint's own acceleration, velocity and direction cannot express (on an arm, the coupling).
+        scenario_before, scenario_after: its max |error| on the scenario's own run, as given and with the tuned gains.
+        inverse_dynamics: the same with the inverse-dynamics feedforward (feedforward.mode = "model"; None: not available).
+    """
+
+    joint: str
+    unit: str
+    least_squares: Method
+    error_before: float
+    residual: float | None = None
+    scenario_before: float | None = None
+    scenario_after: float | None = None
+    inverse_dynamics: float | None = None
+
+    @property
+    def reliable(self) -> bool:
+        return self.least_squares.reliable
+
+
+@dataclass
+class ChannelsTuning:
+    """The outcome of ``ffbench tune`` on a plant without a lumped model (a robot, a user's MJCF).
+
+    No true gains exist to score against: each joint's least-squares fit (its force on its own setpoint's
+    derivatives) is judged as one joint's is (excitation, conditioning, physical signs, convergence) and by
+    what its gains do: the scenario run again with them, per joint, beside the inverse-dynamics feedforward.
+
+    Attributes:
+        channels: one `ChannelTuning` per joint, in actuator order.
+        notes: what the per-joint basis misses, measured (its residual, the inverse dynamics' error).
+        tip: the tool point's metrics (`TIP_METRICS`) on the scenario's run: [as given, tuned, inverse dynamics].
+    """
+
+    scenario: Scenario
+    experiment: Scenario
+    channels: list[ChannelTuning]
+    timing: LoopTiming | None = None
+    problems: list[str] = field(default_factory=list)
+    advice: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    tip: dict[str, list[float]] = field(default_factory=dict)
+
+    @property
+    def joints(self) -> tuple[str, ...]:
+        return tuple(c.joint for c in self.channels)
+
+    @property
+    def reliable(self) -> bool:
+        return not self.problems and all(c.reliable for c in self.channels)
+
+    @property
+    def gains(self) -> dict[str, list[float]]:
+        """The gains to use, per joint in actuator order (0 where a joint's move does not determine a gain)."""
+        each = [c.least_squares.result or {n: 0.0 for n in GAINS} for c in self.channels]
+        return {n: [g[n] for g in each] for n in GAINS}
+
+
+def _combined(gains: list[dict[str, float]]) -> dict:
+    """Channels' gains as the scenario's feedforward keys: one value for one channel, a list (actuator order) for several."""
+    return dict(gains[0]) if len(gains) == 1 else {k: [g[k] for g in gains] for k in gains[0]}
+
+
+#: A plant of several joints rests this many closed-loop time constants (its slowest pole, integral action on) before each tuning move.
+REST_TIME_CONSTANTS = 5.0
+
+
+def _hold(exp: Scenario, tr: Trace) -> float:
+    """The force holding a joint at rest just before the move (gravity on a vertical axis; 0 on a free one) [N or N m]."""
+    rest = tr["force"][tr.t < exp.trajectory.start]
+    return float(rest[-1]) if len(rest) else 0.0
+
+
+def _moving_error(exp: Scenario, tr: Trace) -> float:
+    """The max |error| from the move's start on: what feedforward acts on (not the settling under gravity before it)."""
+    e = measured_error(tr)[tr.t >= exp.trajectory.start]
+    return float(np.max(np.abs(e))) if len(e) else 0.0
+
+
+def _judge_channel(c: ChannelTuning, exp: Scenario, tr: Trace, x: setpoint_mod.Samples, max_runs: int) -> None:
+    """Fill in a joint's shares, residual, condition, error after and problems, as `_judge` does for one joint."""
+    m = c.least_squares
+    if m.gains is None:
+        return
+    A, moving = _basis(exp, tr, GAINS, x)
+    force = tr["force"][moving] - _hold(exp, tr)
+    rms_f = float(np.sqrt(np.mean(force**2))) if len(force) else 0.0
+    theta = np.array([m.gains[n] for n in GAINS])
+    if rms_f > 0:
+        m.shares = {n: float(np.sqrt(np.mean((A[:, i] * theta[i]) ** 2))) / rms_f for i, n in enumerate(GAINS)}
+        c.residual = float(np.sqrt(np.mean((force - A @ theta) ** 2))) / rms_f
+    m.error_after = _moving_error(exp, tr) if len(tr) == exp.n_ticks else math.inf
+    for n in GAINS:
+        why = _physical(n, m.gains[n], m.shares.get(n, 0.0), False, "a")
+        if why:
+            m.problems.append(f"non-physical gain: {why}")
+    if m.shares and m.shares.get("kfa", 0.0) < MIN_MASS_SHARE:
+        m.problems.append(f"too little excitation: the kfa term is {m.shares.get('kfa', 0.0):.2%} of the force "
+                          f"(under {MIN_MASS_SHARE:.0%}), so the joint's inertia is not determined")
+        m.advice.append(f"move {c.joint} further or faster (its trajectory.target, max_acceleration)")
+    m.condition, pair = condition(exp, tr, GAINS, x)
+    if m.condition > MAX_CONDITION:
+        m.problems.append(f"too little excitation: poorly conditioned regression (condition number {m.condition:.3g} > {MAX_CONDITION:g}): "
+                          f"the move hardly separates {pair[0]} from {pair[1]}")
+        m.advice.append("use a move with distinct phases (about a third each accelerating, at constant velocity, decelerating)")
+    best = next(r for r in m.history if r.gains == m.gains)
+    if best.update is not None and rms_f > 0:
+        change = float(np.sqrt(np.mean((A @ np.array([best.update[n] - m.gains[n] for n in GAINS])) ** 2))) / rms_f
+        if change > CONVERGED_SHARE:
+            m.problems.append(f"not converged in {m.runs} runs: one more update would change the feedforward by {change:.1%} of the force")
+            m.advice.append("allow more runs (--runs)")
+    if not m.error_after < c.error_before:
+        m.problems.append(f"the gains do not lower {c.joint}'s error on its tuning move ({c.error_before:.3g} -> {m.error_after:.3g} {c.unit})")
+
+
+def tune_channels(s: Scenario, plant, max_runs: int = 10, progress: Callable[[str], None] | None = None) -> ChannelsTuning:
+    """``ffbench tune`` on a plant without a lumped model: each joint's least-squares fit, judged by what its gains do.
+
+    The experiment moves one joint at a time, as a drive is commissioned: joint j goes to its
+    trajectory.target and back (`experiment`) while the others hold their home positions under PD. Its
+    force, less the force that held it at rest (gravity), is regressed on its own setpoint's
+    acceleration, velocity and direction, run by run with the estimate fed forward (`_iterate`, as for
+    one joint). Moving the joints together would let each joint's fit absorb the others' coupling torques
+    (they accelerate in step), gains right for that move only and of any sign. The notes' phase procedure
+    is not run: it reads the error through one mass's error dynamics, which joints of an arm do not have.
+    """
+    from ..plan import _setpoint
+    from ..plant.robot import per_joint
+
+    tr_ = s.trajectory
+    if tr_.kind != "point_to_point" or tr_.target is None:
+        raise InputError(s.source, "trajectory.target", f"ffbench tune on a plant of several joints ({', '.join(plant.joints)}) moves each joint "
+                         "to its target and back: give a point-to-point move with trajectory.target, one position per joint")
+    home = plant.home[list(plant.qpos)]
+    target = per_joint(s, plant, "trajectory.target")
+    problems: list[str] = []
+    advice: list[str] = []
+    timing = loop_timing(s)
+    if timing is not None and not timing.stable:
+        problems.append(f"the loop is unstable: its largest discrete pole has |z| = {timing.max_abs_z:.9g} > 1, so no run settles")
+        advice.append("stabilise the loop first: lower controller.kp or raise controller.kv (see ffbench modes)")
+        empty = [ChannelTuning(c.name, c.unit, Method("least squares", None, [], failed="not run: the loop is unstable"), math.inf) for c in plant.channels]
+        return ChannelsTuning(s, s, empty, timing, problems, advice)
+    # At rest long enough for the integral action (kept: least squares reads the force, not the error profile) to hold gravity.
+    rest = max(tr_.start, REST_TIME_CONSTANTS * timing.time_constant) if timing is not None and math.isfinite(timing.time_constant) else tr_.start
+    channels: list[ChannelTuning] = []
+    exps: list[Scenario] = []
+    for j, ch in enumerate(plant.channels):
+        alone = tuple(float(target[i] if i == j else home[i]) for i in range(plant.n))
+        one = s.replace(trajectory=dataclasses.replace(tr_, target=alone, start=rest), controller=dataclasses.replace(s.controller, ki=0.0))
+        exp = experiment(one)
+        exp = exp.replace(controller=dataclasses.replace(exp.controller, ki=s.controller.ki))
+        exps.append(exp)
+        if alone[j] == home[j]:
+            channels.append(ChannelTuning(ch.name, ch.unit, Method("least squares", None, [], failed="its target is its home position: it does not move"), 0.0))
+            continue
+        x = _setpoint(exp, plant, None)[0].sample(np.arange(exp.n_ticks) / exp.controller.rate + 0.5 / exp.controller.rate).joint(j)
+
+        def play(g, exp=exp, j=j):
+            return channel_trace(runner.whole(runner.run(with_gains(exp, _combined([g if i == j else dict.fromkeys(GAINS, 0.0) for i in range(plant.n)])))).trace, j)
+
+        before = _moving_error(exp, play(dict.fromkeys(GAINS, 0.0)))
+        if progress is not None:
+            progress(f"{ch.name} alone, PD: max error {before:.3g} {ch.unit}")
+        m = _iterate("least squares", exp, dict.fromkeys(GAINS, 0.0), lambda tr, g, exp=exp, x=x: _least_squares_step(exp, tr, GAINS, x, _hold(exp, tr)),
+                     max_runs, None if progress is None else (lambda line, u=ch.unit: progress(f"{line} {u}")), play=play, shown=f"{ch.name} least squares",
+                     error=lambda tr, exp=exp: _moving_error(exp, tr))
+        c = ChannelTuning(ch.name, ch.unit, m, before)
+        if m.gains is not None:
+            _judge_channel(c, exp, play(m.gains), x, max_runs)
+        channels.append(c)
+    out = ChannelsTuning(s, exps[0], channels, timing, problems, advice)
+    if any(c.least_squares.gains is not None for c in channels):
+        _verdict_runs(out)
+    return out
+
+
+MOVING = ("accelerating", "constant_velocity", "decelerating")
+
+
+#: The tool point's metrics the verdict reports, where the plant has a tool point.
+TIP_METRICS = ("max_tip_error", "rms_tip_error")
+
+
+def _max_errors(s: Scenario, joints: tuple[str, ...], tip: dict[str, list]) -> list[float]:
+    """Each joint's max |error| while the setpoint moves (what feedforward acts on) on a run of the scenario; its tool point's metrics appended to `tip`."""
+    metrics = runner.run(s).metrics
+    for k in TIP_METRICS:
+        if metrics.get(k) is not None:
+            tip.setdefault(k, []).append(float(metrics[k]))
+    return [max(float(metrics.get(f"max_abs_error_{p}_{j}") or 0.0) for p in MOVING) for j in joints]
+
+
+def _verdict_runs(t: ChannelsTuning) -> None:
+    """Judge the gains by what they do: the scenario run as given, with the tuned gains, and with the inverse dynamics."""
+    s, exp, joints = t.scenario, t.experiment, t.joints
+    ff = exp.feedforward
+    tuned = s.replace(feedforward=Feedforward(lookahead=ff.lookahead, hold_compensation=True, **{k: tuple(v) for k, v in t.gains.items()}))
+    tip = t.tip
+    before, after = _max_errors(s, joints, tip), _max_errors(tuned, joints, tip)
+    try:
+        inverse = _max_errors(s.replace(feedforward=Feedforward(mode="model", lookahead=ff.lookahead, hold_compensation=True)), joints, tip)
+    except InputError:
+        inverse = [None] * len(joints)
+    for c, b, a, i in zip(t.channels, before, after, inverse):
+        c.scenario_before, c.scenario_after, c.inverse_dynamics = b, a, i
+        if c.least_squares.gains is not None and not a < b:
+            c.least_squares.problems.append(f"the tuned gains do not lower {c.joint}'s error on the scenario's own move ({b:.3g} -> {a:.3g} {c.unit})")
+    for c in t.channels:
+        m = c.least_squares
+        if m.gains is None or not m.error_after:
+            continue
+        alone = c.error_before / m.error_after
+        if alone < MIN_IMPROVEMENT or (c.residual or 0.0) > CONVERGED_SHARE:
+            bar = f" (under one joint's bar of {MIN_IMPROVEMENT:g}x)" if alone < MIN_IMPROVEMENT else ""
+            t.notes.append(f"{c.joint}: moving alone its max error fell {alone:.3g}x{bar}; the fit leaves "
+                           f"{c.residual:.1%} of its force unexplained: what its own acceleration, velocity and direction cannot express "
+                           "(friction that is not Fc sign(v) about a reversal or at rest, the other joints' reaction)")
+    coupled = [c for c in t.channels if c.least_squares.error_after and c.scenario_after and c.scenario_before
+               and c.scenario_before / c.scenario_after < 0.5 * c.error_before / c.least_squares.error_after]
+    if coupled:
+        each = ", ".join(f"{c.joint} {c.error_before / c.least_squares.error_after:.3g}x alone but {c.scenario_before / c.scenario_after:.3g}x "
+                         "on the scenario's move" for c in coupled)
+        t.notes.append(f"coupling: with the joints moving together the tuned gains do much less ({each}): a per-joint basis cannot express "
+                       "what couples the joints (the arm's pose-dependent inertia, the other joints' accelerations, Coriolis and centrifugal forces)")
+    better = [c for c in t.channels if c.inverse_dynamics is not None and c.scenario_after and c.inverse_dynamics < c.scenario_after]
+    if better:
+        ratio = max(c.scenario_after / c.inverse_dynamics for c in better if c.inverse_dynamics)
+        t.notes.append(f"the inverse-dynamics feedforward (feedforward.mode = \"model\"), which has the coupling, leaves up to {ratio:.3g}x less error "
+                       "than the tuned gains on the scenario's move: use it where the model is known")

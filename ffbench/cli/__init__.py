@@ -595,7 +595,7 @@ def _tuning_section(gains: dict[str, float], undetermined: list[str], extra: dic
     """The [feedforward] section to paste: the gains, 0 with a comment for those the move does not determine."""
     lines = ["[feedforward]"]
     for k, v in gains.items():
-        lines.append(f"{k} = {round(v, 6)!r}" + ("   # not determined by the tuning move (its term is under 1 % of the force): 0" if k in undetermined else ""))
+        lines.append(f"{k} = {(v if isinstance(v, list) else round(v, 6))!r}" + ("   # not determined by the tuning move (its term is under 1 % of the force): 0" if k in undetermined else ""))
     for k, v in extra.items():
         lines.append(f"{k} = {str(v).lower() if isinstance(v, bool) else repr(v)}   # as in the tuning experiment")
     return "\n".join(lines)
@@ -614,11 +614,16 @@ def cmd_tune(args: argparse.Namespace) -> int:
         raise InputError("--write", _shown(args.write), "the tuned scenario is TOML: give a path ending in .toml")
     _not_the_input("--write", args.write, path)
     _check_outputs(args, {"--write": [Path(args.write)] if args.write else []})  # before the first run, not after all of them
-    m_ = _units(s, "m")[0]
-    t = _unless_interrupted(lambda: tune_mod.tune(s, max_runs=args.runs, progress=lambda line: print(f"tune: {line} {m_}", file=sys.stderr, flush=True)))
+    from .. import plant as plant_mod
+
+    # A plant of several joints says each joint's unit in its progress lines.
+    m_ = f" {_units(s, 'm')[0]}" if plant_mod.build(s).lumped else ""
+    t = _unless_interrupted(lambda: tune_mod.tune(s, max_runs=args.runs, progress=lambda line: print(f"tune: {line}{m_}", file=sys.stderr, flush=True)))
     if t is None:
         print(_interrupted_line("ffbench tune did not finish: no gains (a run cut short identifies nothing)"), file=sys.stderr)
         return _interrupt_code()
+    if isinstance(t, tune_mod.ChannelsTuning):
+        return _tune_channels_report(args, s, t)
     m_, ms_, mss_ = _units(s, "m", "m/s", "m/s^2")  # rad, rad/s, rad/s^2 on a rotary plant
     exp, e_ff = t.experiment.trajectory, t.experiment.feedforward
     how = "the scenario's own tuning move" if t.own_move else "built from the scenario's limits"
@@ -690,6 +695,68 @@ def cmd_tune(args: argparse.Namespace) -> int:
         print(f"tuned scenario: {_shown(args.write)}")
     else:
         print(f"the {chosen.name} gains, to paste into the scenario:\n" + _tuning_section(gains, chosen.undetermined, extra))
+    return 0
+
+
+def _tune_channels_report(args: argparse.Namespace, s, t) -> int:
+    """`cmd_tune` on a plant without a lumped model: each joint's gains, what they do, the verdict, the keys to paste."""
+    import tomli_w
+
+    from ..analysis import tuning as tune_mod
+    from ..scenario import joint_values
+
+    exp, e_ff = t.experiment.trajectory, t.experiment.feedforward
+    targets = ", ".join(f"{c.joint} {x:g} {c.unit}" for c, x in zip(t.channels, joint_values(s.trajectory.target)))
+    print(f"== tuning {s.name}: each joint alone to its target and back, the others held ({targets}), order {exp.order}, "
+          f"at rest {exp.start:.3g} s before each move; PD{'+I' if any(joint_values(s.controller.ki)) else ''} as in the scenario; "
+          "least squares on each joint's own setpoint (no true plant to score against)")
+    g = lambda v: f"{v:.5g}" if v is not None else "-"  # noqa: E731
+    rows = [[c.joint] + [g((c.least_squares.gains or {}).get(n)) for n in tune_mod.GAINS]
+            + [f"{c.residual:.1%}" if c.residual is not None else "-", g(c.least_squares.condition), f"{c.error_before:.3g}", g(c.least_squares.error_after),
+               g(c.scenario_before), g(c.scenario_after), g(c.inverse_dynamics), c.unit] for c in t.channels]
+    print(_table(rows, ["joint", *tune_mod.GAINS, "residual", "condition", "alone: PD", "tuned", "scenario: as given", "tuned", "inverse dynamics", "unit"]))
+    print("   (max |error| while moving: each joint alone on its tuning move; on the scenario's own move as given, with the tuned gains, "
+          "and with the inverse-dynamics feedforward, feedforward.mode = \"model\")")
+    for k, (before, after, *inverse) in t.tip.items():
+        print(f"   {k}: as given {before:.3g} m, tuned {after:.3g} m ({before / after:.3g}x lower)" + (f", inverse dynamics {inverse[0]:.3g} m" if inverse else ""))
+    print("\nverdict:")
+    for c in t.channels:
+        m = c.least_squares
+        if m.reliable:
+            print(f"  {c.joint:16s} reliable")
+            continue
+        reasons = ([f"failed: {m.failed}"] if m.failed else []) + [p for p in m.problems if p != m.failed] + [p for p in t.problems]
+        print(f"  {c.joint:16s} unreliable: {reasons[0]}")
+        for r in reasons[1:]:
+            print(f"  {'':16s} and: {r}")
+        for a in m.advice + t.advice:
+            print(f"  {'':16s} change: {a}")
+    for note in t.notes:
+        print(f"  note: {note}")
+    if not t.reliable:
+        first = next((c for c in t.channels if not c.reliable), None)
+        why = (first.least_squares.failed or (first.least_squares.problems or ["see the verdicts above"])[0]) if first else t.problems[0]
+        print(f"\nunreliable: {first.joint + ': ' if first else ''}{why}")
+        if args.write:
+            print(f"nothing written to {_shown(args.write)}: there are no gains to trust")
+        return 1
+    gains = {k: [round(v, 6) for v in vs] for k, vs in t.gains.items()}
+    extra = {k: getattr(e_ff, k) for k in ("lookahead", "hold_compensation") if getattr(e_ff, k) != getattr(s.feedforward, k)}
+    print("\nreliable: each joint's least-squares gains (a per-joint basis: see the notes for what it misses)")
+    if args.write:
+        data = s.to_dict()
+        data["feedforward"] = {k: v for k, v in data["feedforward"].items() if k not in ("mode", "target", "model_error")}
+        data["feedforward"].update({"mode": "gains", **gains, **extra})
+        data["name"] = Path(args.write).stem
+        tips = t.tip.get("max_tip_error")
+        data["description"] = (f"Tuned from {s.name} by ffbench tune (least squares per joint, each joint moved alone): on the scenario's move the max error "
+                               "while moving " + ", ".join(f"{c.joint} {c.scenario_before:.3g} -> {c.scenario_after:.3g} {c.unit}" for c in t.channels)
+                               + (f", tool point {tips[0]:.3g} -> {tips[1]:.3g} m" if tips else "") + ".")
+        data.pop("expect", None)  # the source's bounds are for its own feedforward
+        write_atomic(Path(args.write), tomli_w.dumps(data))
+        print(f"tuned scenario: {_shown(args.write)}")
+    else:
+        print("the least squares gains, one per joint (" + ", ".join(t.joints) + "), to paste into the scenario:\n" + _tuning_section(gains, [], extra))
     return 0
 
 
