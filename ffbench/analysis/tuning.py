@@ -836,7 +836,7 @@ class ChannelTuning:
         error_before: its max error on the tuning move under PD alone [m or rad].
         residual: rms of the force the fit does not explain / rms of the force, on the best run's moving ticks:
             what the joint's own acceleration, velocity and direction cannot express (on an arm, the coupling).
-        scenario_before, scenario_after: its max |error| on the scenario's own run, as given and with the tuned gains.
+        scenario_before, scenario_after: its max |error| while moving on the scenario's own move, PD alone and with the tuned gains.
         inverse_dynamics: the same with the inverse-dynamics feedforward (feedforward.mode = "model"; None: not available).
     """
 
@@ -865,7 +865,7 @@ class ChannelsTuning:
     Attributes:
         channels: one `ChannelTuning` per joint, in actuator order.
         notes: what the per-joint basis misses, measured (its residual, the inverse dynamics' error).
-        tip: the tool point's metrics (`TIP_METRICS`) on the scenario's run: [as given, tuned, inverse dynamics].
+        tip: the tool point's metrics (`TIP_METRICS`) on the scenario's run: [PD alone, tuned, inverse dynamics].
     """
 
     scenario: Scenario
@@ -902,8 +902,11 @@ REST_TIME_CONSTANTS = 5.0
 
 
 def _hold(exp: Scenario, tr: Trace) -> float:
-    """The force holding a joint at rest just before the move (gravity on a vertical axis; 0 on a free one) [N or N m]."""
-    rest = tr["force"][tr.t < exp.trajectory.start]
+    """The force holding a joint at rest just before the move (gravity on a vertical axis; 0 on a free one) [N or N m].
+
+    The feedback's: the feedforward may already act at that tick (it looks ahead by the delay and half a period).
+    """
+    rest = tr["force_feedback"][tr.t < exp.trajectory.start]
     return float(rest[-1]) if len(rest) else 0.0
 
 
@@ -965,7 +968,7 @@ def tune_channels(s: Scenario, plant, max_runs: int = 10, progress: Callable[[st
 
     tr_ = s.trajectory
     if tr_.kind != "point_to_point" or tr_.target is None:
-        raise InputError(s.source, "trajectory.target", f"ffbench tune on a plant of several joints ({', '.join(plant.joints)}) moves each joint "
+        raise InputError(s.source, "trajectory.kind" if tr_.kind != "point_to_point" else "trajectory.target", f"ffbench tune on a plant of several joints ({', '.join(plant.joints)}) moves each joint "
                          "to its target and back: give a point-to-point move with trajectory.target, one position per joint")
     home = plant.home[list(plant.qpos)]
     target = per_joint(s, plant, "trajectory.target")
@@ -1018,12 +1021,16 @@ MOVING = ("accelerating", "constant_velocity", "decelerating")
 TIP_METRICS = ("max_tip_error", "rms_tip_error")
 
 
-def _max_errors(s: Scenario, joints: tuple[str, ...], tip: dict[str, list]) -> list[float]:
-    """Each joint's max |error| while the setpoint moves (what feedforward acts on) on a run of the scenario; its tool point's metrics appended to `tip`."""
+def _max_errors(s: Scenario, joints: tuple[str, ...], tip: dict[str, list], rms: list) -> list[float]:
+    """Each joint's max |error| while the setpoint moves (what feedforward acts on) on a run of the scenario.
+
+    Its tool point's metrics are appended to `tip`, each joint's rms error to `rms` (one list per run).
+    """
     metrics = runner.run(s).metrics
     for k in TIP_METRICS:
         if metrics.get(k) is not None:
             tip.setdefault(k, []).append(float(metrics[k]))
+    rms.append([float(metrics.get(f"rms_error_{j}") or 0.0) for j in joints])
     return [max(float(metrics.get(f"max_abs_error_{p}_{j}") or 0.0) for p in MOVING) for j in joints]
 
 
@@ -1032,12 +1039,17 @@ def _verdict_runs(t: ChannelsTuning) -> None:
     s, exp, joints = t.scenario, t.experiment, t.joints
     ff = exp.feedforward
     tuned = s.replace(feedforward=Feedforward(lookahead=ff.lookahead, hold_compensation=True, **{k: tuple(v) for k, v in t.gains.items()}))
-    tip = t.tip
-    before, after = _max_errors(s, joints, tip), _max_errors(tuned, joints, tip)
+    tip, rms = t.tip, []
+    # Before: PD alone (the scenario's own feedforward, which the tuned gains replace, is what the inverse dynamics run shows for a model).
+    before, after = _max_errors(s.replace(feedforward=Feedforward()), joints, tip, rms), _max_errors(tuned, joints, tip, rms)
     try:
-        inverse = _max_errors(s.replace(feedforward=Feedforward(mode="model", lookahead=ff.lookahead, hold_compensation=True)), joints, tip)
+        inverse = _max_errors(s.replace(feedforward=Feedforward(mode="model", lookahead=ff.lookahead, hold_compensation=True)), joints, tip, rms)
     except InputError:
         inverse = [None] * len(joints)
+    worse = [(c, b, a) for c, b, a in zip(t.channels, rms[0], rms[1]) if a > b]
+    if worse:
+        t.notes.append("coupling: on the scenario's move the rms error rises for " + ", ".join(f"{c.joint} ({b:.3g} -> {a:.3g} {c.unit})" for c, b, a in worse)
+                       + ": what the joints do to each other is not in a per-joint basis")
     for c, b, a, i in zip(t.channels, before, after, inverse):
         c.scenario_before, c.scenario_after, c.inverse_dynamics = b, a, i
         if c.least_squares.gains is not None and not a < b:

@@ -714,11 +714,12 @@ def _tune_channels_report(args: argparse.Namespace, s, t) -> int:
     rows = [[c.joint] + [g((c.least_squares.gains or {}).get(n)) for n in tune_mod.GAINS]
             + [f"{c.residual:.1%}" if c.residual is not None else "-", g(c.least_squares.condition), f"{c.error_before:.3g}", g(c.least_squares.error_after),
                g(c.scenario_before), g(c.scenario_after), g(c.inverse_dynamics), c.unit] for c in t.channels]
-    print(_table(rows, ["joint", *tune_mod.GAINS, "residual", "condition", "alone: PD", "tuned", "scenario: as given", "tuned", "inverse dynamics", "unit"]))
-    print("   (max |error| while moving: each joint alone on its tuning move; on the scenario's own move as given, with the tuned gains, "
+    print(_table(rows, ["joint", *tune_mod.GAINS, "residual", "condition", "alone: PD", "tuned", "scenario: PD", "tuned", "inverse dynamics", "unit"]))
+    print("   (max |error| while moving: each joint alone on its tuning move; on the scenario's own move PD alone, with the tuned gains, "
           "and with the inverse-dynamics feedforward, feedforward.mode = \"model\")")
     for k, (before, after, *inverse) in t.tip.items():
-        print(f"   {k}: as given {before:.3g} m, tuned {after:.3g} m ({before / after:.3g}x lower)" + (f", inverse dynamics {inverse[0]:.3g} m" if inverse else ""))
+        ratio = f"{before / after:.3g}x lower" if after < before else "not lower"
+        print(f"   {k}: PD alone {before:.3g} m, tuned {after:.3g} m ({ratio})" + (f", inverse dynamics {inverse[0]:.3g} m" if inverse else ""))
     print("\nverdict:")
     for c in t.channels:
         m = c.least_squares
@@ -741,7 +742,8 @@ def _tune_channels_report(args: argparse.Namespace, s, t) -> int:
             print(f"nothing written to {_shown(args.write)}: there are no gains to trust")
         return 1
     gains = {k: [round(v, 6) for v in vs] for k, vs in t.gains.items()}
-    extra = {k: getattr(e_ff, k) for k in ("lookahead", "hold_compensation") if getattr(e_ff, k) != getattr(s.feedforward, k)}
+    extra = ({"mode": "gains"} if s.feedforward.mode != "gains" else {}) | {
+        k: getattr(e_ff, k) for k in ("lookahead", "hold_compensation") if getattr(e_ff, k) != getattr(s.feedforward, k)}
     print("\nreliable: each joint's least-squares gains (a per-joint basis: see the notes for what it misses)")
     if args.write:
         data = s.to_dict()
@@ -750,7 +752,7 @@ def _tune_channels_report(args: argparse.Namespace, s, t) -> int:
         data["name"] = Path(args.write).stem
         tips = t.tip.get("max_tip_error")
         data["description"] = (f"Tuned from {s.name} by ffbench tune (least squares per joint, each joint moved alone): on the scenario's move the max error "
-                               "while moving " + ", ".join(f"{c.joint} {c.scenario_before:.3g} -> {c.scenario_after:.3g} {c.unit}" for c in t.channels)
+                               "while moving under PD alone -> with these gains " + ", ".join(f"{c.joint} {c.scenario_before:.3g} -> {c.scenario_after:.3g} {c.unit}" for c in t.channels)
                                + (f", tool point {tips[0]:.3g} -> {tips[1]:.3g} m" if tips else "") + ".")
         data.pop("expect", None)  # the source's bounds are for its own feedforward
         write_atomic(Path(args.write), tomli_w.dumps(data))
