@@ -10,6 +10,7 @@ frictionloss from models/scara/scara.xml.
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import tomllib
@@ -77,7 +78,7 @@ def test_the_xy_stages_tuned_gains_are_its_axes_masses_and_damping(xy):
 @pytest.fixture(scope="module")
 def scara_cli(tmp_path_factory):
     out = tmp_path_factory.mktemp("scara") / "tuned.toml"
-    return cli("tune", SCENARIOS / "scara-pd.toml", "--write", out), out
+    return cli("tune", SCENARIOS / "scara-pd.toml", "--write", out, "--json", out.with_suffix(".json")), out
 
 
 def test_tune_on_the_scara_gives_each_joints_inertia_and_friction(scara_cli):
@@ -144,3 +145,20 @@ def test_bad_input_is_one_line_exit_2(overrides, key):
     assert proc.returncode == 2, proc.stdout + proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and key in lines[0] and "Traceback" not in proc.stderr, proc.stderr
+
+
+def test_tune_json_keys_are_base_names_for_one_joint_and_base_joint_for_several(scara_cli):
+    proc, out = scara_cli
+    data = json.loads(out.with_suffix(".json").read_text())
+    ff = tomllib.loads(out.read_text())["feedforward"]
+    assert data["joints"] == ["shoulder", "elbow", "quill"] and data["reliable"] is True
+    for j, joint in enumerate(data["joints"]):
+        for name in ("kfa", "kfv", "kfc"):
+            assert round(data[f"{name}_{joint}"], 6) == ff[name][j], (name, joint)
+        assert data[f"scenario_error_tuned_{joint}"] < data[f"scenario_error_pd_{joint}"], joint
+    assert data["max_tip_error_tuned"] < data["max_tip_error_pd"] / 3
+    assert not any(k in data for k in ("kfa", "error_before")), "several joints: no one-joint names"
+    one = cli("tune", "notes-friction-no-ff", "--runs", "2", "--json", out.with_name("one.json"))
+    assert one.returncode in (0, 1), one.stderr
+    data = json.loads(out.with_name("one.json").read_text())
+    assert data["true_kfa"] == 1.0 and "error_before" in data and "kfa" in data["least_squares"]["gains"] and "kfa_a" not in data

@@ -613,7 +613,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if args.write and Path(args.write).suffix != ".toml":
         raise InputError("--write", _shown(args.write), "the tuned scenario is TOML: give a path ending in .toml")
     _not_the_input("--write", args.write, path)
-    _check_outputs(args, {"--write": [Path(args.write)] if args.write else []})  # before the first run, not after all of them
+    _json_path(args.json)
+    _check_outputs(args, {"--write": [Path(args.write)] if args.write else [], "--json": [Path(args.json)] if args.json else []})  # before the first run
     from .. import plant as plant_mod
 
     # A plant of several joints says each joint's unit in its progress lines.
@@ -622,6 +623,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if t is None:
         print(_interrupted_line("ffbench tune did not finish: no gains (a run cut short identifies nothing)"), file=sys.stderr)
         return _interrupt_code()
+    if args.json:
+        write_atomic(Path(args.json), json.dumps(json_safe(_tune_json(t)), indent=2) + "\n")
     if isinstance(t, tune_mod.ChannelsTuning):
         return _tune_channels_report(args, s, t)
     m_, ms_, mss_ = _units(s, "m", "m/s", "m/s^2")  # rad, rad/s, rad/s^2 on a rotary plant
@@ -696,6 +699,29 @@ def cmd_tune(args: argparse.Namespace) -> int:
     else:
         print(f"the {chosen.name} gains, to paste into the scenario:\n" + _tuning_section(gains, chosen.undetermined, extra))
     return 0
+
+
+def _tune_json(t) -> dict:
+    """`ffbench tune --json`: base names for one joint (kfa, error_before, ...), ``<base>_<joint>`` for several."""
+    from ..analysis import tuning as tune_mod
+
+    if not isinstance(t, tune_mod.ChannelsTuning):
+        chosen = t.chosen
+        method = lambda m: {"gains": m.gains, "result": m.result if m.gains else None, "error_after": m.error_after, "runs": m.runs,  # noqa: E731
+                            "reliable": m.reliable, "failed": m.failed, "problems": m.problems, "advice": m.advice}
+        return {"name": t.scenario.name, "reliable": t.reliable, "method": chosen.name if chosen else None,
+                **(chosen.result if chosen else {}), "error_before": t.error_before, "error_after": chosen.error_after if chosen else None,
+                **{f"true_{k}": v for k, v in t.truth.items()}, "least_squares": method(t.least_squares), "phase_procedure": method(t.phase)}
+    out: dict = {"name": t.scenario.name, "reliable": t.reliable, "method": "least squares", "joints": list(t.joints)}
+    for c in t.channels:
+        m, j = c.least_squares, c.joint
+        out |= {f"{n}_{j}": v for n, v in (m.result or dict.fromkeys(tune_mod.GAINS)).items()}
+        out |= {f"error_before_{j}": c.error_before, f"error_after_{j}": m.error_after, f"residual_{j}": c.residual, f"condition_{j}": m.condition,
+                f"scenario_error_pd_{j}": c.scenario_before, f"scenario_error_tuned_{j}": c.scenario_after,
+                f"scenario_error_inverse_dynamics_{j}": c.inverse_dynamics, f"reliable_{j}": c.reliable, f"problems_{j}": ([m.failed] if m.failed else []) + m.problems}
+    for k, values in t.tip.items():
+        out |= dict(zip((f"{k}_pd", f"{k}_tuned", f"{k}_inverse_dynamics"), values))
+    return out | {"problems": t.problems, "notes": t.notes}
 
 
 def _tune_channels_report(args: argparse.Namespace, s, t) -> int:
@@ -1374,6 +1400,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
     p.add_argument("--write", metavar="PATH.toml", help="write the scenario with the tuned gains, if reliable (default: print the [feedforward] section)")
     p.add_argument("--runs", type=int, default=10, help="at most this many runs per method (default 10; at least 1)")
+    p.add_argument("--json", metavar="PATH", help="write the gains, errors and verdict as JSON (several joints: keys <base>_<joint>)")
     p.set_defaults(func=cmd_tune)
 
     p = sub.add_parser("learn", help="iterative learning control on the scenario's move; fits the learned force on the feedforward basis")
