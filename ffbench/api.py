@@ -130,7 +130,8 @@ def modes(s: Scenario) -> Modes:
 
 
 def tune(s: Scenario, max_runs: int = 10):
-    """The course notes' tuning experiment on the scenario's loop: `ffbench.analysis.tuning.Tuning` (gains, scores, verdict)."""
+    """The course notes' tuning experiment on the scenario's loop: `ffbench.analysis.tuning.Tuning` (gains, scores, verdict);
+    on a plant without a lumped model, each joint's fit: `ffbench.analysis.tuning_channels.ChannelsTuning`."""
     from .analysis import tuning
 
     s = _scenario(s, "tune")

@@ -23,6 +23,7 @@ import pytest
 import ffbench
 from ffbench import resources
 from ffbench.analysis import tuning
+from ffbench.analysis.tuning_channels import ChannelsTuning
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_engine import AXES, XY  # noqa: E402
@@ -49,7 +50,7 @@ def xy(tmp_path_factory):
 
 
 def test_each_axis_of_an_xy_stage_tunes_as_the_one_joint_sliding_mass_it_is(xy):
-    assert isinstance(xy, tuning.ChannelsTuning) and xy.joints == ("x", "y") and xy.reliable, [c.least_squares.problems for c in xy.channels]
+    assert isinstance(xy, ChannelsTuning) and xy.joints == ("x", "y") and xy.reliable, [c.least_squares.problems for c in xy.channels]
     for j, c in enumerate(xy.channels):
         one = tuning.tune(ffbench.from_dict({"name": f"axis-{c.joint}", "duration": 5.0, "plant": {"model": "sliding_mass", **AXES[j]},
                                              "trajectory": {**MOVE, "distance": 0.2}, "controller": {"kp": KP[j], "kv": KV[j]}}))

@@ -623,9 +623,11 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if t is None:
         print(_interrupted_line("ffbench tune did not finish: no gains (a run cut short identifies nothing)"), file=sys.stderr)
         return _interrupt_code()
+    from ..analysis.tuning_channels import ChannelsTuning
+
     if args.json:
         write_atomic(Path(args.json), json.dumps(json_safe(_tune_json(t)), indent=2) + "\n")
-    if isinstance(t, tune_mod.ChannelsTuning):
+    if isinstance(t, ChannelsTuning):
         return _tune_channels_report(args, s, t)
     m_, ms_, mss_ = _units(s, "m", "m/s", "m/s^2")  # rad, rad/s, rad/s^2 on a rotary plant
     exp, e_ff = t.experiment.trajectory, t.experiment.feedforward
@@ -704,8 +706,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
 def _tune_json(t) -> dict:
     """`ffbench tune --json`: base names for one joint (kfa, error_before, ...), ``<base>_<joint>`` for several."""
     from ..analysis import tuning as tune_mod
+    from ..analysis.tuning_channels import ChannelsTuning
 
-    if not isinstance(t, tune_mod.ChannelsTuning):
+    if not isinstance(t, ChannelsTuning):
         chosen = t.chosen
         method = lambda m: {"gains": m.gains, "result": m.result if m.gains else None, "error_after": m.error_after, "runs": m.runs,  # noqa: E731
                             "reliable": m.reliable, "failed": m.failed, "problems": m.problems, "advice": m.advice}
