@@ -68,7 +68,7 @@ import dataclasses
 import math
 import sys
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -77,6 +77,9 @@ from ..plan import setpoint as setpoint_mod
 from ..errors import InputError
 from ..scenario import Feedforward, Scenario, Shaper, Trajectory
 from ..results.trace import Trace
+
+if TYPE_CHECKING:
+    from .tuning_channels import ChannelsTuning
 
 GAINS = ("kfa", "kfv", "kfc")
 FLEX_GAINS = ("kfj", "kfs")
@@ -165,8 +168,15 @@ def _setpoint_stretches(s: Scenario) -> dict[tuple[int, int], float]:
 # -- the experiment ---------------------------------------------------------------------
 
 
-def _one_way(move: Trajectory) -> float:
-    return setpoint_mod.point_to_point(dataclasses.replace(move, back_and_forth=False)).end - move.start
+def _one_way(move: Trajectory, s: Scenario) -> float:
+    """How long the move takes one way [s]; a joint-space move (a target per joint) as its time-synchronised joints take it."""
+    there = dataclasses.replace(move, back_and_forth=False)
+    if move.target is None:
+        return setpoint_mod.point_to_point(there).end - move.start
+    from ..plan import _setpoint
+    from .. import plant as plant_mod
+
+    return _setpoint(s.replace(trajectory=there), plant_mod.build(s), None)[0].end - move.start
 
 
 def _slowed(move: Trajectory, lam: float) -> Trajectory:
@@ -176,7 +186,8 @@ def _slowed(move: Trajectory, lam: float) -> Trajectory:
 
 
 def _with_move(s: Scenario, move: Trajectory) -> Scenario:
-    duration = move.start + 2 * _one_way(move) + move.pause + max(1.0, _one_way(move) / 2)
+    one_way = _one_way(move, s)
+    duration = move.start + 2 * one_way + move.pause + max(1.0, one_way / 2)
     return s.replace(trajectory=move, duration=float(math.ceil(duration * s.controller.rate) / s.controller.rate))
 
 
@@ -200,12 +211,18 @@ def experiment(s: Scenario, two_mass: bool = False, warn: Callable[[str], None] 
     identifications converge to them.
     """
     tr = s.trajectory
-    if s.controller.ki:
-        warn(f"{s.source}: controller.ki = {s.controller.ki:g} is switched off for tuning: integral action hides the error profile")
+    from ..scenario import joint_values
+
+    if any(joint_values(s.controller.ki)):
+        ki = s.controller.ki
+        shown = f"{ki:g}" if np.ndim(ki) == 0 else "[" + ", ".join(f"{k:g}" for k in ki) + "]"
+        warn(f"{s.source}: controller.ki = {shown} is switched off for tuning: integral action hides the error profile")
     ff = Feedforward(lookahead=s.delay_ticks / s.controller.rate, hold_compensation=True)
     base = s.replace(name=f"{s.name}-tuning", controller=dataclasses.replace(s.controller, ki=0.0), feedforward=ff, shaper=Shaper(), expect={})
     if own_move(s, two_mass):
         return _with_move(base, tr)
+    if tr.target is not None:  # a joint-space move: the scenario's own, there and back
+        return _with_move(base, tr if tr.back_and_forth else dataclasses.replace(tr, back_and_forth=True, pause=max(tr.pause, 0.3)))
     d = abs(tr.distance) if tr.kind == "point_to_point" else abs(2 * tr.amplitude)
     d = d or 1.0
     # Thirds: d = 2 v T / 3 and a = 3 v / T = 2 v^2 / d, within the scenario's limits.
@@ -259,7 +276,8 @@ def true_gains(s: Scenario, two_mass: bool) -> dict[str, float]:
 def with_gains(s: Scenario, gains: dict[str, float]) -> Scenario:
     """The scenario with these feedforward gains (gains mode; its look-ahead and hold compensation kept)."""
     ff = s.feedforward
-    return s.replace(feedforward=Feedforward(lookahead=ff.lookahead, hold_compensation=ff.hold_compensation, **{k: float(v) for k, v in gains.items()}))
+    value = lambda v: float(v) if np.ndim(v) == 0 else tuple(map(float, v))  # noqa: E731  (a list: one gain per joint)
+    return s.replace(feedforward=Feedforward(lookahead=ff.lookahead, hold_compensation=ff.hold_compensation, **{k: value(v) for k, v in gains.items()}))
 
 
 def measured_error(tr: Trace) -> np.ndarray:
@@ -274,29 +292,31 @@ class _Failed(Exception):
     """A procedure that cannot produce gains from a run (the reason is the message)."""
 
 
-def _basis(s: Scenario, tr: Trace, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+def _basis(s: Scenario, tr: Trace, names: tuple[str, ...], x: setpoint_mod.Samples | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The regressors at the moving ticks (one column per gain) and the mask of those ticks.
 
-    The force applied after tick k is held for a period: it acts, on average, at its middle.
+    The force applied after tick k is held for a period: it acts, on average, at its middle. `x`: the
+    channel's setpoint sampled there (default: the one-joint scenario's, `_mid_samples`).
     """
     mid = tr.t + 0.5 / s.controller.rate
-    x = setpoint_mod.build(s).sample(mid)
+    x = setpoint_mod.build(s).sample(mid) if x is None else x
     columns = {"kfa": x.acceleration, "kfv": x.velocity, "kfc": np.sign(x.velocity), "kfj": x.jerk, "kfs": np.broadcast_to(x.snap, mid.shape)}
     moving = (tr["phase"] != 0) & (np.abs(x.velocity) > 1e-9)
     return np.column_stack([columns[n][moving] for n in names]), moving
 
 
-def _least_squares_step(s: Scenario, tr: Trace, names: tuple[str, ...]) -> dict[str, float]:
-    A, moving = _basis(s, tr, names)
+def _least_squares_step(s: Scenario, tr: Trace, names: tuple[str, ...], x: setpoint_mod.Samples | None = None, hold: float = 0.0) -> dict[str, float]:
+    """One run's gains: the applied force, less the force holding the joint at rest (`hold`), regressed on the basis."""
+    A, moving = _basis(s, tr, names, x)
     if len(A) < len(names):
         raise _Failed("the setpoint hardly moves: nothing to regress")
-    theta, *_ = np.linalg.lstsq(A, tr["force"][moving], rcond=None)
+    theta, *_ = np.linalg.lstsq(A, tr["force"][moving] - hold, rcond=None)
     return dict(zip(names, map(float, theta)))
 
 
-def condition(s: Scenario, tr: Trace, names: tuple[str, ...]) -> tuple[float, tuple[str, str]]:
+def condition(s: Scenario, tr: Trace, names: tuple[str, ...], x: setpoint_mod.Samples | None = None) -> tuple[float, tuple[str, str]]:
     """Condition number of the column-normalised regressors, and the two gains the move separates worst."""
-    A, _ = _basis(s, tr, names)
+    A, _ = _basis(s, tr, names, x)
     norms = np.linalg.norm(A, axis=0)
     if np.any(norms == 0):
         zero = names[int(np.argmin(norms))]
@@ -396,15 +416,26 @@ class Method:
         return {n: (0.0 if n in self.undetermined else g) for n, g in (self.gains or {}).items()}
 
 
-def _iterate(name: str, exp: Scenario, start: dict[str, float], update, max_runs: int, progress: Callable[[str], None] | None = None) -> Method:
+def _iterate(name: str, exp: Scenario, start: dict[str, float], update, max_runs: int, progress: Callable[[str], None] | None = None,
+             play: Callable[[dict[str, float]], Trace] | None = None, shown: str | None = None, error: Callable[[Trace], float] | None = None) -> Method:
+    """Run, update, run again until the max error stops improving; the best run's gains.
+
+    `play`: the trace a run with these gains gives (default: the experiment's, with them); `shown`: the
+    method's name in the progress lines (default `name`); `error`: a whole run's error (default: its max
+    |measured_error|).
+    """
+    if play is None:
+        play = lambda g: runner.whole(runner.run(with_gains(exp, g))).trace  # noqa: E731
+    if error is None:
+        error = lambda tr: float(np.max(np.abs(measured_error(tr))))  # noqa: E731
     gains = dict(start)
     history: list[Run] = []
     best: Run | None = None
     for i in range(max_runs):
-        tr = runner.whole(runner.run(with_gains(exp, gains))).trace
-        err = float(np.max(np.abs(measured_error(tr)))) if len(tr) == exp.n_ticks else math.inf
+        tr = play(gains)
+        err = error(tr) if len(tr) == exp.n_ticks else math.inf
         if progress is not None:
-            progress(f"{name} run {i + 1} (at most {max_runs}): max error {err:.3g}")
+            progress(f"{shown or name} run {i + 1} (at most {max_runs}): max error {err:.3g}")
         try:
             nxt, why = (update(tr, gains), None) if math.isfinite(err) else (None, "the run diverged")
         except _Failed as exc:
@@ -701,16 +732,21 @@ def _cross_check(ls: Method, ph: Method, exp: Scenario, trace_of) -> None:
             return
 
 
-def tune(s: Scenario, max_runs: int = 10, progress: Callable[[str], None] | None = None) -> Tuning:
+def tune(s: Scenario, max_runs: int = 10, progress: Callable[[str], None] | None = None) -> "Tuning | ChannelsTuning":
     """Identify the feedforward gains of a scenario's plant by both methods, judge and score them.
 
-    `progress` is called with a line after each run (the CLI prints them on stderr as they come).
+    `progress` is called with a line after each run (the CLI prints them on stderr as they come). A plant
+    without a lumped model (no true gains) is tuned joint by joint (`ffbench.analysis.tuning_channels`).
     """
-    from ..plant import build_lumped
+    from .. import plant as plant_mod
 
     if max_runs < 1:
         raise InputError("tune", "max_runs", f"must be at least 1 (got {max_runs})")
-    plant = build_lumped(s, "ffbench tune")
+    plant = plant_mod.build(s)
+    if not plant.lumped:  # no true gains to score against: each joint's fit is judged by what its gains do
+        from .tuning_channels import tune_channels
+
+        return tune_channels(s, plant, max_runs, progress)
     two = plant.two_mass
     exp = experiment(s, two)
     names = GAINS + (FLEX_GAINS if two else ())
