@@ -104,7 +104,7 @@ class Modes:
 
     Attributes:
         scenario: the scenario.
-        plant: the plant's poles (friction removed), `ffbench.analysis.linear.Mode`.
+        plant: the plant's poles (friction removed), `ffbench.plant.linear.Mode`.
         closed_loop: the sampled closed loop's poles, largest |z| first.
         max_abs_z: the largest discrete pole magnitude.
         stable: every closed-loop pole inside the unit circle.
@@ -121,7 +121,7 @@ class Modes:
 
 def modes(s: Scenario) -> Modes:
     """The plant's natural frequencies and the closed loop's poles (MuJoCo's linearisation)."""
-    from .analysis import linear
+    from .plant import linear
     from . import plant as plant_mod
 
     s = _scenario(s, "modes")

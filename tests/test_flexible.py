@@ -13,7 +13,7 @@ from scipy import signal
 
 import ffbench
 from ffbench.plan import inverse, setpoint, shaper
-from ffbench.analysis import linear
+from ffbench.plant import linear
 from ffbench import plant
 from ffbench.results.metrics import compute
 from ffbench.results.trace import Trace

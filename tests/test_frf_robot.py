@@ -20,7 +20,8 @@ import pytest
 from scipy.optimize import brentq
 
 import ffbench
-from ffbench.analysis import frequency, linear
+from ffbench.analysis import frequency
+from ffbench.plant import linear
 from ffbench.sim import runner
 
 from reference import SCENARIOS

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 import ffbench
-from ffbench.analysis import learning as learn, linear
+from ffbench.analysis import learning as learn
+from ffbench.plant import linear
 from ffbench.sim import runner
 from ffbench.plan.inverse import model_parameters
 from ffbench.plant import build

@@ -18,7 +18,8 @@ import pytest
 
 import ffbench
 from ffbench import cli, plant
-from ffbench.analysis import linear, tuning
+from ffbench.analysis import tuning
+from ffbench.plant import linear
 from ffbench.outputs import plots
 from ffbench.results.metrics import metric_unit
 from ffbench.results.trace import column_unit, rotary_unit

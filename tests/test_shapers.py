@@ -27,7 +27,7 @@ import pytest
 from scipy.optimize import brentq, minimize_scalar
 
 import ffbench
-from ffbench.analysis import linear
+from ffbench.plant import linear
 from ffbench import plant
 from ffbench.sim import runner
 from ffbench.plan import shaper

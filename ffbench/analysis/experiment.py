@@ -50,7 +50,7 @@ def _channels(s: Scenario, p) -> dict[str, np.ndarray]:
 
 def band(s: Scenario, p=None) -> tuple[float, float]:
     """The excited band [Hz]: 0.5 Hz up to 5x the loop's bandwidth (the fastest channel's) and 2x the plant's fastest mode, at most a quarter of the rate."""
-    from . import linear
+    from ..plant import linear
     from .. import plant as plant_mod
 
     p = p or plant_mod.build(s)

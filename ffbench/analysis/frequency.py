@@ -36,7 +36,7 @@ coherence where a margin is read; saturation.
 The model: the sampled plant as state space (Phi, Gamma and output rows for
 the measured position and velocity) over one control period, the delay as
 z^-n: the exact zero-order-hold discretisation for the sliding mass, MuJoCo's
-linearisation (`ffbench.analysis.linear.tick_matrices`) for the other plants. Any
+linearisation (`ffbench.plant.linear.tick_matrices`) for the other plants. Any
 plant given as those matrices works (`SampledPlant`). Its controller is the
 built-in PD(+I) with the loop's velocity (the joint's, or the backward
 difference of the reading); a user's law has no model (only P's).
@@ -300,7 +300,7 @@ def sampled_plant(s: Scenario, plant: Any, j: int = 0) -> SampledPlant:
     """Channel j's plant over one control period, as its loop sees it with the other channels' loops closed (`linear.closed_loop`
     with channel j open; with a user's law, every loop open: the law has no model): exact ZOH for the sliding mass, else
     MuJoCo's linearisation. One channel: the plant itself."""
-    from . import linear
+    from ..plant import linear
     from ..plant.robot import per_joint
 
     c = s.controller
@@ -333,7 +333,7 @@ def sampled_plant(s: Scenario, plant: Any, j: int = 0) -> SampledPlant:
 
 def open_plant(s: Scenario, plant: Any, f: np.ndarray) -> np.ndarray:
     """The model's plant matrix P[line, i, j] (every loop open): channel j's command entering its delay line to channel i's measured position."""
-    from . import linear
+    from ..plant import linear
     from ..plant.robot import per_joint
 
     c = s.controller
@@ -366,7 +366,7 @@ def controller_of(s: Scenario, plant: Any = None, j: int = 0) -> Controller | No
 
 def transient_periods(s: Scenario, plant: Any, samples: int) -> int:
     """Periods in which the model's slowest closed-loop pole decays to `TRANSIENT_DECAY` (at least 1)."""
-    from . import linear
+    from ..plant import linear
 
     if s.controller.law is not None:
         return 1

@@ -75,7 +75,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from ..plan import feedforward, inverse, setpoint as setpoint_mod
-from . import linear
+from ..plant import linear
 from ..sim import runner
 from ..errors import InputError
 from ..plant import Plant
@@ -227,7 +227,7 @@ class Lifted:
     """The lifted model of one trial: (J f)_k = C x_k, x_(k+1) = A x_k + B f_k from x_0 = 0.
 
     Attributes:
-        A, B, C: the sampled closed loop (`ffbench.analysis.linear.closed_loop` on the model's one-period map),
+        A, B, C: the sampled closed loop (`ffbench.plant.linear.closed_loop` on the model's one-period map),
             the feedforward force in, the target body's position out.
         h: J's first column, the impulse response (h_0 = 0: the hold; a delay of n ticks adds n more zeros).
     """

@@ -113,7 +113,7 @@ LIGHT_DAMPING = 0.4
 def mode_from_modes(s: Any, light: bool = True, j: int | None = None) -> Mode | None:
     """The least damped oscillatory pole of the linearised sampled closed loop (`ffbench modes`); with `light`, None unless lightly damped.
     With `j`, the least damped that channel j's joint sees (`linear.least_damped_seen_at`; the loop's for one channel)."""
-    from . import linear
+    from ..plant import linear
     from .. import plant as plant_mod
 
     try:

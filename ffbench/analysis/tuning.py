@@ -128,7 +128,7 @@ def loop_timing(s: Scenario) -> LoopTiming | None:
     """The closed loop's timing, or None for a user's own feedback law (not the PD that it is computed for)."""
     if s.controller.law:
         return None
-    from . import linear
+    from ..plant import linear
     from .. import plant as plant_mod
 
     modes = linear.closed_loop_modes(plant_mod.build(s), s)

@@ -537,7 +537,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_modes(args: argparse.Namespace) -> int:
-    from ..analysis import linear
+    from ..plant import linear
     from .. import plant as plant_mod
 
     (path,) = _scenario_files([args.scenario])

@@ -15,7 +15,7 @@ from typing import Any, Callable
 import numpy as np
 
 from . import feedforward, inverse, setpoint as setpoint_mod, shaper as shaper_mod
-from ..analysis import linear
+from ..plant import linear
 from .. import plant as plant_mod, scenario as scenario_mod
 from ..errors import InputError
 from ..scenario import Scenario

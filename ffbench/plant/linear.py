@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from ..plant import Plant, mujoco_warnings
+from . import Plant, mujoco_warnings
 from ..scenario import Scenario
 
 
