@@ -94,7 +94,9 @@ def check(result_or_scenario: Any, sweeps: bool = True) -> list:
         raise TypeError(f"ffbench.check expects a Result or a Scenario, got {type(result).__name__}")
     rows = check_mod.check(result)
     if sweeps:
-        rows += check_mod.check_sweep(result.scenario)
+        from . import sweeps as sweep_mod
+
+        rows += sweep_mod.check_sweep(result.scenario)
     return rows
 
 

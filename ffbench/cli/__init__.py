@@ -503,7 +503,8 @@ def check_table(rows: Sequence["Check"]) -> str:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from ..results.checks import check as check_result, check_sweep
+    from ..results.checks import check as check_result
+    from ..sweeps import check_sweep
 
     from ..sim.usercode import guard_prepared
 

@@ -38,27 +38,6 @@ def within(value: float | None, bound: float) -> bool:
     return value is not None and not (isinstance(value, float) and math.isnan(value)) and value <= bound
 
 
-def check_sweep(s, workers: int | None = None) -> list[Check]:
-    """The [expect] bounds on sweep percentiles (p95_max_abs_error, ...): runs the scenario's [sweep].
-
-    Every sample is validated before any runs (`sweep.plan`); a sample's bad input is an `InputError`
-    naming it, any other failure a `sweep.SampleError` (one line).
-    """
-    from .. import sweeps as sweep
-
-    wanted = sweep.bounds(s)
-    if not wanted:
-        return []
-    p = sweep.plan(s)
-    rows = sweep.run_sweep(p.samples, None, workers=workers, progress=False)
-    summary = sweep.summarise(rows, p.grid, p.vary, p.base)
-    out = []
-    for key, bound in wanted.items():
-        value = sweep.measured(summary, key)
-        out.append(Check(s.name, key, value, bound, within(value, bound)))
-    return out
-
-
 def check(result: Result) -> list[Check]:
     """Every ``[expect]`` bound of the result's scenario, plus "did not diverge" (and, for a run that
     Ctrl-C, SIGTERM or the user's law stopped before its end, "interrupted", which fails: a part of a
@@ -70,7 +49,7 @@ def check(result: Result) -> list[Check]:
         rows.append(Check(name, "interrupted", cut, None, False))
     for metric, bound in result.scenario.expect.items():
         if metric.split("_", 1)[0] in ("p50", "p95", "p99", "pmax"):
-            continue  # a sweep's percentile: check_sweep
+            continue  # a sweep's percentile: ffbench.sweeps.check_sweep
         value = result.metrics.get(metric)
         rows.append(Check(name, metric, value, bound, not result.diverged and cut is None and within(value, bound)))
     return rows

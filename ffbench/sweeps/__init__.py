@@ -62,6 +62,7 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 import numpy as np
 
 from ..errors import InputError
+from ..results.checks import Check, within
 from ..files import check_writable, json_safe, write_atomic
 from ..results import metrics as metrics_mod
 from ..plant import robot
@@ -1134,3 +1135,22 @@ def measured(summary: Summary, key: str) -> float | None:
     prefix, metric = key.split("_", 1)
     p = summary.metrics.get(metric)
     return None if p is None else p[prefix]
+
+
+def check_sweep(s: Scenario, workers: int | None = None) -> list[Check]:
+    """The [expect] bounds on sweep percentiles (p95_max_abs_error, ...): runs the scenario's [sweep].
+
+    Every sample is validated before any runs (`plan`); a sample's bad input is an `InputError`
+    naming it, any other failure a `SampleError` (one line).
+    """
+    wanted = bounds(s)
+    if not wanted:
+        return []
+    p = plan(s)
+    rows = run_sweep(p.samples, None, workers=workers, progress=False)
+    summary = summarise(rows, p.grid, p.vary, p.base)
+    out = []
+    for key, bound in wanted.items():
+        value = measured(summary, key)
+        out.append(Check(s.name, key, value, bound, within(value, bound)))
+    return out
