@@ -77,7 +77,35 @@ def test_frictionless_loops_converge_monotonically(name):
         if t.rms_error > 1e-6 * first:  # above the loop's integration error, the linear model is the physics
             assert t.predicted_ratio == pytest.approx(t.measured_ratio, rel=1e-3), (t.index, t.predicted_ratio, t.measured_ratio)
     assert r.contraction["guaranteed"] and r.contraction["worst"] <= 1.0 + 1e-9, r.contraction
+    assert r.identified is None, "a model that guarantees contraction is kept"
     assert r.gains, "a converged learn's force is fitted on the basis"
+
+
+def test_a_wrong_model_is_reidentified_from_the_first_trial():
+    """handbook-two-mass-k20-model-error20 (Coulomb friction, every model parameter 20 % high): over that range the loop's
+    resonance flips phase and no weight makes the trial map contract, so the model is re-identified from trial 0 by
+    ffbench fit (the commanded force and both encoders). The old parameters are the plant's times 1.2, the new ones near
+    the plant's (the scenario's [plant], independent of the fit) with the truth inside each determined parameter's 95 %
+    interval; learning on it: never diverged, the best trial at most 1e-2 of the first within 10 trials (issue 19's bar;
+    on the 20 % model it was 0.371)."""
+    s = ffbench.load(SCENARIOS / "handbook-two-mass-k20-model-error20.toml")
+    r = learn.learn(s, trials=10)
+    found = r.identified
+    assert found is not None and found.trial == 0, "the wrong model is re-identified from trial 0"
+    assert not found.contraction["guaranteed"] and found.contraction["worst"] > 1, found.contraction
+    truth = {k: getattr(s.plant, k) for k in found.new}
+    for k, v in found.new.items():
+        assert found.old[k] == pytest.approx(1.2 * truth[k], rel=1e-12), (k, found.old[k])
+        if found.determined[k]:
+            assert abs(v - truth[k]) <= 0.1 * truth[k], (k, v, truth[k])
+            assert abs(v - truth[k]) <= found.tolerance[k] * v, f"{k}: the truth {truth[k]} outside the 95 % interval {v} +- {found.tolerance[k]:.3g}"
+        else:
+            assert v == found.old[k], f"{k}: a parameter the trial does not determine keeps the model's value"
+    assert all(found.determined[k] for k in ("mass_a", "mass_b", "stiffness")), found.determined
+    assert not r.diverged, r.reason
+    assert r.best_trial.rms_error <= 1e-2 * r.trials[0].rms_error, [t.rms_error for t in r.trials]
+    data = r.to_json()["identified"]
+    assert data["trial"] == 0 and data["new"] == pytest.approx(found.new) and data["old"] == pytest.approx(found.old)
 
 
 def _stable(s) -> bool:

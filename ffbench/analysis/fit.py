@@ -553,7 +553,8 @@ def percent_fit(y: np.ndarray, y_sim: np.ndarray) -> float:
 
 
 def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_delay: int = 10, window: float = WINDOW,
-        delays: Sequence[int] | None = None, progress: Callable[[str], None] | None = None, params: Sequence[str] = ()) -> Fit:
+        delays: Sequence[int] | None = None, progress: Callable[[str], None] | None = None, params: Sequence[str] = (),
+        windows: int | None = None) -> Fit:
     """Fit the lumped plant `plant` to `log`; validate on `validate` or the log's last quarter.
 
     Args:
@@ -563,6 +564,7 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
         validate: a second log for validation (None: the last `VALIDATION_SHARE` of `log`, not used in the fit).
         max_delay: the delay candidates are 0 .. max_delay ticks (or `delays`).
         window: the shooting window [s].
+        windows: the final fit's windows, at most (None: `MAX_WINDOWS`, half that for a two-body plant).
     """
     start = time.perf_counter()
     rate = log.rate
@@ -622,7 +624,7 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
                 coarse_fit(d, thetas[best])
     d = min(costs, key=costs.get)
     theta = thetas[d]
-    most = MAX_WINDOWS * 2 // (4 if two else 2)  # a two-body window carries twice the states and both encoders
+    most = windows or MAX_WINDOWS * 2 // (4 if two else 2)  # a two-body window carries twice the states and both encoders
     use = starts if len(starts) <= most else starts[np.linspace(0, len(starts) - 1, most).round().astype(int)]
     prob = _Problem(sim, log, use, w, d)
     res = _solve(prob, theta, max_nfev=30, robust=True)

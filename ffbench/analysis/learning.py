@@ -145,6 +145,8 @@ class Learning:
         contraction: the predicted contraction per trial before the first learned one (see `Design`).
         inverse_force: the force the plant's exact sampled inverse needs at each tick [N] (None: not known).
         floor: the stalled learn's floor ("" otherwise).
+        identified: the model re-identified from trial 0 where the design could not guarantee contraction over the
+            model-error range (`Identified`; None: the model was kept). `contraction` and `settings` are then the new design's.
     """
 
     scenario: Scenario
@@ -158,6 +160,7 @@ class Learning:
     contraction: dict[str, Any] = field(default_factory=dict)
     inverse_force: np.ndarray | None = field(default=None, repr=False)
     floor: str = ""
+    identified: "Identified | None" = None
 
     @property
     def converged(self) -> bool:
@@ -195,6 +198,7 @@ class Learning:
                         "predicted_ratio": t.predicted_ratio, "predicted_worst": t.predicted_worst} for t in self.trials],
             "gains": dict(self.gains),
             "fit_rms": self.fit_rms,
+            "identified": self.identified.to_json() if self.identified else None,
         })
 
 
@@ -453,8 +457,10 @@ def _halving(omega: np.ndarray, mag: np.ndarray, rate: float) -> float:
     return float(top * rate / (2 * math.pi))
 
 
-def _design(s: Scenario, plant: Plant, method: str, weight: float | None, gain: float, lead: int | None, cutoff: float | None, model_error) -> Design:
-    p = inverse.model_parameters(plant.params, model_error)
+def _design(s: Scenario, plant: Plant, method: str, weight: float | None, gain: float, lead: int | None, cutoff: float | None, model_error,
+            p: Mapping[str, float] | None = None) -> Design:
+    """The learner on the model `p` (None: the plant's parameters times 1 + model_error) that must tolerate `model_error` (`error_range`)."""
+    p = inverse.model_parameters(plant.params, model_error) if p is None else p
     model = lifted(s, plant, p)
     family = [lifted(s, plant, q) for q in error_range(plant, p, model_error)]
     N, rate = s.n_ticks, s.controller.rate
@@ -538,6 +544,66 @@ def _design(s: Scenario, plant: Plant, method: str, weight: float | None, gain: 
         return Q(f + gain * L(e))
 
     return Design(update, model, family, contraction, settings)
+
+
+@dataclass
+class Identified:
+    """The model re-identified from a trial (`identify`): the lumped parameters before and after, and what the new design tolerates.
+
+    Attributes:
+        trial: the trial whose force and encoders were fitted.
+        old, new: the model's parameters before and after (the plant's [plant] keys; a parameter the trial does not
+            determine keeps its old value).
+        tolerance: the model-error range the new design must tolerate, per parameter: the 95 % interval's half-width
+            over the value (a parameter not determined: the old range).
+        determined: which parameters the trial determined.
+        fit_percent: the fit's validation (% fit on the trial's last quarter); seconds its wall time.
+        contraction: the old design's predicted contraction (the new one is the learning's).
+    """
+
+    trial: int
+    old: dict[str, float]
+    new: dict[str, float]
+    tolerance: dict[str, float]
+    determined: dict[str, bool]
+    fit_percent: float
+    seconds: float
+    contraction: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+#: The fit's windows (of `fit.WINDOW` s) for re-identifying the model from a trial: a quarter of ffbench fit's default for a
+#: two-body log, for a quarter of its time (each window is a MuJoCo rollout per evaluation).
+IDENTIFY_WINDOWS = 6
+
+
+def identify(s: Scenario, plant: Plant, trace, j: int, p: Mapping[str, float], model_error) -> Identified | None:
+    """Re-identify the model's lumped parameters from trial j's trace with ``ffbench fit`` (`fit.fit`): the force the
+    controller commanded at each tick and the encoders the learner reads (the load's too where it learns the load's
+    error), the delay known. None where the plant is not one fit models or the trial is too short for its windows."""
+    from ..scenario import INERTIAS
+    from . import fit
+
+    kind = next((k for k, (lumped, _, _) in fit.PLANTS.items() if lumped == plant.kind), None)
+    if kind is None:
+        return None
+    log = fit.Log(f"<trial {j}>", trace.t, trace["force_command"], trace["sensor_position"], trace["position_b"] if target_b(s, plant) else None)
+    try:
+        found = fit.fit(log, kind, delays=[s.delay_ticks], windows=IDENTIFY_WINDOWS)
+    except InputError:
+        return None
+    size = lambda k: abs(model_error.get(k, 0.0) if isinstance(model_error, Mapping) else model_error)  # noqa: E731
+    keys = {k: INERTIAS.get(k, k) for k in found.parameters}  # the [plant] key -> the model's name for it
+    old = {k: float(p[m]) for k, m in keys.items()}
+    new, tolerance, determined = {}, {}, {}
+    for k, q in found.parameters.items():
+        ok = q.determined and q.value > 0
+        new[k] = q.value if ok else old[k]
+        tolerance[k] = (q.high - q.low) / 2 / q.value if ok else size(k)
+        determined[k] = bool(ok)
+    return Identified(j, old, new, tolerance, determined, found.fit_percent, found.seconds)
 
 
 def fit_basis(s: Scenario, t: np.ndarray, force: np.ndarray, two_mass: bool) -> tuple[dict[str, float], float]:
@@ -662,7 +728,9 @@ def learn(
     plant = build_lumped(s, "ffbench learn")
     model_error = s.feedforward.model_error if model_error is None else model_error
     check_settings(s, trials, gain, lead, cutoff, model_error, method, weight)
-    design = _design(s, plant, method, weight, gain, lead, cutoff, model_error)
+    p = inverse.model_parameters(plant.params, model_error)
+    design = _design(s, plant, method, weight, gain, lead, cutoff, model_error, p)
+    identified: Identified | None = None
     if report:
         report(design)
     on_b = target_b(s, plant)
@@ -706,6 +774,19 @@ def learn(
                 break
         if j == trials - 1:
             break
+        if j == 0 and not design.contraction["guaranteed"] and design.settings["method"] in ("norm-optimal", "inverse"):
+            # The model is not good enough to promise contraction: re-identify it from the trial just run, design on that.
+            found = identify(s, plant, tr, j, p, model_error)
+            if found is not None:
+                from ..scenario import INERTIAS
+
+                found.contraction = design.contraction
+                p = {INERTIAS.get(k, k): v for k, v in found.new.items()}
+                design = _design(s, plant, method, weight, gain, lead, cutoff, found.tolerance, p)
+                identified = found
+                if report:
+                    report(found)
+                    report(design)
         base = best if worse and design.settings["method"] != "lead" else j
         f0, e0 = out[base].learned, out[base].error
         change = design.update(f0, e0) - f0
@@ -725,4 +806,4 @@ def learn(
     fitted = state in ("converged", "stalled") and math.isfinite(b.rms_error)
     gains, fit_rms = fit_basis(s, b.t, b.feedforward, plant.two_mass) if fitted else ({}, math.nan)
     settings = {"trials": trials, "gain": gain, "lead": lead, "model_error": model_error, **design.settings}
-    return Learning(s, out, state, reason, best, gains, fit_rms, settings, design.contraction, inverse_force(s, plant, out[0].t), name)
+    return Learning(s, out, state, reason, best, gains, fit_rms, settings, design.contraction, inverse_force(s, plant, out[0].t), name, identified)

@@ -716,15 +716,27 @@ def cmd_learn(args: argparse.Namespace) -> int:
     ratio = lambda x: f"{x:.4g}" if math.isfinite(x) else "-"  # noqa: E731
     first: list = []
 
+    designs: list = []
+
     def report(item) -> None:
+        if isinstance(item, learn_mod.Identified):
+            changed = ", ".join(f"{k} {item.old[k]:.4g} -> {item.new[k]:.4g}" if item.determined[k] else f"{k} {item.old[k]:.4g} (not determined: kept)"
+                                for k in item.new)
+            print(f"model re-identified from trial {item.trial} (ffbench fit: {item.fit_percent:.1f} % fit on the trial's last quarter, "
+                  f"{item.seconds:.1f} s): {changed}")
+            return
         if isinstance(item, learn_mod.Design):
+            designs.append(item)
             st, c = item.settings, item.contraction
             how = {"lead": f"no model, L = gain times the error {args.lead} samples ahead", "lq": "L = P^-1 (ZPETC) + C with a Q filter",
                    "inverse": "the lifted inverse", "norm-optimal": "norm-optimal"}[st["method"]]
             weight = f", w = {st['weight']:.3g} ||J||^2 (||J|| = {st['norm_J']:.3g} {m_}/{n_})" if st["weight"] is not None else ""
             qf = f", Q cut-off {st['cutoff']:g} Hz" if st["cutoff"] else ""
             me = args.model_error if args.model_error is not None else s.feedforward.model_error
-            print(f"== learning {s.name}: {how}{weight}{qf}, gain {args.gain:g}, model error {me}")
+            if len(designs) > 1:
+                print(f"redesigned on the identified model: {how}{weight}{qf}, tolerating each parameter's 95 % interval")
+            else:
+                print(f"== learning {s.name}: {how}{weight}{qf}, gain {args.gain:g}, model error {me}")
             where = "the lifted trial map's norm" if c["lifted"] else "sup over frequency of |Q (1 - L J)|"
             if c["nominal"] is not None:
                 band = f"; the error halves per trial up to {c['halving_below_hz']:.3g} Hz" if c["halving_below_hz"] else ""
@@ -734,6 +746,8 @@ def cmd_learn(args: argparse.Namespace) -> int:
                 print(f"spectral radius of the lifted map of the learned force (the trial's ends included): {c['radius']:.4g}")
             if c["note"]:
                 print(f"note: {c['note']}")
+            if len(designs) > 1:
+                return
             print(row(["trial", f"rms error [{m_}]", f"max error [{m_}]", "vs trial 0", "measured", "predicted (worst)"]))
             print(row(["-" * w for w in widths]))
             return
