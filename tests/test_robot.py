@@ -328,7 +328,7 @@ def test_the_sampled_inverse_needs_a_lumped_plant():
 def test_one_joint_plants_refuse_lists_and_joint_commands_refuse_robots():
     proc = cli("run", "notes-pd-order2", "--no-rrd", "--set", "controller.kp=[1, 2]")
     assert proc.returncode == 2 and "controller.kp: 2 values, but the plant has one joint" in proc.stderr
-    for command in ("tune", "learn", "frf"):
+    for command in ("tune", "frf"):  # ffbench learn learns per channel on a robot (tests/test_learn_robot.py)
         proc = cli(command, SCENARIOS / "scara-pd.toml")
         assert proc.returncode == 2 and f"ffbench {command} needs a lumped plant" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
     # A list of one is the scalar.

@@ -11,6 +11,17 @@ scenario's feedforward targets B of a two-mass plant. J feeds back the
 joint's velocity (sensor.velocity = "measured"); with a velocity by
 difference, sensor noise or resolution it is the loop's linear part only.
 
+A plant without a lumped model (a robot, a user's MJCF of several joints) learns per channel: channel j's
+learned force from its own error, on the lifted model of MuJoCo's linearisation of the loop about the home
+pose (`linearised`: the diagonal of the MIMO lifted model, whose (ticks N)^2 entries are not needed), each
+channel's step chosen on its own model. Coupling and the change of the inertia along the move are not in
+those models, so no contraction is guaranteed; the norm is the rms over every channel (each in its own
+unit), `Trial.rms_channels` each channel's. On decoupled axes (an XY stage) each axis learns exactly as
+the one-joint plant it is. lq needs the lumped model (it inverts its transfer function).
+
+Where the lumped design cannot guarantee contraction over the model-error range, the model is
+re-identified from trial 0 (`identify`, ``ffbench fit``) and the learner redesigned on it.
+
 Methods (L):
 - norm-optimal (default; Amann, Owens and Rogers 1996): each update minimises
   ||e_(j+1)||^2 + w ||f_(j+1) - f_j||^2 on the model, L = (J^T J + w I)^-1 J^T,
@@ -127,6 +138,7 @@ class Trial:
     measured_ratio: float = math.nan
     predicted_ratio: float = math.nan
     predicted_worst: float = math.nan
+    rms_channels: list[float] = field(default_factory=list)  # each channel's rms error (a plant of several joints: in their order)
 
 
 @dataclass
@@ -139,7 +151,7 @@ class Learning:
         state: one of `STATES` (see the module's docstring).
         reason: why it ended in that state.
         best: the index of the best trial (lowest error norm), the one the fit uses.
-        gains: the best trial's feedforward fitted on the basis (empty unless converged or stalled).
+        gains: the best trial's feedforward fitted on the basis (empty unless converged or stalled, and for several channels).
         fit_rms: rms residual of the basis fit [N].
         settings: the learning's settings (method, weight, gain, lead, cutoff, model_error, trials).
         contraction: the predicted contraction per trial before the first learned one (see `Design`).
@@ -195,7 +207,7 @@ class Learning:
             "best_trial": self.best,
             "improvement": self.improvement,
             "trials": [{"index": t.index, "rms_error": t.rms_error, "max_abs_error": t.max_abs_error, "measured_ratio": t.measured_ratio,
-                        "predicted_ratio": t.predicted_ratio, "predicted_worst": t.predicted_worst} for t in self.trials],
+                        "predicted_ratio": t.predicted_ratio, "predicted_worst": t.predicted_worst, "rms_channels": t.rms_channels} for t in self.trials],
             "gains": dict(self.gains),
             "fit_rms": self.fit_rms,
             "identified": self.identified.to_json() if self.identified else None,
@@ -303,15 +315,29 @@ def lifted(s: Scenario, plant: Plant, p: Mapping[str, float]) -> Lifted:
     """The lifted model of the scenario's loop with the lumped parameters `p` (see `Lifted`)."""
     A, Bf = linear.closed_loop(plant, s, _tick(p, plant, s.controller.rate))
     ch = plant.channels[0]
+    return _channel(A, Bf, 0, ch.qpos_b if target_b(s, plant) else ch.qpos_a, s.n_ticks)
+
+
+def _channel(A: np.ndarray, Bf: np.ndarray, j: int, out: int, n: int) -> Lifted:
+    """The lifted model of channel j of a sampled closed loop x+ = A x + Bf f: its force in, the position at state `out` out."""
     C = np.zeros(A.shape[0])
-    C[ch.qpos_b if target_b(s, plant) else ch.qpos_a] = 1.0
-    B = Bf[:, 0]
-    h = np.zeros(s.n_ticks)
+    C[out] = 1.0
+    B = Bf[:, j]
+    h = np.zeros(n)
     x = B.copy()
-    for k in range(1, s.n_ticks):
+    for k in range(1, n):
         h[k] = C @ x
         x = A @ x
     return Lifted(A, B, C, h)
+
+
+def linearised(s: Scenario, plant: Plant) -> list[Lifted]:
+    """Per channel, the lifted model of MuJoCo's linearisation of the loop about the home pose (`linear.closed_loop`):
+    channel j's learned force in, its joint's position out, the other channels' feedback closed but their
+    forces and errors not modelled (the diagonal of the MIMO lifted model: coupling is left out, as is the
+    change of the robot's inertia along the move)."""
+    A, Bf = linear.closed_loop(plant, s)
+    return [_channel(A, Bf, j, ch.qpos_a, s.n_ticks) for j, ch in enumerate(plant.channels)]
 
 
 def error_range(plant: Plant, model: Mapping[str, float], model_error) -> list[dict[str, float]]:
@@ -458,11 +484,13 @@ def _halving(omega: np.ndarray, mag: np.ndarray, rate: float) -> float:
 
 
 def _design(s: Scenario, plant: Plant, method: str, weight: float | None, gain: float, lead: int | None, cutoff: float | None, model_error,
-            p: Mapping[str, float] | None = None) -> Design:
-    """The learner on the model `p` (None: the plant's parameters times 1 + model_error) that must tolerate `model_error` (`error_range`)."""
-    p = inverse.model_parameters(plant.params, model_error) if p is None else p
-    model = lifted(s, plant, p)
-    family = [lifted(s, plant, q) for q in error_range(plant, p, model_error)]
+            p: Mapping[str, float] | None = None, models: tuple[Lifted, list[Lifted]] | None = None) -> Design:
+    """The learner on the model `p` (None: the plant's parameters times 1 + model_error) that must tolerate `model_error` (`error_range`),
+    or on `models`: a lifted model and the range it must tolerate (a channel of a plant without a lumped model)."""
+    if models is None:
+        p = inverse.model_parameters(plant.params, model_error) if p is None else p
+        models = lifted(s, plant, p), [lifted(s, plant, q) for q in error_range(plant, p, model_error)]
+    model, family = models
     N, rate = s.n_ticks, s.controller.rate
     model_based = lead is None and method != "lq"
     dense = N <= DENSE_TICKS
@@ -640,16 +668,22 @@ def inverse_force(s: Scenario, plant: Plant, t: np.ndarray) -> np.ndarray | None
 
 def floor(s: Scenario) -> float:
     """The error norm below which there is nothing left to learn [m]: rounding, or what the sensor alone reports."""
-    sensor = math.sqrt(s.sensor.noise**2 + s.sensor.resolution**2 / 12)
+    sensor = _sensor_rms(s)
     return max(ROUNDING_FLOOR, 2.0 * sensor)
+
+
+def _sensor_rms(s: Scenario) -> float:
+    """The rms the sensor alone reports (noise and resolution; the largest channel's where they are per joint)."""
+    noise, resolution = (float(np.max(np.asarray(v, dtype=float))) for v in (s.sensor.noise, s.sensor.resolution))
+    return math.sqrt(noise**2 + resolution**2 / 12)
 
 
 def _floor_name(s: Scenario, plant: Plant, trial: Trial, cutoff: float | None) -> str:
     """What a stalled learn's floor is."""
-    sensor = math.sqrt(s.sensor.noise**2 + s.sensor.resolution**2 / 12)
+    sensor = _sensor_rms(s)
     if sensor > 0 and trial.rms_error <= 10 * sensor:
         return f"sensor noise and encoder resolution (their rms {sensor:.3g})"
-    if plant.params.coulomb:
+    if plant.lumped and plant.params.coulomb:
         return f"Coulomb friction ({plant.params.coulomb:g}): stick and slip, which the linear model J does not have"
     if cutoff:
         return f"the Q filter's cut-off ({cutoff:g} Hz): what it removes is not learned"
@@ -698,6 +732,44 @@ def robust_step(e: np.ndarray, responses: list[np.ndarray], fixed: bool = False)
     return step, ratios[0], max(ratios)
 
 
+def robust_steps(es: list[np.ndarray], responses: list[list[np.ndarray]], fixed: bool = False) -> tuple[list[float], float, float]:
+    """`robust_step` for channels that learn each on its own model: per channel the step that minimises its predicted error
+    norm, and the predicted ratios of the whole error (every channel's) on the models and at worst over the range."""
+    ee = [float(e @ e) for e in es]
+    total = sum(ee)
+    if total == 0:
+        return [1.0] * len(es), math.nan, math.nan
+    steps, sums = [], None
+    for e, rs, eej in zip(es, responses, ee):
+        coef = [(float(e @ r), float(r @ r)) for r in rs]
+        c, d = coef[0]
+        step = min(1.0, max(c / d, 0.0)) if d > 0 and not fixed else 1.0
+        steps.append(step)
+        left = [eej - 2 * step * c + step * step * d for c, d in coef]
+        sums = left if sums is None else [a + b for a, b in zip(sums, left)]
+    ratios = [math.sqrt(max(x, 0.0) / total) for x in sums]
+    return steps, ratios[0], max(ratios)
+
+
+#: The note of a plant without a lumped model: what its per-channel models leave out.
+LINEARISED = ("each channel learns on its own lifted model from MuJoCo's linearisation about the home pose (the diagonal of the "
+              "MIMO model): coupling between the channels and the change of the robot's inertia along the move are not in it, "
+              "so no contraction is guaranteed")
+
+
+def _view(designs: list[Design], note: str) -> Design:
+    """The design as reported: the one channel's, or every channel's together (the worst norms, `channels` each one's)."""
+    if len(designs) == 1 and not note:
+        return designs[0]
+    cs = [d.contraction for d in designs]
+    nums = lambda key: [c[key] for c in cs if c[key] is not None]  # noqa: E731
+    contraction = {"nominal": max(nums("nominal"), default=None), "worst": max(nums("worst"), default=None), "lifted": all(c["lifted"] for c in cs),
+                   "halving_below_hz": min(nums("halving_below_hz"), default=None), "radius": max(nums("radius"), default=None), "guaranteed": False,
+                   "note": "; ".join([note] + [c["note"] for c in cs if c["note"]]), "channels": cs}
+    settings = {**designs[0].settings, "norm_J": max(d.settings["norm_J"] for d in designs)}
+    return Design(designs[0].update, designs[0].model, [], contraction, settings)
+
+
 def _ratio(a: float, b: float) -> float:
     return a / b if b > 0 and math.isfinite(a) and math.isfinite(b) else math.nan
 
@@ -723,18 +795,25 @@ def learn(
     feedforward.model_error); the design must tolerate that much. weight: norm-optimal's w over ||J||^2.
     report: called with the `Design` before the first trial, then with each `Trial` as it ends.
     """
-    from ..plant import build_lumped
+    from ..plant import build
 
-    plant = build_lumped(s, "ffbench learn")
+    plant = build(s)
     model_error = s.feedforward.model_error if model_error is None else model_error
     check_settings(s, trials, gain, lead, cutoff, model_error, method, weight)
-    p = inverse.model_parameters(plant.params, model_error)
-    design = _design(s, plant, method, weight, gain, lead, cutoff, model_error, p)
+    if not plant.lumped and method == "lq" and lead is None:
+        raise InputError("--method", method, f"lq inverts the lumped model's sampled transfer function; this plant ({', '.join(plant.joints)}) has none: use norm-optimal or inverse")
+    p = inverse.model_parameters(plant.params, model_error) if plant.lumped else None
+    if plant.lumped:  # the exact sampled loop of the lumped model, over the model-error range
+        designs = [_design(s, plant, method, weight, gain, lead, cutoff, model_error, p)]
+    else:  # each channel on its own, on MuJoCo's linearisation about the home pose
+        designs = [_design(s, plant, method, weight, gain, lead, cutoff, model_error, models=(m, [])) for m in linearised(s, plant)]
+    design = _view(designs, "" if plant.lumped else LINEARISED)
     identified: Identified | None = None
     if report:
         report(design)
     on_b = target_b(s, plant)
-    f = np.zeros(s.n_ticks)
+    n = plant.n
+    f = np.zeros((s.n_ticks, n))
     out: list[Trial] = []
     best = 0
     level = floor(s)
@@ -744,14 +823,20 @@ def learn(
     ready = runner.prepare(s, learned=f)  # planned once: each trial changes only its learned part
 
     def run(f: np.ndarray):
-        parts = {**ready.plan.ff_parts, "ff_learned": f.reshape(-1, 1)}
+        parts = {**ready.plan.ff_parts, "ff_learned": f}
         return runner.whole(runner.run(dataclasses.replace(ready, plan=dataclasses.replace(ready.plan, ff_parts=parts, ff=feedforward.total(parts))))).trace
+
+    def shaped(x: np.ndarray) -> np.ndarray:  # one channel's signals as one column, as ever; several as (ticks, channels)
+        return x[:, 0].copy() if x.ndim == 2 and x.shape[1] == 1 else x
 
     for j in range(trials):
         tr = run(f)
-        e = tr["setpoint"] - (tr["position_b"] if on_b else tr["sensor_position"])
+        col = lambda base, i: base if not tr.joints else f"{base}_{tr.joints[i]}"  # noqa: E731
+        e = np.column_stack([tr[col("setpoint", i)] - (tr["position_b"] if on_b else tr[col("sensor_position", i)]) for i in range(n)])
+        ff = np.column_stack([tr[col("force_feedforward", i)] for i in range(n)])
         finite = len(e) == s.n_ticks
-        out.append(Trial(j, _rms(e) if finite else math.inf, float(np.max(np.abs(e))) if finite else math.inf, f.copy(), e, tr.t, tr["force_feedforward"]))
+        out.append(Trial(j, _rms(e) if finite else math.inf, float(np.max(np.abs(e))) if finite else math.inf, shaped(f.copy()), shaped(e), tr.t, shaped(ff)))
+        out[-1].rms_channels = [_rms(e[:, i]) if finite else math.inf for i in range(n)]
         if j:
             out[-1].measured_ratio = _ratio(out[-1].rms_error, out[base].rms_error)
             out[-1].predicted_ratio, out[-1].predicted_worst = predicted, worst
@@ -774,7 +859,7 @@ def learn(
                 break
         if j == trials - 1:
             break
-        if j == 0 and not design.contraction["guaranteed"] and design.settings["method"] in ("norm-optimal", "inverse"):
+        if j == 0 and not design.contraction["guaranteed"] and design.settings["method"] in ("norm-optimal", "inverse") and plant.lumped:
             # The model is not good enough to promise contraction: re-identify it from the trial just run, design on that.
             found = identify(s, plant, tr, j, p, model_error)
             if found is not None:
@@ -782,16 +867,18 @@ def learn(
 
                 found.contraction = design.contraction
                 p = {INERTIAS.get(k, k): v for k, v in found.new.items()}
-                design = _design(s, plant, method, weight, gain, lead, cutoff, found.tolerance, p)
+                designs = [_design(s, plant, method, weight, gain, lead, cutoff, found.tolerance, p)]
+                design = _view(designs, "")
                 identified = found
                 if report:
                     report(found)
                     report(design)
         base = best if worse and design.settings["method"] != "lead" else j
-        f0, e0 = out[base].learned, out[base].error
-        change = design.update(f0, e0) - f0
-        step, predicted, worst = robust_step(e0, [m @ change for m in [design.model] + design.family], fixed=design.settings["method"] == "lead")
-        f = f0 + scale * step * change
+        f0, e0 = out[base].learned.reshape(s.n_ticks, n), out[base].error.reshape(s.n_ticks, n)
+        change = np.column_stack([d.update(f0[:, i], e0[:, i]) - f0[:, i] for i, d in enumerate(designs)])
+        steps, predicted, worst = robust_steps([e0[:, i] for i in range(n)], [[m @ change[:, i] for m in [d.model] + d.family] for i, d in enumerate(designs)],
+                                               fixed=design.settings["method"] == "lead")
+        f = f0 + scale * np.asarray(steps) * change
         if scale < 1:
             predicted, worst = math.nan, math.nan
     first = out[0].rms_error
@@ -803,7 +890,8 @@ def learn(
     if name:
         reason = f"{reason}: stalled at {out[best].rms_error / first:.3g} of the first trial's; the floor is {name}"
     b = out[best]
-    fitted = state in ("converged", "stalled") and math.isfinite(b.rms_error)
+    fitted = state in ("converged", "stalled") and math.isfinite(b.rms_error) and b.feedforward.ndim == 1  # the basis: one channel's
     gains, fit_rms = fit_basis(s, b.t, b.feedforward, plant.two_mass) if fitted else ({}, math.nan)
     settings = {"trials": trials, "gain": gain, "lead": lead, "model_error": model_error, **design.settings}
-    return Learning(s, out, state, reason, best, gains, fit_rms, settings, design.contraction, inverse_force(s, plant, out[0].t), name, identified)
+    inv = inverse_force(s, plant, out[0].t) if plant.lumped else None
+    return Learning(s, out, state, reason, best, gains, fit_rms, settings, design.contraction, inv, name, identified)

@@ -772,7 +772,9 @@ def cmd_learn(args: argparse.Namespace) -> int:
               f"for a feedforward looking ahead {ahead:g} s (the input delay) plus half a period (hold):")
         print("  " + ", ".join(f"{k} = {v:.5g}" for k, v in result.gains.items()))
     else:
-        print(f"no gains fitted: only a converged or stalled learn's force is fitted on the basis (this one {result.state})")
+        why = (f"only a converged or stalled learn's force is fitted on the basis (this one {result.state})" if result.state not in ("converged", "stalled")
+               else "the basis fit takes one channel's force; this plant has several")
+        print(f"no gains fitted: {why}")
     if args.json:
         write_atomic(Path(args.json), json.dumps(result.to_json(), indent=2) + "\n")
         print(f"learning: {_shown(args.json)}")

@@ -173,7 +173,6 @@ class Plant:
 CAPABILITIES: dict[str, str] = {
     "feedforward.mode = \"sampled\"": "the sampled inverse and ZPETC invert the exact sampled transfer function of the lumped linear model",
     "ffbench tune": "the basis fit and its verdict are judged against the lumped model's true gains",
-    "ffbench learn": "the learning operator is designed on the lumped model's exact sampled loop",
     "ffbench frf": "the measured FRF is judged beside the lumped model's exact one",
 }
 
