@@ -12,17 +12,7 @@ import pytest
 import ffbench
 from ffbench.analysis import learning as learn
 from reference import SCENARIOS
-
-XY = """<mujoco>
-  <worldbody>
-    <body name="x"><inertial pos="0 0 0" mass="3" diaginertia="1 1 1"/><joint name="x" type="slide" axis="1 0 0" damping="2"/>
-      <body name="y"><inertial pos="0 0 0" mass="1" diaginertia="1 1 1"/><joint name="y" type="slide" axis="0 1 0" damping="0.5"/></body>
-    </body>
-  </worldbody>
-  <actuator><motor joint="x"/><motor joint="y"/></actuator>
-</mujoco>"""
-#: The one-joint plant each joint of XY is: x carries both bodies (4 kg) against its damping, y its own.
-AXES = ({"mass": 4.0, "viscous": 2.0, "coulomb": 0.0}, {"mass": 1.0, "viscous": 0.5, "coulomb": 0.0})
+from test_engine import AXES, XY  # the XY stage and the one-joint sliding mass each of its axes is
 
 
 def test_an_xy_stage_learns_as_its_two_one_joint_axes(tmp_path):
