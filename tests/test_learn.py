@@ -125,3 +125,20 @@ def test_no_shipped_scenario_diverges(name):
     assert not r.diverged, r.reason
     assert r.trials[-1].rms_error <= r.trials[0].rms_error * (1 + learn.SETTLED_CHANGE) or r.best == 0, [t.rms_error for t in r.trials]
     assert math.isfinite(r.improvement) and r.improvement >= 1
+
+
+def test_the_reidentified_model_is_printed_and_written(tmp_path):
+    """ffbench learn says when it re-identified the model and what changed (old -> new), and --json has it under "identified"."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "l.json"
+    proc = subprocess.run([sys.executable, "-m", "ffbench", "learn", SCENARIOS / "handbook-two-mass-k20-model-error20.toml", "--trials", "2",
+                           "--no-rrd", "--json", out], capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())["identified"]
+    line = next(x for x in proc.stdout.splitlines() if x.startswith("model re-identified from trial 0"))
+    assert f"mass_a 1.2 -> {data['new']['mass_a']:.4g}" in line and "stiffness 18 ->" in line, line
+    assert "redesigned on the identified model" in proc.stdout
+    assert data["old"]["stiffness"] == pytest.approx(18.0) and data["determined"]["stiffness"], data

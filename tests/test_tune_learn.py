@@ -180,7 +180,8 @@ def test_learn_json_and_plot(tmp_path):
     assert "predicted contraction per trial" in proc.stdout.split("\ntrial ")[0], "the prediction comes before the first trial"
     data = json.loads((tmp_path / "out" / "l.json").read_text())
     assert data["state"] == "stopped" and data["best_trial"] == 2 and len(data["trials"]) == 3
-    assert {"index", "rms_error", "max_abs_error", "measured_ratio", "predicted_ratio", "predicted_worst"} == set(data["trials"][0])
+    assert {"index", "rms_error", "max_abs_error", "measured_ratio", "predicted_ratio", "predicted_worst", "rms_channels"} == set(data["trials"][0])
+    assert data["trials"][1]["rms_channels"] == [data["trials"][1]["rms_error"]], "one joint: its channel's rms is the norm"
     assert data["trials"][2]["max_abs_error"] < data["trials"][0]["max_abs_error"] / 10
     ratio = data["trials"][2]["rms_error"] / data["trials"][1]["rms_error"]
     assert data["trials"][2]["measured_ratio"] == pytest.approx(ratio, rel=1e-12)

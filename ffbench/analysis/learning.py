@@ -610,7 +610,7 @@ IDENTIFY_WINDOWS = 6
 def identify(s: Scenario, plant: Plant, trace, j: int, p: Mapping[str, float], model_error) -> Identified | None:
     """Re-identify the model's lumped parameters from trial j's trace with ``ffbench fit`` (`fit.fit`): the force the
     controller commanded at each tick and the encoders the learner reads (the load's too where it learns the load's
-    error), the delay known. None where the plant is not one fit models or the trial is too short for its windows."""
+    error), the delay known. None where the plant is not one fit models, the trial is too short for its windows, or the fit fails."""
     from ..scenario import INERTIAS
     from . import fit
 
@@ -620,7 +620,7 @@ def identify(s: Scenario, plant: Plant, trace, j: int, p: Mapping[str, float], m
     log = fit.Log(f"<trial {j}>", trace.t, trace["force_command"], trace["sensor_position"], trace["position_b"] if target_b(s, plant) else None)
     try:
         found = fit.fit(log, kind, delays=[s.delay_ticks], windows=IDENTIFY_WINDOWS)
-    except InputError:
+    except (InputError, ValueError, np.linalg.LinAlgError):  # too short for the fit's windows, or a trial the fit cannot follow: keep the model
         return None
     size = lambda k: abs(model_error.get(k, 0.0) if isinstance(model_error, Mapping) else model_error)  # noqa: E731
     keys = {k: INERTIAS.get(k, k) for k in found.parameters}  # the [plant] key -> the model's name for it
