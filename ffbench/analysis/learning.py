@@ -765,7 +765,7 @@ def _view(designs: list[Design], note: str) -> Design:
     nums = lambda key: [c[key] for c in cs if c[key] is not None]  # noqa: E731
     contraction = {"nominal": max(nums("nominal"), default=None), "worst": max(nums("worst"), default=None), "lifted": all(c["lifted"] for c in cs),
                    "halving_below_hz": min(nums("halving_below_hz"), default=None), "radius": max(nums("radius"), default=None), "guaranteed": False,
-                   "note": "; ".join([note] + [c["note"] for c in cs if c["note"]]), "channels": cs}
+                   "note": "; ".join(dict.fromkeys([note] + [c["note"] for c in cs if c["note"]])), "channels": cs}  # each note once
     settings = {**designs[0].settings, "norm_J": max(d.settings["norm_J"] for d in designs)}
     return Design(designs[0].update, designs[0].model, [], contraction, settings)
 
