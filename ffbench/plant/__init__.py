@@ -172,15 +172,7 @@ class Plant:
 #: What needs a lumped model (`Plant.lumped`): feature -> why. Every refusal for an "mjcf" plant comes from here.
 CAPABILITIES: dict[str, str] = {
     "feedforward.mode = \"sampled\"": "the sampled inverse and ZPETC invert the exact sampled transfer function of the lumped linear model",
-    "ffbench learn": "the learning operator is designed on the lumped model's exact sampled loop",
 }
-
-
-def build_lumped(scenario: Scenario, feature: str) -> "Plant":
-    """The scenario's plant, for a feature that needs a lumped model (`CAPABILITIES`); one line naming why otherwise."""
-    plant = build(scenario)
-    require_lumped(plant, feature, scenario.source, "plant.model")
-    return plant
 
 
 def require_lumped(plant: "Plant", feature: str, source: str, key: str) -> None:
