@@ -123,7 +123,7 @@ def capability_table() -> str:
 def _subcommands(parser: argparse.ArgumentParser) -> dict[str, tuple[str, argparse.ArgumentParser]]:
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
-            helps = {a.dest: a.help or "" for a in action._choices_actions}
+            helps = {a.dest: (a.help or "").replace("%%", "%") for a in action._choices_actions}  # as argparse prints it
             return {name: (helps.get(name, ""), p) for name, p in action.choices.items()}
     return {}
 

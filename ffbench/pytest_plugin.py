@@ -143,7 +143,7 @@ class BoundsFailed(Exception):
         super().__init__(f"{sum(not r.passed for r in rows)} of {len(rows)} checks failed")
 
 
-from .cli import _fmt  # noqa: E402  (the CLI's number format, so the table reads the same)
+from .cli.common import _fmt  # noqa: E402  (the CLI's number format, so the table reads the same)
 
 
 def table(rows: list) -> str:

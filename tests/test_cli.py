@@ -290,3 +290,14 @@ def test_converge_also_tightens_the_friction_solver_and_finds_creep(tmp_path):
 def test_version():
     proc = ffbench("--version")
     assert proc.returncode == 0 and proc.stdout.startswith("ffbench ")
+
+
+def test_every_commands_help_prints():
+    """`ffbench --help` and each command's: argparse formats every help string with %, so a bare '%' in one
+    (as '95 % intervals' was) breaks all of them with a TypeError."""
+    from ffbench.cli import build_parser
+    from ffbench.doctables import _subcommands
+
+    for command in ["", *_subcommands(build_parser())]:
+        proc = subprocess.run([sys.executable, "-m", "ffbench", *([command] if command else []), "--help"], capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 0 and proc.stdout.startswith("usage: ffbench") and not proc.stderr, (command, proc.stderr[-300:])
