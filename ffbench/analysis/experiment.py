@@ -80,7 +80,7 @@ def plan(s: Scenario, duration: float = 20.0, rms: float | None = None, seed: in
     ch = _channels(s, p)
     period = np.maximum(math.pi * np.abs(ch["distance"]) / ch["vmax"], 2.0)  # 1 - cos reaches vmax at its middle
     setpoint = 0.5 * ch["distance"] * (1 - np.cos(2 * np.pi * t[:, None] / period))
-    if p.n > 1:
+    if p.n > 1:  # a file setpoint of several joints holds absolute positions; one joint's is from its home (`ffbench.plan`)
         setpoint += p.home[[c.qpos_a for c in p.channels]]
     lo, hi = band(s, p)
     # enough to move the plant's mass at the move's acceleration, and above the friction level
