@@ -13,7 +13,7 @@ from .. import files
 from ..errors import InputError
 from ..files import json_safe, write_atomic
 
-from .common import _absolute, _check_outputs, _delays, _figure_path, _fmt, _g, _interrupt_code, _interrupted_line, _interruptible, _json_path, _not_the_input, _scenario_files, _shown, _simulated, _size, _table, _units, _unless_interrupted, runner
+from .common import _absolute, _check_outputs, _delays, _load, _figure_path, _fmt, _g, _interrupt_code, _interrupted_line, _interruptible, _json_path, _not_the_input, _scenario_files, _shown, _simulated, _size, _table, _units, _unless_interrupted, runner
 
 
 def cmd_modes(args: argparse.Namespace) -> int:
@@ -21,7 +21,7 @@ def cmd_modes(args: argparse.Namespace) -> int:
     from .. import plant as plant_mod
 
     (path,) = _scenario_files([args.scenario])
-    s = runner.load(path, args.set)
+    s = _load(path, args.set)
     _json_path(args.json)
     _check_outputs(args, {"--json": [Path(args.json)] if args.json else []})
     plant = plant_mod.build(s)
@@ -87,7 +87,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
     from ..analysis import tuning as tune_mod
     (path,) = _scenario_files([args.scenario])
-    s = runner.load(path, args.set)
+    s = _load(path, args.set)
     if args.runs < 1:
         raise InputError("--runs", str(args.runs), "must be at least 1")
     if args.write and Path(args.write).suffix != ".toml":
@@ -277,7 +277,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
 
     from ..analysis import learning as learn_mod
     (path,) = _scenario_files([args.scenario])
-    s = runner.load(path, args.set)
+    s = _load(path, args.set)
     if args.plot and Path(args.plot).suffix.lower() != ".png":
         raise InputError("--plot", _shown(args.plot), "the figure is written as PNG: give a path ending in .png")
     if args.write and Path(args.write).suffix != ".toml":
@@ -516,7 +516,7 @@ def cmd_frf(args: argparse.Namespace) -> int:
     from .. import plant as plant_mod
 
     (path,) = _scenario_files([args.scenario])
-    s = runner.load(path, args.set)
+    s = _load(path, args.set)
     _figure_path("--plot", args.plot)
     _json_path(args.json)
     if args.trace and Path(args.trace).suffix.lower() != ".csv":
@@ -612,7 +612,7 @@ def cmd_shaper(args: argparse.Namespace) -> int:
     from ..analysis import selection
 
     (path,) = _scenario_files([args.scenario])
-    s = runner.load(path, args.set)
+    s = _load(path, args.set)
     _figure_path("--plot", args.plot)
     _json_path(args.json)
     if args.write and Path(args.write).suffix != ".toml":

@@ -228,9 +228,32 @@ def _scenario_files(paths: Sequence[str]) -> list[Path]:
     return files
 
 
+# Every file this command reads (the scenario, its model, law, feedforward function and setpoint CSV, a log),
+# resolved, and what it is: no output may replace one of them.
+_INPUTS: dict[Path, str] = {}
+
+
+def _reads(path: str | Path, what: str) -> None:
+    _INPUTS.setdefault(Path(path).resolve(), what)
+
+
+def _load(path: Path, overrides: Sequence[str]) -> Scenario:
+    """`runner.load`, with the scenario file and every file it names remembered as inputs."""
+    s = runner.load(path, overrides)
+    _reads(path, "the scenario file being read")
+    folder = Path(path).parent
+    for key, value in (("plant.model", s.plant.model), ("controller.law", s.controller.law),
+                       ("feedforward.function", s.feedforward.function), ("trajectory.path", s.trajectory.path)):
+        if isinstance(value, str) and key in ("controller.law", "feedforward.function"):
+            value = value.rpartition(":")[0] if value.rpartition(":")[0].endswith(".py") else None
+        if isinstance(value, str) and value and (key != "plant.model" or value.endswith(".xml")):
+            _reads(folder / value, f"the file {s.source} reads as {key}")
+    return s
+
+
 def _load_all(files: Sequence[Path], overrides: Sequence[str]) -> list[Scenario]:
     """Validate every scenario before anything runs or is written."""
-    scenarios = [runner.load(f, overrides) for f in files]
+    scenarios = [_load(f, overrides) for f in files]
     seen: dict[str, str] = {}
     for s in scenarios:
         if s.name in seen:
@@ -243,6 +266,9 @@ def _check_outputs(args: argparse.Namespace, paths: dict[str, Sequence[Path]]) -
     """Every output path and network option, checked before anything runs: one line naming the flag."""
     for flag, targets in paths.items():
         for target in targets:
+            what = _INPUTS.get(Path(target).resolve())
+            if what is not None:
+                raise InputError(flag, _shown(target), f"is {what}: write to another path")
             try:
                 check_writable(target)
             except OSError as exc:

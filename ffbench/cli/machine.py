@@ -9,7 +9,7 @@ from pathlib import Path
 from ..errors import InputError
 from ..files import json_safe, write_atomic
 
-from .common import _check_outputs, _figure_path, _json_path, _not_the_input, _scenario_files, _shown, _table, runner
+from .common import _check_outputs, _figure_path, _load, _reads, _json_path, _not_the_input, _scenario_files, _shown, _table
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
@@ -35,6 +35,9 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if not args.window > 0:
         raise InputError("--window", str(args.window), "must be > 0 s")
     joints = fit_mod.mjcf_joints(args.plant) if mjcf else ((), ())  # a model of several joints: force_<joint>, position_<joint>
+    for path, what in ((args.log, "the log being fitted"), (args.validate, "the validation log"), (args.plant if mjcf else None, "the MJCF being fitted")):
+        if path:
+            _reads(path, what)
     log = fit_mod.read_log(args.log, *joints)
     validate = fit_mod.read_log(args.validate, *joints) if args.validate else None
     if validate is not None and abs(validate.rate - log.rate) > 1e-6 * log.rate:
@@ -88,7 +91,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from ..analysis import experiment
 
     (path,) = _scenario_files([args.scenario])
-    s = runner.load(path, args.set)
+    s = _load(path, args.set)
     if not args.duration > 0:
         raise InputError("--duration", str(args.duration), "must be > 0 s")
     if args.amplitude is not None and not args.amplitude > 0:

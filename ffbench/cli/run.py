@@ -19,7 +19,7 @@ if TYPE_CHECKING:
 from ..files import json_safe
 from ..scenario import Scenario, read_toml
 
-from .common import LONG_RUN_STEPS, SCENARIOS_DIR, SIGNAL, Terminated, _absolute, _as_typed, _check_outputs, _fmt, _interrupt_code, _interrupted_line, _load_all, _scenario_files, _shown, _simulated, _size, _table, _units, runner, summary
+from .common import LONG_RUN_STEPS, SCENARIOS_DIR, SIGNAL, Terminated, _absolute, _as_typed, _check_outputs, _fmt, _interrupt_code, _interrupted_line, _load, _load_all, _scenario_files, _shown, _simulated, _size, _table, _units, runner, summary
 
 
 def default_rrd(scenarios: Sequence[Scenario]) -> Path:
@@ -285,7 +285,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from .. import sweeps as sweep
 
     (path,) = _scenario_files([args.scenario])
-    s = runner.load(path, args.set)
+    s = _load(path, args.set)
     if args.workers is not None and args.workers < 1:
         raise InputError("--workers", str(args.workers), "must be at least 1")
     if args.worst < 0:

@@ -315,7 +315,11 @@ def _quintic_moves(t: np.ndarray, x: np.ndarray, source: str, key: str, path: Pa
         j = i
         while j < n - 1 and not resting[j]:
             j += 1
-        splines.append((t[i], t[j], make_interp_spline(t[i : j + 1], x[i : j + 1], k=5, bc_type=(rest, rest))))
+        try:
+            spline = make_interp_spline(t[i : j + 1], x[i : j + 1], k=5, bc_type=(rest, rest))
+        except (ValueError, np.linalg.LinAlgError) as exc:  # for example times of 0 and 1e300 s: a singular collocation
+            raise InputError(source, key, f"{path}: the samples of t = {t[i]:g} to {t[j]:g} s cannot be interpolated ({' '.join(str(exc).split())})") from None
+        splines.append((t[i], t[j], spline))
         i = j
     return _Moves(t, x, tuple(splines))
 
@@ -327,7 +331,7 @@ def from_file(path: Path, source: str = "<dict>", key: str = "trajectory.path", 
     set per joint, and the setpoint is a `JointSpace` of one `Sampled` per joint.
     """
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a spreadsheet's byte-order mark is not part of the first column's name
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(source, key, f"cannot read {str(path)!r}: {exc.strerror if isinstance(exc, OSError) else exc}") from None
     lines = [line for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#")]

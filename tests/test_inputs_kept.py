@@ -1,0 +1,105 @@
+"""No output replaces an input (issue 18: "no input changed"), and CSV setpoints as spreadsheets write them.
+
+Found by fuzzing: `learn --rrd s.toml`, `frf --rrd s.toml` and `run --trace s.toml` overwrote the
+scenario file; `--trace` onto the setpoint CSV and `--rrd`/`--json` onto the law's file overwrote those.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ffbench
+from reference import ROOT
+
+SCENARIO = """duration = 1.0
+[plant]
+mass = 1.0
+viscous = 1.0
+[trajectory]
+kind = "file"
+path = "p.csv"
+[controller]
+kp = 40.0
+kv = 8.0
+law = "law.py:L"
+"""
+LAW = """class L:
+    def reset(self, info):
+        pass
+
+    def __call__(self, k, r):
+        return 40.0 * (r.reference - r.position) + 8.0 * (r.reference_velocity - r.velocity)
+"""
+CSV = "t,position\n0,0\n0.5,0.05\n1,0.1\n"
+
+
+def ffbench_cli(cwd: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "ffbench", *args], cwd=cwd, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
+def digest(folder: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+@pytest.mark.parametrize("command, flag, target, what", [
+    (["run", "--no-rrd"], "--trace", "s.toml", "the scenario file being read"),
+    (["run", "--no-rrd"], "--trace", "p.csv", "trajectory.path"),
+    (["run"], "--rrd", "law.py", "controller.law"),
+    (["run", "--no-rrd"], "--json", "law.py", "controller.law"),
+    (["learn", "--trials", "1"], "--rrd", "s.toml", "the scenario file being read"),
+    (["frf", "--periods", "2", "--realisations", "1"], "--rrd", "s.toml", "the scenario file being read"),
+    (["frf", "--periods", "2", "--realisations", "1"], "--trace", "p.csv", "trajectory.path"),
+])
+def test_an_output_onto_an_input_is_refused_before_running(tmp_path, command, flag, target, what):
+    for name, text in (("s.toml", SCENARIO), ("law.py", LAW), ("p.csv", CSV)):
+        (tmp_path / name).write_text(text)
+    before = digest(tmp_path)
+    proc = ffbench_cli(tmp_path, command[0], "s.toml", *command[1:], flag, target)
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert flag in lines[0] and target in lines[0] and what in lines[0], lines[0]
+    assert digest(tmp_path) == before  # nothing written, nothing replaced
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_fitted_log_is_not_replaced_by_the_fit_outputs(tmp_path):
+    log = tmp_path / "log.csv"
+    t = np.arange(0, 2, 1e-3)
+    log.write_text("t,force,position\n" + "\n".join(f"{a:.3f},{np.sin(7 * a):.6f},{0.01 * np.sin(3 * a):.6f}" for a in t) + "\n")
+    before = digest(tmp_path)
+    proc = ffbench_cli(tmp_path, "fit", "log.csv", "--plant", "sliding_mass", "--rrd", "log.csv")
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2 and len(lines) == 1 and "the log being fitted" in lines[0], proc.stderr
+    assert digest(tmp_path) == before
+
+
+def test_a_csv_with_a_byte_order_mark_reads_as_without(tmp_path):
+    """Spreadsheets write UTF-8 with a byte-order mark; the first column is still 't'."""
+    t = np.arange(1001) / 1000.0  # the control ticks' own times
+    x = 0.05 * (1 - np.cos(np.pi * t))
+    body = "t,position\n" + "\n".join(f"{a!r},{b!r}" for a, b in zip(t.tolist(), x.tolist())) + "\n"
+    runs = []
+    for name, prefix in (("plain", ""), ("bom", "\ufeff")):
+        (tmp_path / f"{name}.csv").write_text(prefix + body, encoding="utf-8")
+        (tmp_path / f"{name}.toml").write_text(SCENARIO.replace("p.csv", f"{name}.csv").replace('law = "law.py:L"\n', ""))
+        runs.append(ffbench.run(ffbench.load(tmp_path / f"{name}.toml")))
+    # the samples sit on the ticks, so the setpoint is the CSV's own positions (independent of the interpolant)
+    assert np.array_equal(runs[0].trace["setpoint"], x) and np.array_equal(runs[1].trace["setpoint"], x)
+    assert np.array_equal(runs[0].trace["position"], runs[1].trace["position"])
+
+
+def test_a_csv_whose_times_cannot_be_interpolated_names_the_file(tmp_path):
+    (tmp_path / "p.csv").write_text("t,position\n0,0\n1e300,0.1\n")
+    (tmp_path / "s.toml").write_text(SCENARIO.replace('law = "law.py:L"\n', ""))
+    with pytest.raises(ffbench.InputError) as info:
+        ffbench.run(ffbench.load(tmp_path / "s.toml"))
+    message = str(info.value)
+    assert "trajectory.path" in message and "p.csv" in message and "cannot be interpolated" in message, message
