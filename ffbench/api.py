@@ -245,7 +245,11 @@ def plot(results: Sequence[Any], path: str | Path | None = None):
 
     if isinstance(results, runner.Result):
         results = [results]
-    results = list(results)
+    results = list(results) if isinstance(results, (list, tuple)) else [results]
+    if not results or not all(isinstance(r, runner.Result) for r in results):
+        bad = next((r for r in results if not isinstance(r, runner.Result)), None)
+        raise TypeError("ffbench.plot expects a Result (ffbench.run(scenario) makes one) or a list of them, got "
+                        + ("an empty list" if not results else type(bad).__name__))
     if path is not None:
         plots.save(results, Path(path))
     return plots.figure(results)

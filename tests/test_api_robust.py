@@ -27,6 +27,9 @@ def s():
     (lambda s: ffbench.sweep(s, vary=["plant.mass=5%"], samples="10"), "ffbench.sweep: samples must be a whole number (int), got str '10'"),
     (lambda s: ffbench.sweep(s, vary=["plant.mass=5%"], samples=2, workers="2"), "ffbench.sweep: workers must be a whole number (int)"),
     (lambda s: ffbench.shaper_selection(s, threshold="0.1"), "ffbench.shaper_selection: threshold must be a number (float), got str '0.1'"),
+    (lambda s: ffbench.plot([]), "ffbench.plot expects a Result (ffbench.run(scenario) makes one) or a list of them, got an empty list"),
+    (lambda s: ffbench.plot("notes-pd-order1"), "ffbench.plot expects a Result (ffbench.run(scenario) makes one) or a list of them, got str"),
+    (lambda s: ffbench.plot([s]), "or a list of them, got Scenario"),
 ])
 def test_wrong_python_types_are_a_clear_type_error(s, call, needle):
     t0 = time.monotonic()
