@@ -39,6 +39,7 @@ pytest_plugins = ["pytester"]
 #: A PD step response of 12 s (0.3 s of wall time) and the same made 600 s long (about 15 s).
 SHORT = (SCENARIOS / "notes-pd-order1.toml").read_text()
 LAW = textwrap.dedent("""\
+    import os
     import sys
 
 
@@ -54,6 +55,8 @@ LAW = textwrap.dedent("""\
                     sys.exit()
                 if self.what == "exit0":
                     sys.exit(0)
+                if self.what == "hard_exit0":
+                    os._exit(0)
                 if self.what == "interrupt":
                     raise KeyboardInterrupt
             return 40.0 * (r.setpoint - r.position) + 2.0 * (r.setpoint_velocity - r.velocity)
@@ -150,7 +153,7 @@ def test_a_law_that_raises_keyboard_interrupt_is_an_interrupt_not_a_pass(tmp_pat
     assert "INTERRUPTED: stops-itself at t = 0.5 s of 12 s" in proc.stdout, proc.stdout
 
 
-@pytest.mark.parametrize("what, call", [("exit", "sys.exit()"), ("exit0", "sys.exit(0)")])
+@pytest.mark.parametrize("what, call", [("exit", "sys.exit()"), ("exit0", "sys.exit(0)"), ("hard_exit0", "os._exit(0)")])
 def test_a_law_that_calls_sys_exit_fails_check_and_run(tmp_path, what, call):
     path = _scenario(tmp_path, "exits", law=what)
     for command in (("check", path), ("run", path, "--no-rrd")):

@@ -7,13 +7,14 @@ when a bound fails.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 from typing import Sequence
 
 from .. import __version__
 from ..errors import InputError
-from ..sim.usercode import UserCodeError
+from ..sim.usercode import HardExit, UserCodeError
 
 from .common import SIGNAL, Terminated, _Parser, _TYPED, _absolute_outputs, _as_typed, _on_sigint, _on_sigterm, _shown
 from .run import cmd_check, cmd_list, cmd_run, cmd_sweep
@@ -172,6 +173,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@contextlib.contextmanager
+def _no_hard_exit():
+    """While a command runs, ``os._exit()`` called in this process (by a user's law, say) is a `SystemExit`.
+
+    Left alone it would end the process at once with the code the user gave, 0 for a passing `check` that never
+    finished. Processes forked from this one (a sweep's workers) exit as they always do.
+    """
+    real, pid = os._exit, os.getpid()
+
+    def hard_exit(code: int) -> None:
+        if os.getpid() != pid:
+            real(code)
+        raise HardExit(code)
+
+    os._exit = hard_exit
+    try:
+        yield
+    finally:
+        os._exit = real
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     import signal
 
@@ -188,10 +210,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         _TYPED.clear()
         _absolute_outputs(args)  # before any user code runs: a law that changes the working folder moves no output
         try:
-            return args.func(args)
+            with _no_hard_exit():
+                return args.func(args)
         except SystemExit as exc:  # only user code calls sys.exit() inside a command: its failure, never a pass
             code = "" if exc.code is None else repr(exc.code)
-            print(f"ffbench: error: your code (controller.law, feedforward.function) called sys.exit({code}) while ffbench ran it: "
+            print(f"ffbench: error: your code (controller.law, feedforward.function) called {'os._exit' if isinstance(exc, HardExit) else 'sys.exit'}({code}) while ffbench ran it: "
                   "the command did not finish", file=sys.stderr)
             return 1
     except InputError as exc:

@@ -41,6 +41,14 @@ class UserCodeError(Exception):
         return "".join(traceback.format_exception(self.original))
 
 
+class HardExit(SystemExit):
+    """``os._exit(code)`` called while a command ran (see ``ffbench.cli``): a `SystemExit` that says so."""
+
+
+def _exit_call(exc: SystemExit) -> str:
+    return "os._exit" if isinstance(exc, HardExit) else "sys.exit"
+
+
 class LawExited(Exception):
     """The user's code called ``sys.exit()`` (raised `SystemExit`) while ffbench ran it.
 
@@ -49,9 +57,9 @@ class LawExited(Exception):
     exit code 0, as a bare `SystemExit` would: a CI gate must not pass on it.
     """
 
-    def __init__(self, code: object = None) -> None:
+    def __init__(self, code: object = None, call: str = "sys.exit") -> None:
         self.code = code
-        super().__init__("called sys.exit()" if code is None else f"called sys.exit({code!r})")
+        super().__init__(f"called {call}()" if code is None else f"called {call}({code!r})")
 
 
 class _Guarded:
@@ -67,7 +75,7 @@ class _Guarded:
                 try:
                     reset(info)
                 except SystemExit as exc:
-                    raise LawExited(exc.code) from exc
+                    raise LawExited(exc.code, _exit_call(exc)) from exc
 
             self.reset = guarded_reset
 
@@ -75,7 +83,7 @@ class _Guarded:
         try:
             return self.law(k, reading)
         except SystemExit as exc:
-            raise LawExited(exc.code) from exc
+            raise LawExited(exc.code, _exit_call(exc)) from exc
 
 
 def guarded(law: Any) -> Any:
