@@ -17,11 +17,14 @@ from ..sim.usercode import UserCodeError
 
 from .common import SIGNAL, Terminated, _Parser, _TYPED, _absolute_outputs, _as_typed, _on_sigint, _on_sigterm, _shown
 from .run import cmd_check, cmd_list, cmd_run, cmd_sweep
-from .analyse import cmd_frf, cmd_learn, cmd_modes, cmd_shaper, cmd_tune
+from .modes import cmd_modes
+from .tune import cmd_tune
+from .learn import cmd_learn
+from .frf import cmd_frf, cmd_shaper
 from .machine import cmd_experiment, cmd_fit
 from .common import summary, SCENARIOS_DIR
 from .run import check_table
-from .analyse import frf_summary, _suggested_amplitudes
+from .frf import frf_summary, _suggested_amplitudes
 
 #: What `ffbench.cli` offers besides the commands' modules (tests and docs read these).
 __all__ = ['main', 'build_parser', 'summary', 'SCENARIOS_DIR', 'check_table', 'cmd_run', 'frf_summary', '_suggested_amplitudes']
