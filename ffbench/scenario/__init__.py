@@ -23,7 +23,7 @@ from typing import Any, Iterable, Mapping, Sequence
 from ..errors import InputError
 from ..results.metrics import METRIC_NAMES, SWEEP_METRIC_NAMES, is_metric, is_sweep_metric
 from .schema import AUTO_TIMESTEP, Analysis, Controller, MAX_AUTO_TIMESTEP, MAX_NAME, MAX_STEPS_PER_TICK, ONE_JOINT_MODELS, Physics, Sensor, Sweep, _fields_of, thaw
-from .schema import BYTES_PER_TICK, Disturbance, Feedforward, INERTIAS, LISTS, MAX_NOSLIP, MODEL_PARAMETERS, Plant, SECTIONS, Shaper, TOP_LEVEL, Trajectory, _suggest, joint_values, schema_keys  # noqa: F401  (re-exported: the names users import from here)
+from .schema import BYTES_PER_TICK, Disturbance, Feedforward, INERTIAS, LISTS, MAX_MODEL_ERROR, MAX_NOSLIP, MODEL_PARAMETERS, Plant, SECTIONS, Shaper, TOP_LEVEL, Trajectory, _suggest, joint_values, param, schema_keys  # noqa: F401  (re-exported: the names users import from here)
 
 
 @dataclass(frozen=True)
