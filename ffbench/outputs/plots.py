@@ -35,7 +35,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from ..results.metrics import unit as metric_unit_of  # noqa: E402
 from ..plant import target_is_b  # noqa: E402
-from .recording import JOINT_PALETTE, PALETTE, channels, joint_column  # noqa: E402  (no rerun: the recording's names and colours)
+from .layout import JOINT_PALETTE, PALETTE, _force_unit, channels, joint_column  # noqa: E402  (no rerun: the recording's names and colours)
 from ..sim.runner import Result  # noqa: E402
 from ..results.trace import PHASES  # noqa: E402
 from .analysis_plots import frf_figure, save_frf, save_learning, save_selection  # noqa: F401  (re-exported: the names users import from here)
@@ -167,10 +167,6 @@ def _rest_window(phase: np.ndarray) -> tuple[int, int] | None:
 
 def _load_position(tr) -> np.ndarray:
     return tr["position_b"] if "position_b" in tr else tr["position"]
-
-
-def _force_unit(unit: str) -> str:
-    return "N m" if unit == "rad" else "N"
 
 
 def _bound_label(sub: _Subject, metric: str, bound: float) -> str:
