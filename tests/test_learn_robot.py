@@ -64,3 +64,17 @@ def test_lq_needs_a_lumped_plant():
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "--method: lq" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_an_unstable_linearisation_is_named_as_the_floor():
+    """scara-delay's linearisation (without the joints' friction) has an unstable mode, so ||J|| over the trial is astronomical,
+    the weight with it, and the learner stalls: the floor named is that mode (its |z| the largest of the sampled closed loop's
+    poles, `linear.closed_loop_modes`), not the finite horizon."""
+    from ffbench.plant import build, linear
+
+    s = ffbench.load(SCENARIOS / "scara-delay.toml")
+    top = linear.closed_loop_modes(build(s), s)[0]
+    assert abs(top.z) > 1, "the premise: the linearised loop is unstable"
+    r = learn.learn(s, trials=3)
+    assert r.state == "stalled" and not r.diverged, r.reason
+    assert "unstable loop" in r.floor and f"|z| = {abs(top.z):.4g}" in r.floor and "finite horizon" not in r.floor, r.floor

@@ -678,11 +678,17 @@ def _sensor_rms(s: Scenario) -> float:
     return math.sqrt(noise**2 + resolution**2 / 12)
 
 
-def _floor_name(s: Scenario, plant: Plant, trial: Trial, cutoff: float | None) -> str:
-    """What a stalled learn's floor is."""
+def _floor_name(s: Scenario, plant: Plant, trial: Trial, cutoff: float | None, models: list[Lifted] = ()) -> str:
+    """What a stalled learn's floor is (`models`: the lifted models the learner designed on)."""
     sensor = _sensor_rms(s)
     if sensor > 0 and trial.rms_error <= 10 * sensor:
         return f"sensor noise and encoder resolution (their rms {sensor:.3g})"
+    modes = [z for m in models for z in np.linalg.eigvals(m.A)]
+    z = max(modes, key=abs, default=0.0)
+    if abs(z) >= 1.0:
+        hz = abs(np.angle(z)) * s.controller.rate / (2 * math.pi)
+        return (f"the model's unstable loop (a {hz:.3g} Hz mode of |z| = {abs(z):.4g} per tick): its response grows over the trial, "
+                f"so ||J||, and the weight w (a multiple of ||J||^2) with it, are so large that each update is all but zero")
     if plant.lumped and plant.params.coulomb:
         return f"Coulomb friction ({plant.params.coulomb:g}): stick and slip, which the linear model J does not have"
     if cutoff:
@@ -886,7 +892,7 @@ def learn(
         reason = "one trial: nothing learned yet"
     elif state == "stopped" and out[best].rms_error <= CONVERGED * first:
         state, reason = "converged", f"the error norm fell to {out[best].rms_error / first:.3g} of the first trial's (at most {CONVERGED:g})"
-    name = _floor_name(s, plant, out[-1], design.settings["cutoff"]) if state == "stalled" else ""
+    name = _floor_name(s, plant, out[-1], design.settings["cutoff"], [d.model for d in designs]) if state == "stalled" else ""
     if name:
         reason = f"{reason}: stalled at {out[best].rms_error / first:.3g} of the first trial's; the floor is {name}"
     b = out[best]
