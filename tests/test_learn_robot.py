@@ -78,3 +78,25 @@ def test_an_unstable_linearisation_is_named_as_the_floor():
     r = learn.learn(s, trials=3)
     assert r.state == "stalled" and not r.diverged, r.reason
     assert "unstable loop" in r.floor and f"|z| = {abs(top.z):.4g}" in r.floor and "finite horizon" not in r.floor, r.floor
+
+
+def test_the_learn_figure_names_each_line_once_on_several_joints(tmp_path, monkeypatch):
+    """The learn figure of a plant of two joints draws each trial's error and force once per joint (two lines of one colour)
+    and names each in the legend once."""
+    from ffbench.outputs import plots
+
+    (tmp_path / "xy.xml").write_text(XY)
+    xy = ffbench.from_dict({"name": "xy", "duration": 1.0, "plant": {"model": str(tmp_path / "xy.xml")},
+                            "trajectory": {"kind": "cosine", "amplitude": [0.3, 0.1], "frequency": [1.0, 1.0]},
+                            "controller": {"kp": [400.0, 100.0], "kv": [40.0, 10.0]}})
+    r = learn.learn(xy, trials=2)
+    figures = []
+    monkeypatch.setattr(plots.plt, "close", figures.append)
+    plots.save_learning(r, tmp_path / "learn.png")
+    (fig,) = figures
+    bottom = fig.axes[2]
+    assert len(bottom.get_lines()) == 2 * 2, "the first and the best trial's error, each on both joints"
+    for ax in fig.axes:
+        labels = [t.get_text() for t in ax.get_legend().get_texts()] if ax.get_legend() else []
+        assert len(labels) == len(set(labels)), labels
+    assert len(bottom.get_legend().get_texts()) == 2, "one entry per trial shown"

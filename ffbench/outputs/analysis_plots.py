@@ -71,8 +71,9 @@ def save_learning(learning: Any, path: Path) -> None:
     force.set_ylabel(f"force [{n_}]")
     for ax in (top, rate, bottom, force):
         ax.grid(True, lw=0.4, alpha=0.6)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=8, loc="best")
+        entries = dict(zip(*ax.get_legend_handles_labels()[::-1]))  # one entry per label: a robot's joints are one line each, in one colour
+        if entries:
+            ax.legend(entries.values(), entries.keys(), fontsize=8, loc="best")
     try:
         with atomic_path(path) as tmp:
             fig.savefig(tmp, dpi=110, format="png")
