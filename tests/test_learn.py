@@ -109,6 +109,18 @@ def test_a_wrong_model_is_reidentified_from_the_first_trial():
     assert data["trial"] == 0 and data["new"] == pytest.approx(found.new) and data["old"] == pytest.approx(found.old)
 
 
+@pytest.mark.parametrize("percent", [10, pytest.param(5, marks=pytest.mark.xfail(strict=True, reason=(
+    "issue 19's bar unmet on the 5 % case (measured 0.0167): the floor is the move's start on a plant with Coulomb friction, "
+    "see docs/tuning.md; the exact model reaches 0.0116")))])
+def test_a_small_model_error_learns_to_a_hundredth(percent):
+    """handbook-two-mass-k20-model-error10 and -5 (Coulomb friction, every model parameter 10 % or 5 % high): never diverged,
+    the best trial at most 1e-2 of the first in 10 trials (issue 19's bar; measured 0.0084 and 0.0167)."""
+    s = ffbench.load(SCENARIOS / f"handbook-two-mass-k20-model-error{percent}.toml")
+    r = learn.learn(s, trials=10)
+    assert not r.diverged, r.reason
+    assert r.best_trial.rms_error <= 1e-2 * r.trials[0].rms_error, [t.rms_error / r.trials[0].rms_error for t in r.trials]
+
+
 def _stable(s) -> bool:
     return max(abs(md.z) for md in linear.closed_loop_modes(build(s), s)) < 1.0
 
