@@ -10,7 +10,7 @@ from pathlib import Path
 from .. import files
 from ..errors import InputError
 
-from .common import _check_outputs, _figure_path, _fmt, _interruptible, _json_path, _not_the_input, _scenario_files, _shown, _simulated, _table, runner
+from .common import _load, _check_outputs, _figure_path, _fmt, _interruptible, _json_path, _not_the_input, _scenario_files, _shown, _simulated, _table
 
 
 def _band(text: str | None) -> tuple[float, float] | None:
@@ -146,7 +146,7 @@ def cmd_frf(args: argparse.Namespace) -> int:
     from .. import plant as plant_mod
 
     (path,) = _scenario_files([args.scenario])
-    s = runner.load(path, args.set)
+    s = _load(path, args.set)
     _figure_path("--plot", args.plot)
     _json_path(args.json)
     if args.trace and Path(args.trace).suffix.lower() != ".csv":
@@ -242,7 +242,7 @@ def cmd_shaper(args: argparse.Namespace) -> int:
     from ..analysis import selection
 
     (path,) = _scenario_files([args.scenario])
-    s = runner.load(path, args.set)
+    s = _load(path, args.set)
     _figure_path("--plot", args.plot)
     _json_path(args.json)
     if args.write and Path(args.write).suffix != ".toml":

@@ -11,7 +11,7 @@ from pathlib import Path
 from ..errors import InputError
 from ..files import write_atomic
 
-from .common import _absolute, _check_outputs, _interrupt_code, _interrupted_line, _json_path, _not_the_input, _scenario_files, _shown, _size, _units, _unless_interrupted, runner
+from .common import _load, _absolute, _check_outputs, _interrupt_code, _interrupted_line, _json_path, _not_the_input, _scenario_files, _shown, _size, _units, _unless_interrupted
 
 
 def cmd_learn(args: argparse.Namespace) -> int:
@@ -20,7 +20,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
 
     from ..analysis import learning as learn_mod
     (path,) = _scenario_files([args.scenario])
-    s = runner.load(path, args.set)
+    s = _load(path, args.set)
     if args.plot and Path(args.plot).suffix.lower() != ".png":
         raise InputError("--plot", _shown(args.plot), "the figure is written as PNG: give a path ending in .png")
     if args.write and Path(args.write).suffix != ".toml":

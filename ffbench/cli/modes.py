@@ -10,7 +10,7 @@ from pathlib import Path
 from ..errors import InputError
 from ..files import json_safe, write_atomic
 
-from .common import _check_outputs, _delays, _g, _json_path, _scenario_files, _shown, _table, runner
+from .common import _load, _check_outputs, _delays, _g, _json_path, _scenario_files, _shown, _table
 
 
 def cmd_modes(args: argparse.Namespace) -> int:
@@ -18,7 +18,7 @@ def cmd_modes(args: argparse.Namespace) -> int:
     from .. import plant as plant_mod
 
     (path,) = _scenario_files([args.scenario])
-    s = runner.load(path, args.set)
+    s = _load(path, args.set)
     _json_path(args.json)
     _check_outputs(args, {"--json": [Path(args.json)] if args.json else []})
     plant = plant_mod.build(s)

@@ -11,7 +11,7 @@ from pathlib import Path
 from ..errors import InputError
 from ..files import json_safe, write_atomic
 
-from .common import _check_outputs, _interrupt_code, _interrupted_line, _json_path, _not_the_input, _scenario_files, _shown, _table, _units, _unless_interrupted, runner
+from .common import _load, _check_outputs, _interrupt_code, _interrupted_line, _json_path, _not_the_input, _scenario_files, _shown, _table, _units, _unless_interrupted, runner
 
 
 def _tuning_section(gains: dict[str, float], undetermined: list[str], extra: dict[str, object]) -> str:
@@ -30,7 +30,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
     from ..analysis import tuning as tune_mod
     (path,) = _scenario_files([args.scenario])
-    s = runner.load(path, args.set)
+    s = _load(path, args.set)
     if args.runs < 1:
         raise InputError("--runs", str(args.runs), "must be at least 1")
     if args.write and Path(args.write).suffix != ".toml":
