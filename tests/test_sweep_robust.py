@@ -116,3 +116,53 @@ def test_resume_after_a_file_of_the_plan_changed_is_refused_naming_it(study, cha
     line = proc.stderr.strip().splitlines()[-1]
     assert f"{target.resolve()} changed since the sweep started" in line and "Traceback" not in proc.stderr, proc.stderr
     assert (folder / "out" / "samples.csv").read_bytes() == table, "the table is left as it was"
+
+
+def test_a_missing_file_on_the_grid_is_refused_before_any_sample_runs(study, tmp_path):
+    # The second law's file does not exist: found while planning, not after sample 0 has run (and written its row).
+    out = tmp_path / "out"
+    proc = ffbench_cli(study.parent, "sweep", study, "--grid", "controller.law=laws/a.py:Law,laws/nope.py:Law",
+                       "--workers", "1", "--no-progress", "--out", out)
+    assert proc.returncode == 2, proc.stderr
+    line, = proc.stderr.strip().splitlines()
+    assert "sample 1" in line and "controller.law" in line and "nope.py" in line and "no such file" in line, line
+    assert not (out / "samples.csv").exists(), "nothing ran"
+    # a file that exists but lacks the name is refused the same way
+    with pytest.raises(ffbench.InputError, match=r"sample 1 .*has no 'Lawx'"):
+        sweeps.plan(ffbench.load(study), ["controller.law=laws/a.py:Law,laws/b.py:Lawx"])
+    with pytest.raises(ffbench.InputError, match=r"sample 0 .*trajectory.path: no such file"):
+        sweeps.plan(ffbench.load(study), ["trajectory.kind=file", "trajectory.path=data/none.csv"])
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--grid", "controller.kp=20,40", "--grid", "controller.kp=60"], "--grid: controller.kp: given twice"),
+    (["--vary", "plant.mass=5%", "--vary", "plant.mass=1%"], "--vary: plant.mass: given twice"),
+    (["--grid", "plant.mass=1,2", "--vary", "plant.mass=5%"], "--grid: plant.mass: is also varied"),
+    (["--vary", "plant.mass=1e308"], "--vary: plant.mass: a width of 1e+308"),
+    (["--grid", "controller.kp=20,40", "--address", "127.0.0.1:1"], "--address: 127.0.0.1:1: is the Ray cluster's address"),
+])
+def test_an_ambiguous_or_overflowing_sweep_is_refused_in_one_line(study, args, needle):
+    # Given twice, the last value used to win silently; a key both on the grid and drawn was tabulated as "-";
+    # a width of 1e308 overflowed numpy's uniform draw (a traceback).
+    proc = ffbench_cli(study.parent, "sweep", study, *args, "--workers", "1", "--no-progress")
+    assert proc.returncode == 2, proc.stderr
+    line, = proc.stderr.strip().splitlines()
+    assert needle in line, line
+
+
+@pytest.mark.parametrize("address, needle", [
+    ("127.0.0.1:1", "no Ray cluster reachable there"),
+    ("http://127.0.0.1:1", "expected HOST:PORT"),
+    ("ray://", "expected HOST:PORT"),
+    ("host:notaport", "expected HOST:PORT"),
+])
+def test_a_ray_address_where_no_cluster_listens_is_refused_at_once(address, needle):
+    # ray.init retries an address where nothing listens for minutes (a sweep seemed to hang): refused in seconds.
+    from ffbench.sweeps.executors import check_address
+
+    start = time.monotonic()
+    with pytest.raises(ffbench.InputError, match=needle):
+        check_address(address)
+    assert time.monotonic() - start < 10
+    check_address("auto")  # Ray's own names are Ray's to resolve
+    check_address(None)

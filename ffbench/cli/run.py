@@ -292,6 +292,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise InputError("--worst", str(args.worst), "must be >= 0")
     if args.resume and not args.out:
         raise InputError("--resume", "", "needs --out DIR, where the finished samples are")
+    if args.address is not None and args.executor != "ray":
+        raise InputError("--address", args.address, "is the Ray cluster's address: give it with --executor ray")
+    if args.executor == "ray":
+        from ..sweeps.executors import check_address
+
+        check_address(args.address)  # before planning: ray.init retries a dead address for minutes
     p = sweep.plan(s, args.grid, args.vary, args.samples, args.seed)  # every sample validated before any runs
     if not p.grid and not p.vary:
         raise InputError(str(path), "sweep", "nothing to sweep: give --grid or --vary (or a [sweep] section)")

@@ -267,18 +267,30 @@ def plan(base: Scenario, grid_args: Sequence[str] = (), vary_args: Sequence[str]
         if not isinstance(values, (list, tuple)) or not values:
             raise InputError(src, f"sweep.grid.{key}", f"expected a non-empty list of values, got {values!r}")
         grid[key] = grid_values(key, values, where)
+    grid_given: set[str] = set()
     for text in grid_args:
         key, values = parse_grid(text)
-        grid[key] = values
+        if key in grid_given:
+            raise InputError("--grid", key, "given twice: give all its values in one --grid KEY=V1,V2,...")
+        grid_given.add(key)
+        grid[key] = values  # the command line's values replace the scenario's [sweep.grid] ones
     for key in grid:
         if key in PATH_KEYS:  # a sample's file is the scenario file's neighbour, not its label's
             grid[key] = [_absolute(key, v, src) for v in grid[key]]
     vary: dict[str, Variation] = {}
     for key, spec in (base.sweep.vary or {}).items():
         vary[key] = parse_vary(f"{key}={spec}", source=f"{src}: sweep.vary")
+    vary_given: set[str] = set()
     for text in vary_args:
         v = parse_vary(text)
+        if v.key in vary_given:
+            raise InputError("--vary", v.key, "given twice: give it one width")
+        vary_given.add(v.key)
         vary[v.key] = v
+    for key in vary:
+        if key in grid:
+            where = "--grid" if key in grid_given else "--vary" if key in vary_given else f"{src}: sweep"
+            raise InputError(where, key, "is also varied (--vary or sweep.vary): a key is either on the grid or drawn, not both")
     draws = samples if samples is not None else base.sweep.samples
     if isinstance(draws, bool) or not isinstance(draws, int) or draws < 1:
         raise InputError("--samples", str(draws), "must be a whole number, at least 1")
@@ -312,6 +324,11 @@ def plan(base: Scenario, grid_args: Sequence[str] = (), vary_args: Sequence[str]
             raise InputError(src, key, "has no nominal value to vary")
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(src, key, f"cannot be varied: its nominal value is {value!r}, not a number")
+        v = vary[key]
+        half = v.width * (abs(value) if v.relative else 1.0)
+        if not math.isfinite(abs(value) + 2 * half):
+            raise InputError("--vary" if key in vary_given else f"{src}: sweep.vary", key,
+                             f"a width of {v.width:g}{' (relative)' if v.relative else ''} around {value:g} reaches beyond the largest number a draw can be")
     g = list(grid.items())
     vs = list(vary.values())
     made = build(resolved, nominal, g, vs, draws, seed)

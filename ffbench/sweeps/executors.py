@@ -100,15 +100,56 @@ def _local(samples: Sequence[Sample], workers: int) -> Iterator[dict[str, Any]]:
     pool.shutdown(wait=True)
 
 
+#: How long a cluster's address may take to accept a connection before --address is refused.
+CONNECT_TIMEOUT = 5.0
+
+
+def check_address(address: str | None) -> None:
+    """Refuse a Ray address that is malformed or where nothing listens, before anything runs.
+
+    ``ray.init`` retries an unreachable cluster for minutes; here a TCP connection is tried once. "auto" and
+    "local" (Ray's own names) and no address at all (a local Ray is started) are left to Ray.
+
+    Raises:
+        InputError: naming --address and what is wrong.
+    """
+    import socket
+
+    if address is None or address in ("auto", "local"):
+        return
+    text = address.strip()
+    scheme, sep, rest = text.partition("://")
+    if not sep:
+        scheme, rest = "", text
+    elif scheme != "ray":
+        raise InputError("--address", address, "expected HOST:PORT (a cluster's head node) or ray://HOST:PORT (Ray Client)")
+    host, colon, port = rest.rstrip("/").rpartition(":")
+    if not colon:
+        host, port = rest.rstrip("/"), "10001" if scheme else ""
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise InputError("--address", address, "expected HOST:PORT (a cluster's head node) or ray://HOST:PORT (Ray Client)")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT).close()
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__ if not isinstance(exc, TimeoutError) else f"no answer in {CONNECT_TIMEOUT:g} s"
+        raise InputError("--address", address, f"no Ray cluster reachable there ({reason}): start one with 'ray start --head', or leave --address out for a local Ray") from None
+
+
 def _ray(samples: Sequence[Sample], address: str | None, workers: int | None) -> Iterator[dict[str, Any]]:
     try:
         import ray
     except ImportError:
         raise InputError("--executor", "ray", "Ray is not installed: pip install 'ffbench[ray]'") from None
+    if not ray.is_initialized():
+        check_address(address)
     started = False
     if not ray.is_initialized():
         kwargs = {"address": address} if address else {"num_cpus": workers or os.cpu_count(), "include_dashboard": False}
-        ray.init(log_to_driver=False, **kwargs)
+        try:
+            ray.init(log_to_driver=False, **kwargs)
+        except ConnectionError as exc:  # something listens there, but no Ray cluster answered
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise InputError("--address", str(address), f"{first}: start one with 'ray start --head', or leave --address out for a local Ray") from None
         started = True
     try:
         remote = ray.remote(num_cpus=1)(_work)

@@ -301,10 +301,22 @@ def validate(samples: Sequence[Sample]) -> None:
         InputError: for the first bad sample, naming it and the value.
     """
     from ..scenario import from_dict
+    from ..sim.usercode import load_object
 
     built: set = set()
+    files: set = set()
     for sample in samples:
         s = from_dict(sample.scenario, source=sample.label, default_name=sample.scenario.get("name", "sample"))
+        for key in ("controller.law", "feedforward.function"):  # a sample's code loads as its run would, before any runs
+            spec = _get(sample.scenario, key)
+            if isinstance(spec, str) and (key, spec) not in files:
+                load_object(spec, sample.label, key)
+                files.add((key, spec))
+        path = _get(sample.scenario, "trajectory.path")
+        if isinstance(path, str) and path not in files:
+            if not Path(path).is_file():
+                raise InputError(sample.label, "trajectory.path", f"no such file {path!r}")
+            files.add(path)
         key = (dataclasses.astuple(s.plant), s.timestep, s.physics.integrator, s.physics.noslip_iterations, s.physics.noslip_tolerance, s.controller.measure)
         if key not in built:  # the plant the sample changes: applicable keys, a model MuJoCo compiles
             build_plant(s)
