@@ -78,7 +78,7 @@ def pytest_collect_file(file_path: Path, parent: pytest.Collector) -> pytest.Col
     if not (named or config.getoption("ffbench", False)):
         return None  # only the configured paths without --ffbench
     try:
-        text = file_path.read_text(encoding="utf-8")
+        text = file_path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError):
         text = None
     if text is None:

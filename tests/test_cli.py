@@ -42,6 +42,9 @@ def write(tmp_path, name: str, text: str):
 BAD = [
     # (file text, extra args, what the one line must say)
     ("duration = 2.0\n[plant\nmass = 1", [], ["invalid TOML", "line 2"]),
+    # tomllib recurses per level: 2000 nested arrays were a RecursionError traceback
+    (GOOD + "x = " + "[" * 2000 + "]" * 2000 + "\n", [], ["invalid TOML", "nested too deeply"]),
+    (GOOD, ["--set", "controller.kp=" + "[" * 3000 + "]" * 3000], ["--set", "controller.kp", "nested too deeply"]),
     (GOOD.replace("kp = 40.0", "kpp = 40.0"), [], ["controller.kpp", "unknown key", "did you mean 'kp'"]),
     (GOOD.replace("duration = 2.0", ""), [], ["duration", "missing required key"]),
     (GOOD.replace("kp = 40.0", 'kp = "high"'), [], ["controller.kp", "expected float", "'high'"]),

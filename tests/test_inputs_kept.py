@@ -103,3 +103,25 @@ def test_a_csv_whose_times_cannot_be_interpolated_names_the_file(tmp_path):
         ffbench.run(ffbench.load(tmp_path / "s.toml"))
     message = str(info.value)
     assert "trajectory.path" in message and "p.csv" in message and "cannot be interpolated" in message, message
+
+
+def test_a_scenario_and_a_log_with_a_byte_order_mark_read_as_without(tmp_path):
+    """Windows editors save UTF-8 with a byte-order mark; tomllib took it for a key ("invalid TOML" at line 1)."""
+    from reference import SCENARIOS
+
+    text = (SCENARIOS / "notes-pd-order1.toml").read_text()
+    plain, marked = tmp_path / "plain.toml", tmp_path / "marked.toml"
+    plain.write_text(text)
+    marked.write_text(text, encoding="utf-8-sig")
+    assert marked.read_bytes()[:3] == b"\xef\xbb\xbf"
+    assert ffbench.load(marked).to_dict() == ffbench.load(plain).to_dict() | {"name": ffbench.load(marked).name}
+    proc = ffbench_cli(tmp_path, "check", str(marked))
+    assert proc.returncode == 0, proc.stderr
+    # a machine's log for fit: its first comment line is a key, not text before the header
+    from ffbench.analysis import fit as fit_mod
+
+    rows = ["# rate = 1000", "t,force,position"] + [f"{k / 1000:g},{k % 7 - 3:g},{k * 1e-4:g}" for k in range(400)]
+    (tmp_path / "log.csv").write_text("\n".join(rows) + "\n")
+    (tmp_path / "log-bom.csv").write_text("\n".join(rows) + "\n", encoding="utf-8-sig")
+    a, b = fit_mod.read_log(tmp_path / "log.csv"), fit_mod.read_log(tmp_path / "log-bom.csv")
+    assert a.keys == b.keys and np.array_equal(a.force, b.force) and np.array_equal(a.position, b.position)

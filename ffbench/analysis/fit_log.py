@@ -85,7 +85,7 @@ def read_log(path: str | Path, joints: Sequence[str] = (), driven: Sequence[str]
     path = Path(path)
     src = str(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(src, "", f"cannot read the log: {exc.strerror if isinstance(exc, OSError) else exc}") from None
     keys: dict[str, str] = {}

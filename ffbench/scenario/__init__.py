@@ -214,6 +214,8 @@ def parse_override(text: str) -> tuple[str, Any]:
         return key, raw.strip()
     except ValueError as exc:  # e.g. an integer of more digits than Python converts
         raise InputError("--set", key, f"cannot read the value: {exc}") from None
+    except RecursionError:
+        raise InputError("--set", key, "cannot read the value: nested too deeply") from None
     if list(doc) != ["v"]:
         raise InputError("--set", key, f"expected one TOML value, got {raw.strip()!r:.60}")
     return key, doc["v"]
@@ -488,7 +490,7 @@ def read_toml(path: str | Path) -> dict[str, Any]:
     """The raw data of a TOML file; unreadable or invalid files raise `InputError`."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a byte-order mark (Windows editors) is not part of the TOML
     except FileNotFoundError:
         raise InputError(str(path), "", "no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -499,6 +501,8 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise InputError(str(path), "", f"invalid TOML: {exc}") from None
     except ValueError as exc:  # e.g. an integer of more digits than Python converts
         raise InputError(str(path), "", f"cannot read: {exc}") from None
+    except RecursionError:  # tomllib recurses per level of nesting
+        raise InputError(str(path), "", "invalid TOML: arrays or tables nested too deeply") from None
 
 
 def load(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:
