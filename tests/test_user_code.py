@@ -69,7 +69,9 @@ def test_bad_feedforward_functions_are_clear_errors():
     s = ffbench.load(SCENARIOS / "notes-pd-order2.toml")
     for fn, needle in ((lambda sp, p: np.zeros(3), "expected one force per tick"),
                        (lambda sp, p: np.full(len(sp.t), np.nan), "must be finite"),
-                       (lambda sp, p: 1 / 0, "raised ZeroDivisionError")):
+                       (lambda sp, p: 1 / 0, "raised ZeroDivisionError"),
+                       # np.asarray drops a mask and gives the values under it: refused, naming the first masked tick
+                       (lambda sp, p: np.ma.masked_greater(np.asarray(sp.acceleration), 0.01), r"masked array, masked at tick \d+")):
         with pytest.raises(ffbench.UserCodeError, match=needle):
             ffbench.run(s, feedforward=fn)
 

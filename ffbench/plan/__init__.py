@@ -157,6 +157,10 @@ def _user_array(s: Scenario, plant: plant_mod.Plant, key: str, when: str, out: A
     """User code's array of one `what` (a noun: "force") per tick (and joint): as (ticks, N) floats, or a clear `UserCodeError`."""
     from ..sim.usercode import UserCodeError
 
+    if np.ma.isMaskedArray(out) and np.ma.getmaskarray(out).any():  # np.asarray would give the values under the mask
+        k = int(np.argwhere(np.ma.getmaskarray(out))[0][0])
+        raise UserCodeError(s.source, key, when, f"returned a masked array, masked at tick {k} (t = {k / s.controller.rate:g} s): "
+                            f"every {what} must be given (fill the masked ones, e.g. .filled(0.0))")
     raw = np.asarray(out) if not isinstance(out, (str, bytes)) else np.asarray([out])
     if raw.dtype.kind not in "iuf" or raw.dtype == bool:
         raise UserCodeError(s.source, key, when, f"returned {type(out).__name__} of {raw.dtype}, not an array of real numbers ({what}s)")
