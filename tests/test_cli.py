@@ -42,6 +42,7 @@ def write(tmp_path, name: str, text: str):
 BAD = [
     # (file text, extra args, what the one line must say)
     ("duration = 2.0\n[plant\nmass = 1", [], ["invalid TOML", "line 2"]),
+    (GOOD + '[[disturbance]]\nkind = "ripple"\nforce = 1.0\npitch = 1e-300\n', [], ["disturbance[0].pitch", "below 1e-09"]),
     # tomllib recurses per level: 2000 nested arrays were a RecursionError traceback
     (GOOD + "x = " + "[" * 2000 + "]" * 2000 + "\n", [], ["invalid TOML", "nested too deeply"]),
     (GOOD, ["--set", "controller.kp=" + "[" * 3000 + "]" * 3000], ["--set", "controller.kp", "nested too deeply"]),

@@ -341,6 +341,9 @@ def _check_consistency(s: Scenario) -> None:
     for i, d in enumerate(s.disturbance):
         if d.kind == "noise" and d.force < 0:
             raise InputError(src, f"disturbance[{i}].force", f"{d.force:g}: a noise's force is its standard deviation, >= 0")
+        if d.kind == "ripple" and d.pitch < MIN_PITCH:
+            raise InputError(src, f"disturbance[{i}].pitch", f"{d.pitch:g} is below {MIN_PITCH:g} (a nanometre or nanoradian): "
+                             "no motor's pole pitch or screw's lead is that short, and sin(2 pi x / pitch) would be rounding noise")
         if d.kind == "sine" and d.frequency > nyquist:
             raise InputError(src, f"disturbance[{i}].frequency", f"{d.frequency:g} Hz is above the Nyquist frequency of the control rate, "
                              f"controller.rate / 2 = {nyquist:g} Hz: the force is applied per tick, so the sine would alias")
@@ -350,6 +353,10 @@ def _check_consistency(s: Scenario) -> None:
     if ff.mode == "sampled" and (ff.lookahead or ff.hold_compensation):
         raise InputError(src, "feedforward.lookahead" if ff.lookahead else "feedforward.hold_compensation",
                          "not used in mode = \"sampled\": its look-ahead is the delay plus what ZPETC needs, taken from the known setpoint")
+
+
+#: The shortest ripple pitch accepted, in the travel's unit (m or rad).
+MIN_PITCH = 1e-9
 
 
 def move_trajectories(s: Scenario) -> list[Trajectory]:
