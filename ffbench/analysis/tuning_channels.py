@@ -21,8 +21,9 @@ from ..plan import setpoint as setpoint_mod
 from ..results.trace import Trace
 from ..scenario import Feedforward, Scenario
 from ..sim import runner
-from .tuning import (CONVERGED_SHARE, GAINS, MAX_CONDITION, MIN_IMPROVEMENT, MIN_MASS_SHARE, LoopTiming, Method, _basis, _iterate,
-                     _least_squares_step, _physical, condition, experiment, loop_timing, measured_error, with_gains)
+from .tuning import _physical
+from .tuning_experiment import (CONVERGED_SHARE, GAINS, MAX_CONDITION, MIN_IMPROVEMENT, MIN_MASS_SHARE, LoopTiming, Method, _basis,
+                                _iterate, _least_squares_step, condition, experiment, loop_timing, measured_error, with_gains)
 
 def channel_trace(tr: Trace, j: int) -> Trace:
     """Channel j of a run as a one-joint trace: its columns under their base names, its phases from its own setpoint.
