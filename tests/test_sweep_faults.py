@@ -113,16 +113,17 @@ def test_resume_with_another_plan_is_refused_and_leaves_the_directory_as_it_was(
     args, out = small
     before = snapshot(out)
     assert {"samples.csv", "plan.json"} <= set(before)
-    changes = {  # what differs: as the message must name it
-        "seed 0 in plan.json, 1 now": ["--seed", "1"],
-        "samples 4 in plan.json, 5 now": ["--samples", "5"],
-        "scenario controller.kp 40.0 in plan.json, 50.0 now": ["--set", "controller.kp=50"],
-        "scenario duration 2.0 in plan.json, 3.0 now": ["--set", "duration=3"],
-        "vary plant.mass uniform +-5 % in plan.json, normal std 5 % now": ["--vary", "plant.mass=normal:5%"],
-        "grid controller.kv (none) in plan.json, [2.0, 4.0] now": ["--grid", "controller.kv=2,4"],
+    changes = {  # what differs: as the message must name it; the command line that differs so
+        "seed 0 in plan.json, 1 now": [*args, "--seed", "1"],
+        "samples 4 in plan.json, 5 now": [*args, "--samples", "5"],
+        "scenario controller.kp 40.0 in plan.json, 50.0 now": [*args, "--set", "controller.kp=50"],
+        "scenario duration 2.0 in plan.json, 3.0 now": [*args, "--set", "duration=3"],
+        # the same key's --vary in place of the plan's (given twice, a key is refused)
+        "vary plant.mass uniform +-5 % in plan.json, normal std 5 % now": ["plant.mass=normal:5%" if a == "plant.mass=5%" else a for a in args],
+        "grid controller.kv (none) in plan.json, [2.0, 4.0] now": [*args, "--grid", "controller.kv=2,4"],
     }
     for what, extra in changes.items():
-        proc = ffbench_sweep(*args, *extra, "--resume")
+        proc = ffbench_sweep(*extra, "--resume")
         err = one_line(proc)
         assert proc.returncode == 2 and f"--resume: {out}: made with another plan" in err and what in err, err
         assert snapshot(out) == before, f"{extra}: the directory changed"
