@@ -95,7 +95,7 @@ from ..plant import Plant
 from ..scenario import Scenario
 from .learning_design import (  # noqa: F401 (the design's public names, re-exported: ffbench.analysis.learning is their home for callers)
     DENSE_TICKS, FALLBACK, FALLBACKS, IDENTIFY_WINDOWS, INVERSE_WEIGHT, WEIGHT, Design, Identified, Lifted, NormOptimal, _design,
-    error_range, identify, lifted, linearised, robust_step, robust_steps, target_b)
+    error_range, identify, lifted, linearised, robust_steps, target_b)
 
 METHODS = ("norm-optimal", "inverse", "lq")
 STATES = ("converged", "stalled", "stopped", "diverged")

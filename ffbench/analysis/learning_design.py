@@ -422,23 +422,11 @@ def identify(s: Scenario, plant: Plant, trace, j: int, p: Mapping[str, float], m
     return Identified(j, old, new, tolerance, determined, found.fit_percent, found.seconds)
 
 
-def robust_step(e: np.ndarray, responses: list[np.ndarray], fixed: bool = False) -> tuple[float, float, float]:
-    """The step s in (0, 1] along an update whose error responses J_i df are given (the model's first, then each
-    plant of the model-error range) that minimises the model's predicted error norm ||e - s J df|| (1 if `fixed`),
-    with the predicted ratios ||e_next|| / ||e|| on the model and at worst over the range."""
-    ee = float(e @ e)
-    if ee == 0:
-        return 1.0, math.nan, math.nan
-    coef = [(float(e @ r), float(r @ r)) for r in responses]
-    c, d = coef[0]
-    step = min(1.0, max(c / d, 0.0)) if d > 0 and not fixed else 1.0
-    ratios = [math.sqrt(max(ee - 2 * step * c + step * step * d, 0.0) / ee) for c, d in coef]
-    return step, ratios[0], max(ratios)
-
-
 def robust_steps(es: list[np.ndarray], responses: list[list[np.ndarray]], fixed: bool = False) -> tuple[list[float], float, float]:
-    """`robust_step` for channels that learn each on its own model: per channel the step that minimises its predicted error
-    norm, and the predicted ratios of the whole error (every channel's) on the models and at worst over the range."""
+    """The step in (0, 1] per channel along an update whose error responses J_i df are given (per channel: the model's
+    first, then each plant of the model-error range) that minimises that channel's predicted error norm ||e - s J df||
+    (1 if `fixed`), and the predicted ratios ||e_next|| / ||e|| of the whole error (every channel's) on the models and
+    at worst over the range. One joint is one channel."""
     ee = [float(e @ e) for e in es]
     total = sum(ee)
     if total == 0:
