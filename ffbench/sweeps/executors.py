@@ -131,7 +131,7 @@ def check_address(address: str | None) -> None:
     try:
         socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT).close()
     except OSError as exc:
-        reason = exc.strerror or type(exc).__name__ if not isinstance(exc, TimeoutError) else f"no answer in {CONNECT_TIMEOUT:g} s"
+        reason = f"no answer in {CONNECT_TIMEOUT:g} s" if isinstance(exc, TimeoutError) else (exc.strerror or type(exc).__name__)
         raise InputError("--address", address, f"no Ray cluster reachable there ({reason}): start one with 'ray start --head', or leave --address out for a local Ray") from None
 
 
@@ -140,10 +140,9 @@ def _ray(samples: Sequence[Sample], address: str | None, workers: int | None) ->
         import ray
     except ImportError:
         raise InputError("--executor", "ray", "Ray is not installed: pip install 'ffbench[ray]'") from None
-    if not ray.is_initialized():
-        check_address(address)
     started = False
     if not ray.is_initialized():
+        check_address(address)
         kwargs = {"address": address} if address else {"num_cpus": workers or os.cpu_count(), "include_dashboard": False}
         try:
             ray.init(log_to_driver=False, **kwargs)

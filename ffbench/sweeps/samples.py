@@ -304,19 +304,19 @@ def validate(samples: Sequence[Sample]) -> None:
     from ..sim.usercode import load_object
 
     built: set = set()
-    files: set = set()
+    checked: set = set()  # (key, value) of the files already loaded or found
     for sample in samples:
         s = from_dict(sample.scenario, source=sample.label, default_name=sample.scenario.get("name", "sample"))
-        for key in ("controller.law", "feedforward.function"):  # a sample's code loads as its run would, before any runs
-            spec = _get(sample.scenario, key)
-            if isinstance(spec, str) and (key, spec) not in files:
-                load_object(spec, sample.label, key)
-                files.add((key, spec))
-        path = _get(sample.scenario, "trajectory.path")
-        if isinstance(path, str) and path not in files:
-            if not Path(path).is_file():
-                raise InputError(sample.label, "trajectory.path", f"no such file {path!r}")
-            files.add(path)
+        for key in ("controller.law", "feedforward.function", "trajectory.path"):  # as the sample's run will, before any runs
+            value = _get(sample.scenario, key)
+            if not isinstance(value, str) or (key, value) in checked:
+                continue
+            if key == "trajectory.path":
+                if not Path(value).is_file():
+                    raise InputError(sample.label, key, f"no such file {value!r}")
+            else:
+                load_object(value, sample.label, key)
+            checked.add((key, value))
         key = (dataclasses.astuple(s.plant), s.timestep, s.physics.integrator, s.physics.noslip_iterations, s.physics.noslip_tolerance, s.controller.measure)
         if key not in built:  # the plant the sample changes: applicable keys, a model MuJoCo compiles
             build_plant(s)
