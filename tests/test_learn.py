@@ -9,6 +9,7 @@ import pytest
 
 import ffbench
 from ffbench.analysis import learning as learn
+from ffbench.analysis import learning_design
 from ffbench.plant import linear
 from ffbench.sim import runner
 from ffbench.plan.inverse import model_parameters
@@ -79,7 +80,10 @@ def test_frictionless_loops_converge_monotonically(name):
             assert t.predicted_ratio == pytest.approx(t.measured_ratio, rel=1e-3), (t.index, t.predicted_ratio, t.measured_ratio)
     assert r.contraction["guaranteed"] and r.contraction["worst"] <= 1.0 + 1e-9, r.contraction
     assert r.identified is None, "a model that guarantees contraction is kept"
-    assert r.gains, "a converged learn's force is fitted on the basis"
+    if name == "shaping-none":  # A's force holds the spring's ringing pull: see test_gains_only_where_the_basis_carries_the_learned_force
+        assert not r.gains and "unexplained" in r.unfitted, r.unfitted
+    else:
+        assert r.gains, "a converged learn's force is fitted on the basis"
 
 
 def test_a_wrong_model_is_reidentified_from_the_first_trial():
@@ -103,10 +107,30 @@ def test_a_wrong_model_is_reidentified_from_the_first_trial():
         else:
             assert v == found.old[k], f"{k}: a parameter the trial does not determine keeps the model's value"
     assert all(found.determined[k] for k in ("mass_a", "mass_b", "stiffness")), found.determined
+    assert found.used and found.fit_percent > found.old_fit_percent, (found.fit_percent, found.old_fit_percent)
     assert not r.diverged, r.reason
     assert r.best_trial.rms_error <= 1e-2 * r.trials[0].rms_error, [t.rms_error for t in r.trials]
     data = r.to_json()["identified"]
     assert data["trial"] == 0 and data["new"] == pytest.approx(found.new) and data["old"] == pytest.approx(found.old)
+
+
+def test_a_fit_that_explains_the_trial_worse_is_not_used():
+    """handbook-two-mass-k1 (gain 1, no damping: a loop unstable on the linear model, held by Coulomb friction): its
+    model is the plant's own (model error 0), yet the design cannot guarantee contraction, so the learner re-identifies
+    from trial 0. The fit cannot follow that trial (mass_a came out 5e-8 kg, 2e7 times too light), so the learner keeps
+    the model it has, the true plant's, and designs on it; a learned force that hardly helped gives no gains to paste."""
+    s = ffbench.load(SCENARIOS / "handbook-two-mass-k1.toml")
+    plant = build(s)
+    r = learn.learn(s, trials=2)
+    found = r.identified
+    assert found is not None and not found.used, found
+    assert found.old == pytest.approx({k: getattr(s.plant, k) for k in found.old}, rel=1e-12), "the model kept is the plant's own"
+    assert not found.fit_percent >= learning_design.IDENTIFY_MIN_FIT or found.fit_percent <= found.old_fit_percent, found
+    true_norm = learn.lifted(s, plant, model_parameters(plant.params, 0.0)).norm()
+    assert r.settings["norm_J"] == pytest.approx(true_norm, rel=1e-9), "the design is the true plant's, not the fit's"
+    assert not r.diverged
+    assert r.improvement < learn.FIT_IMPROVEMENT and not r.gains and "hardly helped" in r.unfitted, (r.improvement, r.gains)
+    assert r.to_json()["identified"]["used"] is False and r.to_json()["unfitted"] == r.unfitted
 
 
 @pytest.mark.parametrize("percent", [10, pytest.param(5, marks=pytest.mark.xfail(strict=True, reason=(
@@ -155,3 +179,48 @@ def test_the_reidentified_model_is_printed_and_written(tmp_path):
     assert f"mass_a 1.2 -> {data['new']['mass_a']:.4g}" in line and "stiffness 18 ->" in line, line
     assert "redesigned on the identified model" in proc.stdout
     assert data["old"]["stiffness"] == pytest.approx(18.0) and data["determined"]["stiffness"], data
+
+
+def _basis_share(s, t: np.ndarray, force: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least squares of `force` on [acceleration, velocity, sign(velocity)] of the setpoint where it moves, where the
+    force acts (after the delay, mid-hold): the gains and the rms residual over the force's rms, computed here."""
+    from ffbench.plan import setpoint
+
+    sp = setpoint.build(s).sample(t + (s.delay_ticks + 0.5) / s.controller.rate)
+    moving = np.abs(sp.velocity) > 1e-9
+    A = np.column_stack([sp.acceleration[moving], sp.velocity[moving], np.sign(sp.velocity[moving])])
+    theta, *_ = np.linalg.lstsq(A, force[moving], rcond=None)
+    return theta, float(np.linalg.norm(force[moving] - A @ theta) / np.linalg.norm(force[moving]))
+
+
+def test_gains_only_where_the_basis_carries_the_learned_force():
+    """shaping-none: a two-mass plant (no friction) whose A tracks an acceleration-limited move. The force that makes A
+    follow holds the spring's force too, which rings with B and is no function of the setpoint's derivatives: fitted on
+    the basis here, directly on that force (B's response computed with scipy), it leaves over a quarter of the force
+    unexplained and puts the spring's pull into viscous and Coulomb gains of a plant that has no friction (measured
+    0.36 and kfv 1.5, kfc -0.61). So the learn converges but gives no gains. On notes-friction-no-ff (a sliding mass
+    with viscous and Coulomb friction) the basis carries the force, and the gains are the plant's within 10 %."""
+    from scipy import signal
+
+    from ffbench.plan import setpoint
+
+    s = ffbench.load(SCENARIOS / "shaping-none.toml")
+    r = learn.learn(s, trials=10)
+    assert r.state == "converged", r.reason
+    # The force A needs to follow r exactly: m_a r'' plus the spring and damper's pull, B driven by r (m_b x_b'' = k (r - x_b) + c (r' - x_b')).
+    p, t = s.plant, r.trials[0].t
+    sp = setpoint.build(s).sample(t)
+    b_of_r = signal.lti([p.damping, p.stiffness], [p.mass_b, p.damping, p.stiffness])
+    _, xb, _ = signal.lsim(b_of_r, sp.position, t)
+    _, vb, _ = signal.lsim(signal.lti([p.damping, p.stiffness, 0.0], [p.mass_b, p.damping, p.stiffness]), sp.position, t)
+    need = p.mass_a * sp.acceleration + p.stiffness * (sp.position - xb) + p.damping * (sp.velocity - vb)
+    theta, share = _basis_share(s, t - (s.delay_ticks + 0.5) / s.controller.rate, need)
+    assert share > learn.BASIS_SHARE and abs(theta[1]) > 0.5 and abs(theta[2]) > 0.1, (share, theta)  # friction the plant has not
+    assert not r.gains and "unexplained" in r.unfitted and r.to_json()["gains"] == {}, r.unfitted
+    s = ffbench.load(SCENARIOS / "notes-friction-no-ff.toml")
+    r = learn.learn(s, trials=10)
+    assert r.gains, r.unfitted
+    theta, share = _basis_share(s, r.best_trial.t, r.best_trial.feedforward)
+    assert share < learn.BASIS_SHARE and theta == pytest.approx([r.gains[k] for k in ("kfa", "kfv", "kfc")], rel=1e-9)
+    truth = {"kfa": s.plant.mass, "kfv": s.plant.viscous, "kfc": s.plant.coulomb}
+    assert r.gains == pytest.approx(truth, rel=0.1), (r.gains, truth)

@@ -115,6 +115,14 @@ STALLED_TRIALS = 3
 SETTLED_CHANGE = 0.01
 #: Rounding floor of the error norm [m]: the physics matches the exact sampled loop to about 1e-11 of the motion.
 ROUNDING_FLOOR = 1e-12
+#: A stalled learn's gains are fitted on the basis only from a best trial at least this many times better than the
+#: first: a learned force that hardly helped (an unstable loop's, whose updates are all but zero) is no feedforward to
+#: paste. A converged learn's always are (at the floor its force is right, also where the first trial already was).
+FIT_IMPROVEMENT = 2.0
+#: Gains are given only where the basis carries the learned force: the fit's rms residual at most this share of the
+#: force's rms in motion (measured on the shipped scenarios: 0.5-17 % where the gains are the plant's, 43-82 % where
+#: they are not: a shaped command on a two-body plant, whose force the setpoint's derivatives cannot express).
+BASIS_SHARE = 0.25
 
 
 @dataclass
@@ -156,7 +164,9 @@ class Learning:
         inverse_force: the force the plant's exact sampled inverse needs at each tick [N] (None: not known).
         floor: the stalled learn's floor ("" otherwise).
         identified: the model re-identified from trial 0 where the design could not guarantee contraction over the
-            model-error range (`Identified`; None: the model was kept). `contraction` and `settings` are then the new design's.
+            model-error range (`Identified`; None: not tried). Where it was used (`Identified.used`), `contraction` and
+            `settings` are the new design's.
+        unfitted: why no gains were fitted ("" where they were).
     """
 
     scenario: Scenario
@@ -171,6 +181,7 @@ class Learning:
     inverse_force: np.ndarray | None = field(default=None, repr=False)
     floor: str = ""
     identified: "Identified | None" = None
+    unfitted: str = ""
 
     @property
     def converged(self) -> bool:
@@ -209,6 +220,7 @@ class Learning:
             "gains": dict(self.gains),
             "fit_rms": self.fit_rms,
             "identified": self.identified.to_json() if self.identified else None,
+            "unfitted": self.unfitted,
         })
 
 
@@ -236,8 +248,9 @@ def check_settings(s: Scenario, trials: int, gain: float, lead: int | None, cuto
 # -- the lifted model ----------------------------------------------------------------------
 
 
-def fit_basis(s: Scenario, t: np.ndarray, force: np.ndarray, two_mass: bool) -> tuple[dict[str, float], float]:
-    """Least-squares gains of a feedforward force on the setpoint's derivatives (samples in motion).
+def fit_basis(s: Scenario, t: np.ndarray, force: np.ndarray, two_mass: bool) -> tuple[dict[str, float], float, float]:
+    """Least-squares gains of a feedforward force on the setpoint's derivatives (samples in motion): the gains, the
+    rms residual [N] and that residual over the force's rms in motion (the share of the force the basis leaves).
 
     The force computed at tick k acts after the input delay, over the period
     that follows: the derivatives are taken at t + (delay ticks + 1/2) / rate.
@@ -249,7 +262,8 @@ def fit_basis(s: Scenario, t: np.ndarray, force: np.ndarray, two_mass: bool) -> 
     A = np.column_stack([cols[n][moving] for n in names])
     theta, *_ = np.linalg.lstsq(A, force[moving], rcond=None)
     resid = force[moving] - A @ theta
-    return dict(zip(names, map(float, theta))), float(np.sqrt(np.mean(resid**2))) if len(resid) else 0.0
+    rms, scale = (float(np.sqrt(np.mean(x**2))) if len(x) else 0.0 for x in (resid, force[moving]))
+    return dict(zip(names, map(float, theta))), rms, rms / scale if scale else 0.0
 
 
 def inverse_force(s: Scenario, plant: Plant, t: np.ndarray) -> np.ndarray | None:
@@ -439,7 +453,11 @@ def learn(
         if j == 0 and not design.contraction["guaranteed"] and design.settings["method"] in ("norm-optimal", "inverse") and plant.lumped:
             # The model is not good enough to promise contraction: re-identify it from the trial just run, design on that.
             found = identify(s, plant, tr, j, p, model_error)
-            if found is not None:
+            if found is not None and not found.used:  # the fit explains the trial no better than the model: keep it
+                identified = found
+                if report:
+                    report(found)
+            elif found is not None:
                 from ..scenario import INERTIAS
 
                 found.contraction = design.contraction
@@ -467,8 +485,20 @@ def learn(
     if name:
         reason = f"{reason}: stalled at {out[best].rms_error / first:.3g} of the first trial's; the floor is {name}"
     b = out[best]
-    fitted = state in ("converged", "stalled") and math.isfinite(b.rms_error) and b.feedforward.ndim == 1  # the basis: one channel's
-    gains, fit_rms = fit_basis(s, b.t, b.feedforward, plant.two_mass) if fitted else ({}, math.nan)
+    if state not in ("converged", "stalled") or not math.isfinite(b.rms_error):
+        unfitted = f"only a converged or stalled learn's force is fitted on the basis (this one {state})"
+    elif b.feedforward.ndim != 1:
+        unfitted = "the basis fit takes one channel's force; this plant has several"
+    elif state == "stalled" and not b.rms_error * FIT_IMPROVEMENT <= first:  # converged: at the floor, its force is right
+        unfitted = (f"the learned force hardly helped (the best trial {first / b.rms_error if b.rms_error else math.inf:.3g}x better than the first, "
+                    f"under {FIT_IMPROVEMENT:g}x): nothing to carry over to other moves")
+    else:
+        unfitted = ""
+    gains, fit_rms, share = fit_basis(s, b.t, b.feedforward, plant.two_mass) if not unfitted else ({}, math.nan, math.nan)
+    if gains and not share <= BASIS_SHARE:  # the learned force is not one the gains can carry to other moves
+        unfitted = (f"the basis leaves {share:.0%} of the learned force's rms unexplained (rms residual {fit_rms:.3g} {'N m' if plant.units[0] == 'rad' else 'N'}, over {BASIS_SHARE:.0%}): "
+                    "gains fitted to it would not give that force on this move, let alone on others")
+        gains = {}
     settings = {"trials": trials, "gain": gain, "lead": lead, "model_error": model_error, **design.settings}
     inv = inverse_force(s, plant, out[0].t) if plant.lumped else None
-    return Learning(s, out, state, reason, best, gains, fit_rms, settings, design.contraction, inv, name, identified)
+    return Learning(s, out, state, reason, best, gains, fit_rms, settings, design.contraction, inv, name, identified, unfitted)

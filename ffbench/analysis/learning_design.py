@@ -373,7 +373,10 @@ class Identified:
         tolerance: the model-error range the new design must tolerate, per parameter: the 95 % interval's half-width
             over the value (a parameter not determined: the old range).
         determined: which parameters the trial determined.
-        fit_percent: the fit's validation (% fit on the trial's last quarter); seconds its wall time.
+        fit_percent: the identified model's % fit replaying the trial's last quarter open loop; seconds the fit's wall time.
+        old_fit_percent: the model's own % fit on that quarter (the same replay); used: whether the identified model
+            fits it better, with at least `IDENTIFY_MIN_FIT` %, and the learner was redesigned on it (else the model
+            is kept: a fit that cannot follow the trial, as on a loop that friction alone holds, is no better model).
         contraction: the old design's predicted contraction (the new one is the learning's).
     """
 
@@ -384,6 +387,8 @@ class Identified:
     determined: dict[str, bool]
     fit_percent: float
     seconds: float
+    old_fit_percent: float = math.nan
+    used: bool = True
     contraction: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
@@ -393,6 +398,9 @@ class Identified:
 #: The fit's windows (of `fit.WINDOW` s) for re-identifying the model from a trial: a quarter of ffbench fit's default for a
 #: two-body log, for a quarter of its time (each window is a MuJoCo rollout per evaluation).
 IDENTIFY_WINDOWS = 6
+#: The re-identified model is used only where it replays the trial's last quarter with at least this % fit (and better
+#: than the model it would replace): under half the motion explained is no model to design on.
+IDENTIFY_MIN_FIT = 50.0
 
 
 def identify(s: Scenario, plant: Plant, trace, j: int, p: Mapping[str, float], model_error) -> Identified | None:
@@ -419,7 +427,20 @@ def identify(s: Scenario, plant: Plant, trace, j: int, p: Mapping[str, float], m
         new[k] = q.value if ok else old[k]
         tolerance[k] = (q.high - q.low) / 2 / q.value if ok else size(k)
         determined[k] = bool(ok)
-    return Identified(j, old, new, tolerance, determined, found.fit_percent, found.seconds)
+    # Used only where it explains the trial better than the model the learner has: both replayed open loop on the
+    # trial's last quarter (the fit's own validation), the same forces and delay.
+    tail = log.part(log.n - log.n // 4, log.n)
+    fits = {}
+    for name, values in (("new", new), ("old", old)):
+        with np.errstate(all="ignore"):
+            try:
+                meas, sim = fit.replay(kind, values, tail, s.delay_ticks, log.position_b is not None)
+                fits[name] = min(fit.percent_fit(meas[:, i], sim[:, i]) for i in range(meas.shape[1]))
+            except (ValueError, np.linalg.LinAlgError):
+                fits[name] = -math.inf
+        fits[name] = fits[name] if math.isfinite(fits[name]) else -math.inf
+    used = fits["new"] > fits["old"] and fits["new"] >= IDENTIFY_MIN_FIT
+    return Identified(j, old, new, tolerance, determined, fits["new"], found.seconds, fits["old"], used)
 
 
 def robust_steps(es: list[np.ndarray], responses: list[list[np.ndarray]], fixed: bool = False) -> tuple[list[float], float, float]:

@@ -43,6 +43,10 @@ def cmd_learn(args: argparse.Namespace) -> int:
         if isinstance(item, learn_mod.Identified):
             changed = ", ".join(f"{k} {item.old[k]:.4g} -> {item.new[k]:.4g}" if item.determined[k] else f"{k} {item.old[k]:.4g} (not determined: kept)"
                                 for k in item.new)
+            if not item.used:
+                print(f"model kept: re-identified from trial {item.trial}, the fit replays the trial's last quarter with {item.fit_percent:.3g} % fit "
+                      f"against the model's {item.old_fit_percent:.3g} % ({item.seconds:.1f} s): {changed}")
+                return
             print(f"model re-identified from trial {item.trial} (ffbench fit: {item.fit_percent:.1f} % fit on the trial's last quarter, "
                   f"{item.seconds:.1f} s): {changed}")
             return
@@ -93,9 +97,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
               f"for a feedforward looking ahead {ahead:g} s (the input delay) plus half a period (hold):")
         print("  " + ", ".join(f"{k} = {v:.5g}" for k, v in result.gains.items()))
     else:
-        why = (f"only a converged or stalled learn's force is fitted on the basis (this one {result.state})" if result.state not in ("converged", "stalled")
-               else "the basis fit takes one channel's force; this plant has several")
-        print(f"no gains fitted: {why}")
+        print(f"no gains fitted: {result.unfitted}")
     if args.json:
         write_atomic(Path(args.json), json.dumps(result.to_json(), indent=2) + "\n")
         print(f"learning: {_shown(args.json)}")
