@@ -64,6 +64,18 @@ def test_a_run_whose_law_fails_shows_no_pass(tmp_path):
     assert "late.toml: controller.law: tick 1001 (t = 1.001 s): raised RuntimeError: my bug" in proc.stderr
 
 
+def test_a_diverged_run_shows_no_pass(tmp_path):
+    """kp = 1e308 diverges at the move's first tick (t = 1.001 s: the force is 2e304 N): the metrics of the 1001 ticks at
+    rest before are all zero, within every bound, yet the run failed. run's table says FAIL as check does, never pass."""
+    text = (SCENARIOS / "notes-pd-order1.toml").read_text()
+    (tmp_path / "d.toml").write_text(text)
+    run = ffbench(tmp_path, "run", "d.toml", "--no-rrd", "--set", "controller.kp=1e308")
+    check = ffbench(tmp_path, "check", "d.toml", "--set", "controller.kp=1e308")
+    assert run.returncode == 0 and "DIVERGED at t = " in run.stdout, run.stdout + run.stderr
+    assert "pass" not in run.stdout and "FAIL: diverged" in run.stdout, run.stdout
+    assert check.returncode == 1 and "FAIL" in check.stdout, check.stdout
+
+
 def _closed_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -70,6 +70,51 @@ def test_an_output_onto_an_input_is_refused_before_running(tmp_path, command, fl
     assert not (tmp_path / "runs").exists()
 
 
+SCENE = """<mujoco model="scene">
+  <include file="parts/body.xml"/>
+  <worldbody><light pos="0 0 3"/></worldbody>
+</mujoco>
+"""
+BODY = """<mujoco model="body">
+  <worldbody>
+    <body name="carriage"><joint name="slide" type="slide" axis="1 0 0"/><geom type="box" size="0.1 0.1 0.1" mass="2"/></body>
+  </worldbody>
+  <actuator><motor name="drive" joint="slide"/></actuator>
+</mujoco>
+"""
+
+
+@pytest.mark.parametrize("command", [["run", "--no-rrd"], ["modes"]])
+def test_a_file_the_model_includes_is_an_input_too(tmp_path, command):
+    """An MJCF pulled in by <include> (here from a subfolder) is read by the run as much as the model named in plant.model:
+    --json onto it was written over it (found by fuzzing)."""
+    (tmp_path / "parts").mkdir()
+    (tmp_path / "scene.xml").write_text(SCENE)
+    (tmp_path / "parts" / "body.xml").write_text(BODY)
+    (tmp_path / "s.toml").write_text('duration = 0.5\n[plant]\nmodel = "scene.xml"\n[trajectory]\ndistance = 0.01\n')
+    assert ffbench.run(ffbench.load(tmp_path / "s.toml")).scenario.plant.mass == pytest.approx(2.0)  # the included body is the plant
+    before = digest(tmp_path / "parts")
+    proc = ffbench_cli(tmp_path, command[0], "s.toml", *command[1:], "--json", "parts/body.xml")
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert "--json" in lines[0] and "scene.xml includes" in lines[0], lines[0]
+    assert digest(tmp_path / "parts") == before
+
+
+@pytest.mark.parametrize("flag, target", [("--trace", "laws.py"), ("--json", "other.py"), ("--json", "model.xml")])
+def test_code_and_models_are_never_outputs(tmp_path, flag, target):
+    """A .py file (code) or an .xml file (a model) that the run does not read is not written over either: the user's
+    other laws and models sit in the same folder (found by fuzzing: --trace laws.py replaced a law file)."""
+    (tmp_path / "s.toml").write_text(SCENARIO.replace('law = "law.py:L"\n', ""))
+    (tmp_path / "p.csv").write_text(CSV)
+    (tmp_path / target).write_text("# mine\n")
+    before = digest(tmp_path)
+    proc = ffbench_cli(tmp_path, "run", "s.toml", "--no-rrd", flag, target)
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2 and len(lines) == 1 and flag in lines[0] and target in lines[0], proc.stderr
+    assert digest(tmp_path) == before
+
+
 def test_a_fitted_log_is_not_replaced_by_the_fit_outputs(tmp_path):
     log = tmp_path / "log.csv"
     t = np.arange(0, 2, 1e-3)

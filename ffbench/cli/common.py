@@ -151,8 +151,8 @@ def summary(result: runner.Result, failed: bool = False) -> str:
     """A readable table of one run's metrics, with the bounds of ``[expect]`` (in rad and N m for a rotary plant).
 
     A run that did not reach its end (interrupted, or `failed`: the user's law failed) is judged
-    against no bound: its bounds column shows "not checked", never "pass". A metric that is not a
-    number is never "ok" and fails its bound.
+    against no bound: its bounds column shows "not checked", never "pass". A run that diverged fails its
+    bounds (as `ffbench check` judges it). A metric that is not a number is never "ok" and fails its bound.
     """
     s = result.scenario
     head = f"== {s.name}" + (f": {s.description}" if s.description else "")
@@ -186,6 +186,8 @@ def summary(result: runner.Result, failed: bool = False) -> str:
             verdict = "FAIL: not a number"
         elif unfinished:
             verdict = "not checked"
+        elif result.diverged:  # as ffbench check judges it: a run that diverged fails its bounds, whatever it measured before
+            verdict = "FAIL: diverged"
         else:
             verdict = "pass" if value <= bound else "FAIL"
         rows.append([name, _fmt(value), metric_unit_of(name, result.trace, s.plant.rotary), _fmt(bound) if bound is not None else "", verdict])
@@ -235,6 +237,41 @@ _INPUTS: dict[Path, str] = {}
 
 def _reads(path: str | Path, what: str) -> None:
     _INPUTS.setdefault(Path(path).resolve(), what)
+    if Path(path).suffix.lower() == ".xml":
+        for part in _model_files(Path(path)):
+            _INPUTS.setdefault(part.resolve(), f"a file {Path(path).name} includes ({what})")
+
+
+def _model_files(path: Path) -> list[Path]:
+    """The files an MJCF pulls in: its <include>s (relative to the main model's folder, as MuJoCo reads them, nested ones
+    too) and every asset a `file` attribute names (meshes, textures, height fields: in the compiler's meshdir,
+    texturedir or assetdir where it sets one). Unreadable XML: none (MuJoCo reports that when it loads the model)."""
+    import xml.etree.ElementTree as ET
+
+    root_dir, out, todo, seen = path.parent, [], [path], set()
+    while todo:
+        f = todo.pop()
+        if f in seen:
+            continue
+        seen.add(f)
+        try:
+            tree = ET.parse(f).getroot()
+        except (OSError, ET.ParseError):
+            continue
+        dirs = {}
+        for c in tree.iter("compiler"):
+            dirs.update({k: c.get(k) for k in ("meshdir", "texturedir", "assetdir") if c.get(k)})
+        for el in tree.iter():
+            name = el.get("file")
+            if not name:
+                continue
+            if el.tag == "include":
+                todo.append(root_dir / name)
+                out.append(root_dir / name)
+            else:
+                sub = dirs.get("texturedir" if el.tag in ("texture", "skin") else "meshdir", dirs.get("assetdir", ""))
+                out.append(root_dir / sub / name)
+    return out
 
 
 def _load(path: Path, overrides: Sequence[str]) -> Scenario:
@@ -269,6 +306,9 @@ def _check_outputs(args: argparse.Namespace, paths: dict[str, Sequence[Path]]) -
             what = _INPUTS.get(Path(target).resolve())
             if what is not None:
                 raise InputError(flag, _shown(target), f"is {what}: write to another path")
+            suffix = Path(target).suffix.lower()
+            if suffix == ".py" or (suffix == ".xml" and flag != "--write"):  # code and models are never these outputs, read by this run or not
+                raise InputError(flag, _shown(target), f"a {suffix} file is {'code' if suffix == '.py' else 'a model'}, never this output: write to another path")
             try:
                 check_writable(target)
             except OSError as exc:
