@@ -319,6 +319,34 @@ def test_bad_lists_get_one_line_and_exit_2(override, needle):
     assert "Traceback" not in proc.stderr
 
 
+def test_a_robot_move_needs_only_what_it_uses(tmp_path):
+    """The SCARA (two hinges and a slide) with a CSV setpoint and nothing else, and a move with only its target: both were
+    refused with "trajectory.max_velocity: one value for joints of mixed units", a key the user never wrote. A CSV uses
+    no limit; a left-out limit is its default in each joint's unit (0.2 rad/s, 0.2 m/s); one the user writes for mixed
+    units is still refused, and left-out gains are named as left out."""
+    t = np.arange(1501) / 1000.0
+    q = np.column_stack([0.3 * (1 - np.cos(np.pi * t / 1.5)), -0.3 * (1 - np.cos(np.pi * t / 1.5)), -0.02 * (1 - np.cos(np.pi * t / 1.5))])
+    (tmp_path / "sp.csv").write_text("t,position_shoulder,position_elbow,position_quill\n"
+                                     + "\n".join(",".join(repr(v) for v in (a, *row)) for a, row in zip(t.tolist(), q.tolist())) + "\n")
+    gains = "[controller]\nkp = [4000.0, 1500.0, 20000.0]\nkv = [200.0, 60.0, 600.0]\nki = [0.0, 0.0, 200000.0]\n"
+    (tmp_path / "file.toml").write_text('duration = 1.5\n[plant]\nmodel = "scara"\n[trajectory]\nkind = "file"\npath = "sp.csv"\n' + gains)
+    r = ffbench.run(ffbench.load(tmp_path / "file.toml"))
+    assert not r.diverged
+    for j, name in enumerate(("shoulder", "elbow", "quill")):
+        assert np.array_equal(r.trace[f"setpoint_{name}"], q[:, j]), name  # the samples sit on the ticks: the CSV's own values
+    (tmp_path / "target.toml").write_text('duration = 8\n[plant]\nmodel = "scara"\n[trajectory]\ntarget = [0.5, -0.5, -0.05]\n' + gains)
+    tr = ffbench.run(ffbench.load(tmp_path / "target.toml")).trace
+    for name, goal in zip(("shoulder", "elbow", "quill"), (0.5, -0.5, -0.05)):
+        assert np.max(np.abs(tr[f"setpoint_velocity_{name}"])) <= 0.2 * (1 + 1e-9), name  # the default limit, in the joint's unit
+        assert tr[f"setpoint_{name}"][-1] == pytest.approx(goal, abs=1e-12), name
+    proc = cli("run", tmp_path / "target.toml", "--no-rrd", "--set", "trajectory.max_velocity=0.5")
+    assert proc.returncode == 2 and "trajectory.max_velocity: one value for joints of mixed units" in proc.stderr, proc.stderr
+    # gains have no default across units: left out, the message says so (it said "one value", a value the user never wrote)
+    (tmp_path / "bare.toml").write_text('duration = 1.5\n[plant]\nmodel = "scara"\n[trajectory]\nkind = "file"\npath = "sp.csv"\n')
+    proc = cli("run", tmp_path / "bare.toml", "--no-rrd")
+    assert proc.returncode == 2 and "controller.kp: not given, and its default (40) cannot serve joints of mixed units" in proc.stderr, proc.stderr
+
+
 def test_the_sampled_inverse_needs_a_lumped_plant():
     proc = cli("run", SCENARIOS / "scara-pd.toml", "--no-rrd", "--set", "feedforward.mode='sampled'")
     assert proc.returncode == 2 and 'feedforward.mode: feedforward.mode = "sampled" needs a lumped plant' in proc.stderr, proc.stderr

@@ -217,7 +217,13 @@ def per_joint(s: Scenario, robot: Robot, key: str, shown: str | None = None) -> 
     if len(values) == 1 and robot.n > 1:
         if name == "target":
             raise InputError(s.source, where, f"expected {robot.n} joint positions ({', '.join(robot.joints)}), got one")
-        if len(set(robot.units)) > 1 and values[0] not in (0.0, math.inf) and key not in _SAME_UNIT:
+        # A limit the user left out takes its default, the same number in every joint's unit; one value the user gives
+        # for joints of different units is refused (it cannot mean the same for a hinge and a slide), as are left-out gains.
+        default = next((f.default for f in dataclasses.fields(getattr(s, section)) if f.name == name), None)
+        if len(set(robot.units)) > 1 and values[0] not in (0.0, math.inf) and key not in _SAME_UNIT and not (value == default and section == "trajectory"):
+            if value == default and shown is None:
+                raise InputError(s.source, where, f"not given, and its default ({default:g}) cannot serve joints of mixed units ({_joint_list(robot)}): "
+                                                  f"give a list of {robot.n}, one per joint")
             raise InputError(s.source, where, f"one value for joints of mixed units ({_joint_list(robot)}): give a list of {robot.n}, one per joint")
         values = values * robot.n
     if len(values) != robot.n:
@@ -242,8 +248,9 @@ def _check_lists(s: Scenario, robot: Robot) -> None:
     one = robot.n == 1 and tr.target is None and not any("target" in m for m in (tr.moves or ()))  # one joint moved as a one-joint plant is
     if not one and tr.kind == "point_to_point" and tr.target is None and tr.order is not None:
         raise InputError(s.source, "trajectory.target", f"a model with several joints moves in joint space: give target = [...], one position per joint ({_joint_list(robot)})")
+    used = {"file": (), "cosine": ("trajectory.amplitude", "trajectory.frequency")}.get(tr.kind, used_limits(tr.order))  # a CSV uses no limit
     for key in PER_JOINT:
-        if key.startswith("trajectory.") and key not in used_limits(s.trajectory.order) + (("trajectory.amplitude", "trajectory.frequency") if tr.kind == "cosine" else ()):
+        if key.startswith("trajectory.") and key not in used:
             continue
         section, name = key.split(".")
         if getattr(getattr(s, section), name) is None:
