@@ -331,3 +331,24 @@ def test_the_experiment_of_an_arm_played_by_ffbench_is_fitted_back(tmp_path):
         assert abs(p["value"] - true) <= 0.01 * true, f"{name}: fitted {p['value']:.6g}, true {true:g} (1 % bound)"
     assert out["delay"]["ticks"] == 2
     assert out["fit_percent"] > 95
+
+
+def test_mujocos_warnings_during_a_fit_stay_out_of_the_users_folder(tmp_path, monkeypatch, capfd):
+    """The optimiser tries parameters that make the trial plant unstable (a two-mass fit of a one-mass log raised 11 "Nan,
+    Inf or huge value in QACC" warnings on stderr, and MuJoCo wrote MUJOCO_LOG.TXT into the working folder). A fit
+    collects MuJoCo's warnings: here one raised by MuJoCo's own step of a plant pushed with 1e300 N, while the fit runs."""
+    import mujoco
+
+    model = mujoco.MjModel.from_xml_string('<mujoco><worldbody><body><joint type="slide"/><geom size="0.1" mass="1"/></body></worldbody></mujoco>')
+    data = mujoco.MjData(model)
+
+    def progress(_text: str) -> None:
+        data.qfrc_applied[:] = 1e300
+        mujoco.mj_step(model, data)  # MuJoCo warns: Nan, Inf or huge value in QACC
+
+    monkeypatch.chdir(tmp_path)
+    cols = fitlogs.stage_log(m=STAGE["mass"], b=STAGE["viscous"], fc=STAGE["coulomb"], delay=STAGE_DELAY, duration=4.0)
+    log = fit_mod.read_log(fitlogs.write_log(tmp_path / "stage.csv", cols, {"rate": 1000, "units": "m"}))
+    fit_mod.fit(log, "sliding_mass", progress=progress)
+    assert data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0, "the step did warn"
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists() and "QACC" not in capfd.readouterr().err

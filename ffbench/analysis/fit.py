@@ -326,7 +326,18 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
         max_delay: the delay candidates are 0 .. max_delay ticks (or `delays`).
         window: the shooting window [s].
         windows: the final fit's windows, at most (None: `MAX_WINDOWS`, half that for a two-body plant).
+
+    MuJoCo's warnings while the optimiser tries parameters (an unstable trial plant) are the search's, not the
+    user's: collected, not printed, and no MUJOCO_LOG.TXT in the working folder.
     """
+    from ..plant import mujoco_warnings
+
+    with mujoco_warnings():
+        return _fit(log, plant, validate, max_delay, window, delays, progress, params, windows)
+
+
+def _fit(log: Log, plant: str, validate: Log | None, max_delay: int, window: float, delays: Sequence[int] | None,
+         progress: Callable[[str], None] | None, params: Sequence[str], windows: int | None) -> Fit:
     start = time.perf_counter()
     rate = log.rate
     if plant not in PLANTS:
