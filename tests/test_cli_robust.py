@@ -76,6 +76,21 @@ def test_a_diverged_run_shows_no_pass(tmp_path):
     assert check.returncode == 1 and "FAIL" in check.stdout, check.stdout
 
 
+@pytest.mark.parametrize("args, needle", [
+    (["--json", "a.json", "--json", "b.json"], "--json: given 2 times"),
+    (["--trace=a.csv", "--trace", "b.csv"], "--trace: given 2 times"),
+    (["--rrd", "x.rrd"], "--rrd: x.rrd: given with --no-rrd"),
+])
+def test_a_flag_of_one_value_given_twice_is_refused(tmp_path, args, needle):
+    """argparse lets the last of a repeated flag win silently (found by fuzzing: --json a.json --json b.json wrote only
+    b.json); --no-rrd with --rrd recorded nothing without a word. --set, which collects, may repeat."""
+    proc = ffbench(tmp_path, "run", "notes-pd-order1", "--no-rrd", *args)
+    assert proc.returncode == 2 and needle in one_line(proc), proc.stderr
+    assert not list(tmp_path.iterdir()), "nothing written"
+    proc = ffbench(tmp_path, "run", "notes-pd-order1", "--no-rrd", "--set", "duration=0.5", "--set", "controller.kp=10", "--json", "m.json")
+    assert proc.returncode == 0 and json.loads((tmp_path / "m.json").read_text())["scenario"]["controller"]["kp"] == 10.0, proc.stderr
+
+
 def _closed_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -197,6 +197,25 @@ def _no_hard_exit():
         os._exit = real
 
 
+def _one_of_each(argv: list[str], args: argparse.Namespace) -> None:
+    """A flag that takes one value, given twice, is refused (argparse lets the last silently win), as is a recording
+    asked for and refused at once."""
+    count: dict[str, int] = {}
+    for token in argv:
+        if token == "--":
+            break
+        if token.startswith("--"):
+            name = token.split("=", 1)[0]
+            count[name] = count.get(name, 0) + 1
+    for name, n in count.items():
+        dest = name[2:].replace("-", "_")
+        value = getattr(args, dest, None)
+        if n > 1 and hasattr(args, dest) and not isinstance(value, (list, bool)):
+            raise InputError(name, "", f"given {n} times: one value is used, give it once")
+    if getattr(args, "no_rrd", False) and getattr(args, "rrd", None):
+        raise InputError("--rrd", str(args.rrd), "given with --no-rrd, which records nothing: give one of them")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     import signal
 
@@ -210,6 +229,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = None
     try:
         args = build_parser().parse_args(argv)
+        _one_of_each(sys.argv[1:] if argv is None else list(argv), args)
         _TYPED.clear()
         _absolute_outputs(args)  # before any user code runs: a law that changes the working folder moves no output
         try:
