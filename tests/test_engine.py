@@ -332,3 +332,16 @@ def test_an_xy_stage_follows_a_cosine_or_a_csv_per_joint_as_two_one_joint_runs(t
         assert np.array_equal(r.trace[f"setpoint_{name}"], one.trace["setpoint"]), name
         peak = float(np.max(np.abs(one.trace["position"])))
         assert np.max(np.abs(r.trace[f"position_{name}"] - one.trace["position"])) <= 1e-9 * peak, name
+
+
+def test_a_robot_laws_bad_force_names_its_joint():
+    """A law returning NaN for the elbow: the failure names the elbow (it said "joint 1") and the value as a number
+    (it said np.float64(nan))."""
+
+    def bad(k, r):
+        return [0.0, np.float64("nan") if k == 5 else 0.0, 0.0]
+
+    with pytest.raises(ffbench.UserCodeError) as info:
+        ffbench.run(_scara("scara-pd", "duration=0.1"), controller=bad)
+    message = str(info.value)
+    assert "(joint elbow)" in message and "returned nan" in message and "np.float64" not in message, message

@@ -435,7 +435,7 @@ def run(
                         except BaseException as exc:  # the user's code (sys.exit() too): reported as theirs, with the tick
                             ticks, failure = k, (describe(exc), exc)
                             break
-                        problem = _law_output(out, nc, fb_out)
+                        problem = _law_output(out, nc, fb_out, names)
                         if problem:
                             ticks, failure = k, (problem, None)
                             break
@@ -505,7 +505,7 @@ def _force_reason(f: float, nc: int, name: str, unit: str) -> str:
     return f"the force to apply{'' if nc == 1 else ' to ' + name} is {f:g} {u}: non-finite or beyond MuJoCo's limit of {MAX_FORCE:g} {u}"
 
 
-def _law_output(out, nc: int, into: list[float]) -> str:
+def _law_output(out, nc: int, into: list[float], names: tuple[str, ...] | list[str] = ()) -> str:
     """Check a law's output (a force, or one per channel) into `into`; the problem in words, or ""."""
     if nc == 1:
         values = [out]
@@ -518,10 +518,11 @@ def _law_output(out, nc: int, into: list[float]) -> str:
             return f"returned {type(out).__name__} {out!r:.60}: expected {nc} forces, one per joint"
     for j, value in enumerate(values):
         f = _as_float(value)
+        joint = "" if nc == 1 else f" (joint {names[j] if j < len(names) else j})"
         if f is None:
-            return f"returned {type(value).__name__} {value!r:.60}, not a number" + ("" if nc == 1 else f" (joint {j})")
+            return f"returned {type(value).__name__} {value!r:.60}, not a number" + joint
         if not -MAX_FORCE < f < MAX_FORCE:
-            return f"returned {value!r}: not a finite force below {MAX_FORCE:g} N" + ("" if nc == 1 else f" (joint {j})")
+            return f"returned {f!r}: not a finite force below {MAX_FORCE:g} N" + joint
         into[j] = f
     return ""
 
