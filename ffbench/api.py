@@ -218,7 +218,10 @@ def record(results: Sequence[Any], path: str | Path) -> Path:
 
     if isinstance(results, runner.Result):
         results = [results]
-    results = list(results)
+    try:
+        results = list(results)
+    except TypeError:
+        raise TypeError(f"ffbench.record expects a Result or a list of them, got {type(results).__name__}") from None
     if not results or not all(isinstance(r, runner.Result) for r in results):
         raise TypeError("ffbench.record expects a Result or a list of them")
     names = [r.name for r in results]

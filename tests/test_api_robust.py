@@ -108,3 +108,12 @@ def test_a_sine_at_the_nyquist_frequency_and_a_zero_noise_still_run(tmp_path):
     path = tmp_path / "edge.toml"
     path.write_text(DISTURBED.format(entry='kind = "sine"\nforce = 0.1\nfrequency = 500.0') + '\n[[disturbance]]\nkind = "noise"\nforce = 0.0\n')
     assert ffbench.run(ffbench.load(path)).trace.interrupted_at is None
+
+
+def test_record_of_something_that_is_not_results_says_what_it_expects(tmp_path):
+    """ffbench.record(3, path) raised a bare "'int' object is not iterable"."""
+    import ffbench
+
+    with pytest.raises(TypeError, match="ffbench.record expects a Result or a list of them, got int"):
+        ffbench.record(3, tmp_path / "r.rrd")
+    assert not (tmp_path / "r.rrd").exists()

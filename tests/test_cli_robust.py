@@ -91,6 +91,29 @@ def test_a_flag_of_one_value_given_twice_is_refused(tmp_path, args, needle):
     assert proc.returncode == 0 and json.loads((tmp_path / "m.json").read_text())["scenario"]["controller"]["kp"] == 10.0, proc.stderr
 
 
+@pytest.mark.parametrize("args, needle", [
+    (["--set", "duration=1e308"], "duration: 1e+308 s at 1000 Hz is more control ticks than a computer holds"),  # it said "about inf GB"
+    (["--set", "disturbance=[{on='a'}]"], "--set: disturbance: [[disturbance]] is a list of tables: write them in the scenario file"),
+    (["--set", "disturbance.kind='step'"], "[[disturbance]] is a list of tables"),
+])
+def test_messages_say_what_is_wrong(tmp_path, args, needle):
+    """Found by fuzzing: messages that said "about inf GB" or "unknown key" for a table the user may only write in the file."""
+    proc = ffbench(tmp_path, "run", "notes-pd-order1", "--no-rrd", *args)
+    assert proc.returncode == 2 and needle in one_line(proc), proc.stderr
+
+
+def test_a_disturbance_on_no_joint_lists_the_joints_it_may_be_on(tmp_path):
+    """One joint: it said '"a" or one of slide'; now the names, once each, as a list."""
+    text = (SCENARIOS / "notes-pd-order1.toml").read_text() + '\n[[disturbance]]\nkind = "step"\nforce = 1.0\non = "x"\n'
+    (tmp_path / "d.toml").write_text(text)
+    line = one_line(ffbench(tmp_path, "run", "d.toml", "--no-rrd"))
+    assert "disturbance[0].on: 'x' is not a joint of this plant: \"a\" or \"slide\"" in line, line
+    text = (SCENARIOS / "shaping-none.toml").read_text() + '\n[[disturbance]]\nkind = "step"\nforce = 1.0\non = "x"\n'
+    (tmp_path / "d2.toml").write_text(text)
+    line = one_line(ffbench(tmp_path, "run", "d2.toml", "--no-rrd"))
+    assert "'x' is not a joint of this plant: \"a\", \"b\", \"slide_a\" or \"slide_b\"" in line, line
+
+
 def _closed_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -66,8 +66,10 @@ def target(s: Scenario, i: int, plant) -> tuple[int, bool]:
         return plant.joints.index(on), False
     if plant.two_mass and on == KINDS[plant.kind][1]:  # the load joint by its name (slide_b, hinge_b)
         return 0, True
-    raise InputError(s.source, f"disturbance[{i}].on", f"{on!r} is not a joint of this plant: \"a\"" + (", \"b\"" if plant.two_mass else "")
-                     + f" or one of {', '.join(plant.joints)}")
+    names = ['"a"'] + (['"b"'] if plant.two_mass else []) + [f'"{j}"' for j in plant.joints if j not in ("a", "b")] \
+        + ([f'"{KINDS[plant.kind][1]}"'] if plant.two_mass else [])
+    raise InputError(s.source, f"disturbance[{i}].on", f"{on!r} is not a joint of this plant: {', '.join(names[:-1])} or {names[-1]}" if len(names) > 1
+                     else f"{on!r} is not a joint of this plant: {names[0]}")
 
 
 def forces(s: Scenario, t: np.ndarray, plant) -> Forces:

@@ -234,6 +234,8 @@ def apply_overrides(raw: dict[str, Any], overrides: Sequence[str]) -> dict[str, 
         if section == "expect" and name:
             if not (is_metric(name) or is_sweep_metric(name)):
                 raise InputError("--set", key, "unknown metric" + _suggest(name, METRIC_NAMES + SWEEP_METRIC_NAMES))
+        elif section == "disturbance":  # an array of tables: its entries are written in the file
+            raise InputError("--set", key, "[[disturbance]] is a list of tables: write them in the scenario file ([[disturbance]] kind = ..., on = ...)")
         elif key not in known:
             raise InputError("--set", key, "unknown key" + _suggest(key, known))
         sub = data.setdefault(section, {})
@@ -301,6 +303,8 @@ def _check_consistency(s: Scenario) -> None:
     joints = max(len(joint_values(getattr(getattr(s, k.split(".")[0]), k.split(".")[1]))) for k in PER_JOINT)
     need = (s.duration * s.controller.rate + delay * s.controller.rate) * BYTES_PER_TICK * joints
     available = _available_memory()
+    if not math.isfinite(need):
+        raise InputError(src, "duration", f"{s.duration:g} s at {s.controller.rate:g} Hz is more control ticks than a computer holds")
     if need > 0.5 * available:
         raise InputError(src, "duration", f"{s.duration:g} s at {s.controller.rate:g} Hz is {s.duration * s.controller.rate:.3g} control ticks, "
                          f"about {need / 1e9:.3g} GB of memory: more than half of the {available / 1e9:.3g} GB available")
