@@ -295,3 +295,23 @@ def test_user_signals_and_disturbances_are_in_the_recording(tmp_path):
     np.testing.assert_array_equal(got["signals/user/seen"][1], result.trace["user_seen"])
     np.testing.assert_array_equal(got["signals/force/disturbance"][1], result.trace["force_disturbance"])
     np.testing.assert_allclose(got["signals/force/disturbance"][0], result.trace.t, atol=1e-9)
+
+
+def test_set_reaches_a_laws_params(tmp_path):
+    """--set controller.params.kp=400 sets one keyword argument of the user's law (it was "unknown key"): the PD law with
+    kp 400 is the built-in PD with kp 400, and the other params stay as the file has them."""
+    (tmp_path / "law.py").write_text(
+        "class PD:\n"
+        "    def __init__(self, kp=40.0, kv=8.0):\n"
+        "        self.kp, self.kv = kp, kv\n"
+        "    def __call__(self, k, r):\n"
+        "        return self.kp * (r.setpoint - r.position) + self.kv * (r.setpoint_velocity - r.velocity)\n")
+    base = 'duration = 1.0\n[trajectory]\ndistance = 0.05\nmax_velocity = 0.2\nmax_acceleration = 1.0\nstart = 0.1\n'
+    (tmp_path / "law.toml").write_text(base + '[controller]\nlaw = "law.py:PD"\nparams = {kv = 20.0}\n')
+    (tmp_path / "pd.toml").write_text(base + "[controller]\nkp = 400.0\nkv = 20.0\n")
+    s = ffbench.load(tmp_path / "law.toml", ["controller.params.kp=400"])
+    assert s.controller.params == {"kv": 20.0, "kp": 400.0}
+    own, builtin = ffbench.run(s), ffbench.run(ffbench.load(tmp_path / "pd.toml"))
+    assert np.max(np.abs(own.trace["position"] - builtin.trace["position"])) <= 1e-12, "the law with its params set is the built-in PD"
+    with pytest.raises(ffbench.InputError, match="controller.params: only with controller.law"):
+        ffbench.load(tmp_path / "pd.toml", ["controller.params.kp=1"])

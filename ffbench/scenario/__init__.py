@@ -234,6 +234,16 @@ def apply_overrides(raw: dict[str, Any], overrides: Sequence[str]) -> dict[str, 
         if section == "expect" and name:
             if not (is_metric(name) or is_sweep_metric(name)):
                 raise InputError("--set", key, "unknown metric" + _suggest(name, METRIC_NAMES + SWEEP_METRIC_NAMES))
+        elif section in ("controller", "feedforward") and name.startswith("params.") and len(name) > len("params."):
+            # one keyword argument of the user's law or feedforward function (its [controller.params] table)
+            sub = data.setdefault(section, {})
+            if not isinstance(sub, dict):
+                raise InputError("--set", key, f"[{section}] is not a table in the scenario")
+            params = sub.get("params")
+            if params is not None and not isinstance(params, dict):
+                raise InputError("--set", key, f"{section}.params is not a table in the scenario")
+            sub["params"] = {**(params or {}), name[len("params."):]: value}
+            continue
         elif section == "disturbance":  # an array of tables: its entries are written in the file
             raise InputError("--set", key, "[[disturbance]] is a list of tables: write them in the scenario file ([[disturbance]] kind = ..., on = ...)")
         elif key not in known:
