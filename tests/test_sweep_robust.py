@@ -74,6 +74,32 @@ def test_a_grid_over_setpoint_files_and_models_finds_them_beside_the_scenario_fi
     assert rows[1]["max_abs_error"] > rows[0]["max_abs_error"], "twice the distance in the same time: a larger error"
 
 
+@pytest.mark.parametrize("feedforward", ["gains", "model"])
+def test_a_grid_over_models_takes_each_models_own_mass(tmp_path, feedforward):
+    # The plan resolved plant.mass from the base model (1 kg) and gave it to every model on the grid: heavy.xml's
+    # 2 kg was never simulated. Each sample must be the plain run of its model (and a model-based feedforward
+    # designed on that model's mass), to the last bit that a run's determinism gives.
+    xml = (ROOT / "models" / "sliding_mass" / "sliding_mass.xml").read_text()
+    assert xml.count('mass="1"') == 1
+    (tmp_path / "light.xml").write_text(xml)
+    (tmp_path / "heavy.xml").write_text(xml.replace('mass="1"', 'mass="2"'))
+    (tmp_path / "m.toml").write_text(f'duration = 1.0\n[trajectory]\norder = 2\ndistance = 0.05\nmax_velocity = 0.2\n'
+                                     f'max_acceleration = 1.0\nstart = 0.1\n[feedforward]\nmode = "{feedforward}"\n')
+    s = ffbench.load(tmp_path / "m.toml")
+    p = sweeps.plan(s, ["plant.model=light.xml,heavy.xml"])
+    assert [smp.scenario["plant"]["mass"] for smp in p.samples] == [1.0, 2.0], "each sample's mass is its model file's"
+    rows = sweeps.run_sweep(p.samples, None, workers=1, progress=False)
+    for row, name in zip(rows, ("light.xml", "heavy.xml")):
+        plain = ffbench.run(ffbench.load(tmp_path / "m.toml", [f"plant.model={name}"]))
+        assert plain.scenario.plant.mass == (2.0 if name == "heavy.xml" else 1.0)
+        assert row["max_abs_error"] == pytest.approx(plain.metrics["max_abs_error"], rel=0, abs=1e-12), name
+    if feedforward == "gains":  # PD alone: twice the mass lags further behind
+        assert rows[1]["max_abs_error"] > 1.2 * rows[0]["max_abs_error"], rows
+    # A model that the scenario's explicit keys do not fit is refused in one line, naming the grid's value.
+    with pytest.raises(ffbench.InputError, match=r"--grid: plant.model=two_mass: plant.mass: does not apply to a two_mass plant"):
+        sweeps.plan(ffbench.load(tmp_path / "m.toml", ["plant.mass=3"]), ["plant.model=light.xml,two_mass"])
+
+
 @pytest.mark.parametrize("args, needles", [
     (dict(samples=10 ** 12, vary=["plant.mass=5%"]), ["--samples", "1000000000000 draws per grid point", "at most 100,000"]),
     (dict(grid=["controller.kp=" + ",".join(str(i + 1) for i in range(1000)), "controller.kv=" + ",".join(str(i + 1) for i in range(1000))]),

@@ -257,8 +257,6 @@ def plan(base: Scenario, grid_args: Sequence[str] = (), vary_args: Sequence[str]
         InputError: a bad grid value or Monte Carlo source, or a sample that is not a valid scenario
             (a drawn negative gain: named with its sample and value).
     """
-    from .. import plant as plant_mod
-
     src = base.source
     grid: dict[str, list[Any]] = {}
     for key, values in (base.sweep.grid or {}).items():
@@ -306,9 +304,47 @@ def plan(base: Scenario, grid_args: Sequence[str] = (), vary_args: Sequence[str]
         what = (f"the grid {sizes}" if grid else "") + (f"{' with ' if grid else ''}{draws} draws per point" if vary else "")
         raise InputError("--grid" if grid_args else src, "" if grid_args else ("sweep.grid" if grid else "sweep.samples"),
                          f"{what} makes {total:,} samples: at most {MAX_SAMPLES:,} in one sweep")
-    resolved = base if robot.actuator_count(base) > 1 else base.replace(plant=plant_mod.build(base).params)
+    resolved, nominal = _nominal(base)
+    # A grid over models: each model's sample starts from that model's own parameters (the file's mass, not the
+    # base model's), the scenario's explicit [plant] keys applied to each; its feedforward's design is that model's.
+    models: dict[str, dict[str, Any]] = {}
+    for value in grid.get("plant.model", ()):
+        try:
+            models[value] = _nominal(base.replace(plant=dataclasses.replace(base.plant, model=value)))[1]
+        except InputError as exc:
+            where = "--grid" if "plant.model" in grid_given else f"{src}: sweep.grid"
+            raise InputError(where, f"plant.model={value}", f"{exc.key}: {exc.message}" if exc.key not in ("", "plant.model") else exc.message) from None
+    for start in [nominal] if not models else models.values():
+        for key in vary:
+            value = _get(start, key)
+            if value is None:
+                raise InputError(src, key, "has no nominal value to vary")
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise InputError(src, key, f"cannot be varied: its nominal value is {value!r}, not a number")
+            v = vary[key]
+            half = v.width * (abs(value) if v.relative else 1.0)
+            if not math.isfinite(abs(value) + 2 * half):
+                raise InputError("--vary" if key in vary_given else f"{src}: sweep.vary", key,
+                                 f"a width of {v.width:g}{' (relative)' if v.relative else ''} around {value:g} reaches beyond the largest number a draw can be")
+    g = list(grid.items())
+    vs = list(vary.values())
+    made = build(resolved, nominal, g, vs, draws, seed, models)
+    validate(made)
+    return Plan(resolved, g, vs, made, seed, draws, nominal)
+
+
+def _nominal(s: Scenario) -> tuple[Scenario, dict[str, Any]]:
+    """A scenario with its plant's parameters filled in from its model, and that as plain data with absolute paths.
+
+    The plain data is where a sample starts (`build`): a worker may run it from any folder.
+    """
+    from .. import plant as plant_mod
+
+    src = s.source
+    robotic = robot.actuator_count(s) > 1
+    resolved = s if robotic else s.replace(plant=plant_mod.build(s).params)
     nominal = resolved.to_dict()
-    if resolved is base and robot.actuator_count(base) > 1:  # a robot: its error motions are nominally zero
+    if robotic:  # a robot: its error motions are nominally zero
         for k in robot.ERROR_MOTIONS:
             nominal["plant"].setdefault(k, 0.0)
     model = nominal["plant"]["model"]
@@ -318,22 +354,7 @@ def plan(base: Scenario, grid_args: Sequence[str] = (), vary_args: Sequence[str]
         value = _get(nominal, key)
         if value is not None:
             _set(nominal, key, _absolute(key, value, src))
-    for key in vary:
-        value = _get(nominal, key)
-        if value is None:
-            raise InputError(src, key, "has no nominal value to vary")
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise InputError(src, key, f"cannot be varied: its nominal value is {value!r}, not a number")
-        v = vary[key]
-        half = v.width * (abs(value) if v.relative else 1.0)
-        if not math.isfinite(abs(value) + 2 * half):
-            raise InputError("--vary" if key in vary_given else f"{src}: sweep.vary", key,
-                             f"a width of {v.width:g}{' (relative)' if v.relative else ''} around {value:g} reaches beyond the largest number a draw can be")
-    g = list(grid.items())
-    vs = list(vary.values())
-    made = build(resolved, nominal, g, vs, draws, seed)
-    validate(made)
-    return Plan(resolved, g, vs, made, seed, draws, nominal)
+    return resolved, nominal
 
 
 def bounds(s: Scenario) -> dict[str, float]:

@@ -229,6 +229,7 @@ def build(
     vary: Sequence[Variation],
     samples: int,
     seed: int,
+    models: dict[str, dict[str, Any]] | None = None,
 ) -> list[Sample]:
     """Every sample of a sweep, in index order.
 
@@ -239,14 +240,18 @@ def build(
         vary: the varied sources.
         samples: Monte Carlo draws per grid point (and per source, one at a time).
         seed: the sweep's seed.
+        models: for a grid over ``plant.model``, each model's own nominal (as `nominal`, its parameters its
+            file's): a sample of that model starts from it, and its feedforward's design is that model's.
     """
     points = [dict(zip([k for k, _ in grid], combo)) for combo in itertools.product(*[v for _, v in grid])] or [{}]
+    base_nominal = nominal
     draws = samples if vary else 1
     out: list[Sample] = []
 
     def make(group: str, point: dict, varied: Sequence[Variation]) -> None:
         index = len(out)
         rng = np.random.default_rng([seed, index])
+        nominal = (models or {}).get(point.get("plant.model"), base_nominal)
         data = copy.deepcopy(nominal)
         data["name"] = f"{base.name}-{index}"
         settings: dict[str, Any] = {}
