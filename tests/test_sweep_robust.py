@@ -162,6 +162,8 @@ def test_a_missing_file_on_the_grid_is_refused_before_any_sample_runs(study, tmp
 
 @pytest.mark.parametrize("args, needle", [
     (["--grid", "controller.kp=20,40", "--grid", "controller.kp=60"], "--grid: controller.kp: given twice"),
+    (["--grid", "controller.kp=20,40,20.0"], "--grid: controller.kp: value 20 given twice"),
+    (["--grid", "controller.law=laws/a.py:Law,./laws/a.py:Law"], "--grid: controller.law: value '"),
     (["--vary", "plant.mass=5%", "--vary", "plant.mass=1%"], "--vary: plant.mass: given twice"),
     (["--grid", "plant.mass=1,2", "--vary", "plant.mass=5%"], "--grid: plant.mass: is also varied"),
     (["--vary", "plant.mass=1e308"], "--vary: plant.mass: a width of 1e+308"),

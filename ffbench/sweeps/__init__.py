@@ -275,6 +275,12 @@ def plan(base: Scenario, grid_args: Sequence[str] = (), vary_args: Sequence[str]
     for key in grid:
         if key in PATH_KEYS:  # a sample's file is the scenario file's neighbour, not its label's
             grid[key] = [_absolute(key, v, src) for v in grid[key]]
+        seen: list[Any] = []
+        for value in grid[key]:  # two identical grid points would be run and counted twice
+            if any(value == other and type(value) is type(other) for other in seen):
+                where = "--grid" if key in grid_given else f"{src}: sweep.grid"
+                raise InputError(where, key, f"value {value:g} given twice: give each value once" if isinstance(value, float) else f"value {value!r} given twice: give each value once")
+            seen.append(value)
     vary: dict[str, Variation] = {}
     for key, spec in (base.sweep.vary or {}).items():
         vary[key] = parse_vary(f"{key}={spec}", source=f"{src}: sweep.vary")
