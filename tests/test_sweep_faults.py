@@ -305,6 +305,18 @@ def test_an_error_in_a_worker_is_one_line_naming_the_sample(tmp_path):
     assert proc.returncode == 2 and "sample 1 (controller.kv=40): shaper.frequency: the closed loop has no oscillatory mode" in err, err
 
 
+def test_a_failed_sample_is_named_once(tmp_path):
+    # The user's error already named the sample (its source is the sample's label): the message said it twice,
+    # "m.toml: sample 0 (...): UserCodeError: m.toml: sample 0 (...): controller.law: ...".
+    (tmp_path / "quits.py").write_text("import sys\n\nclass Law:\n    def __call__(self, k, r):\n        if k > 5:\n            sys.exit(0)\n        return 0.0\n")
+    (tmp_path / "m.toml").write_text('duration = 1.0\n[controller]\nlaw = "quits.py:Law"\n')
+    proc = ffbench_sweep("m.toml", "--grid", "controller.kp=20,40", "--workers", "1", "--worst", "0", "--no-progress", cwd=tmp_path)
+    err = one_line(proc)
+    assert proc.returncode == 3, err
+    assert err.count("sample 0") == 1 and err.count("m.toml") == 1, err
+    assert "m.toml: sample 0 (controller.kp=20): UserCodeError: controller.law: tick 6 (t = 0.006 s):" in err, err
+
+
 def test_errors_cross_the_process_pool_and_ray_intact():
     ray = pytest.importorskip("ray")
     p = sweep.plan(ffbench.load(PD, ["duration=2", "shaper.kind=zv"]), ["controller.kv=8,40"])

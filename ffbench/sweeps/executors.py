@@ -30,6 +30,8 @@ def _work(sample: Sample) -> tuple[bool, Any]:
         return False, exc
     except Exception as exc:  # noqa: BLE001 - any failure is the sample's, reported as one line
         text = str(exc).strip()
+        if text.startswith(f"{sample.label}: "):  # an error of ours that names the sample already (a UserCodeError): once is enough
+            text = text[len(sample.label) + 2:]
         return False, SampleError(f"{sample.label}: {type(exc).__name__}" + (f": {text.splitlines()[0]}" if text else ""))
 
 
