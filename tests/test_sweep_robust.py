@@ -144,6 +144,46 @@ def test_resume_after_a_file_of_the_plan_changed_is_refused_naming_it(study, cha
     assert (folder / "out" / "samples.csv").read_bytes() == table, "the table is left as it was"
 
 
+HELPED = {  # a law and a feedforward function that import a module of the user's, beside them
+    "lawh.py": "import os, sys\nsys.path.insert(0, os.path.dirname(__file__))\nimport gains_helper\n\n\nclass PDH:\n"
+               "    def __call__(self, k, r):\n"
+               "        return gains_helper.K * (40 * (r.setpoint - r.position) + 8 * (r.setpoint_velocity - r.velocity))\n",
+    "ffh.py": "import os, sys\nimport numpy as np\nsys.path.insert(0, os.path.dirname(__file__))\nfrom gains_helper import K\n\n\n"
+              "def ff(setpoint, plant):\n    return K * np.asarray(setpoint.acceleration)\n",
+}
+
+
+@pytest.mark.parametrize("code", [("controller.law", "lawh.py:PDH"), ("controller.law", "lawh:PDH"), ("feedforward.function", "ffh.py:ff")],
+                         ids=["law-file", "law-module", "feedforward-function"])
+def test_resume_after_a_module_the_users_code_imports_changed_is_refused_naming_it(tmp_path, code):
+    # lawh.py imports gains_helper.py; gains_helper.py changed between the cut run and the resume: the samples would
+    # mix two laws (K = 1 and K = 3), and only the files the scenario names were hashed.
+    key, spec = code
+    for name, text in HELPED.items():
+        (tmp_path / name).write_text(text)
+    helper = tmp_path / "gains_helper.py"
+    helper.write_text("K = 1.0\n")
+    extra = '[feedforward]\nmode = "function"\n' if key == "feedforward.function" else ""
+    (tmp_path / "h.toml").write_text(f'duration = 1.0\n[trajectory]\ndistance = 0.05\nmax_acceleration = 1.0\n{extra}')
+    args = ["sweep", "h.toml", "--set", f"{key}={spec}", "--vary", "plant.mass=5%", "--samples", "3",
+            "--workers", "1", "--worst", "0", "--no-progress", "--out", "out"]
+    proc = ffbench_cli(tmp_path, *args)
+    assert proc.returncode == 0, proc.stderr
+    import json
+
+    files = json.loads((tmp_path / "out" / "plan.json").read_text())["files"]
+    assert str(helper.resolve()) in files, f"the imported module is one of the plan's files: {files}"
+    assert not any("site-packages" in f or "/numpy/" in f for f in files), files
+    assert ffbench_cli(tmp_path, *args, "--resume").returncode == 0, "an unchanged plan resumes"
+    table = (tmp_path / "out" / "samples.csv").read_bytes()
+    helper.write_text("K = 3.0\n")
+    proc = ffbench_cli(tmp_path, *args, "--resume")
+    assert proc.returncode == 2, proc.stderr
+    line, = proc.stderr.strip().splitlines()
+    assert f"--resume: out: {helper.resolve()} changed since the sweep started" in line, line
+    assert (tmp_path / "out" / "samples.csv").read_bytes() == table, "the table is left as it was"
+
+
 def test_a_missing_file_on_the_grid_is_refused_before_any_sample_runs(study, tmp_path):
     # The second law's file does not exist: found while planning, not after sample 0 has run (and written its row).
     out = tmp_path / "out"

@@ -111,6 +111,73 @@ def describe(exc: BaseException) -> str:
     return f"raised {type(exc).__name__}" + (f": {text}" if text else "")
 
 
+#: The user's own modules that loading each user's file (or module) brought in: its key (`_key`) -> their files.
+#: Recorded when it is loaded (Python imports a module once per process, so a later load sees nothing new).
+_IMPORTED: dict[str, set[Path]] = {}
+
+
+def _key(where: str, source: str) -> str:
+    if not where.endswith(".py"):
+        return where
+    path = Path(where)
+    if not path.is_absolute() and source not in ("<dict>", ""):
+        path = Path(source).parent / path
+    return str(path.resolve())
+
+
+def _not_ours(path: Path) -> bool:
+    """A file of an installed package, the standard library or ffbench itself: not the user's."""
+    import sysconfig
+
+    if {"site-packages", "dist-packages"} & set(path.parts):
+        return True
+    paths = sysconfig.get_paths()
+    for top in {paths.get("stdlib"), paths.get("platstdlib"), str(Path(__file__).resolve().parents[1])} - {None}:
+        if path.is_relative_to(Path(top).resolve()):
+            return True
+    return False
+
+
+def _local_modules(module: Any, root: Path, new: list[Any]) -> set[Path]:
+    """The files of the user's own modules among `new` (loaded while `module` was) and those `module`'s names come
+    from (imported before: Python loads a module once): under `root`, not installed packages or the standard library."""
+    found: set[Path] = set()
+    own = getattr(module, "__file__", None)
+    candidates = list(new)
+    for value in list(vars(module).values()):  # `import helper`, `from helper import f` of a module loaded before
+        if isinstance(value, type(sys)):
+            candidates.append(value)
+            continue
+        try:
+            name = getattr(value, "__module__", None)
+        except Exception:  # noqa: BLE001 - the user's object, whatever its attributes do
+            continue
+        if isinstance(name, str) and name in sys.modules:
+            candidates.append(sys.modules[name])
+    for m in candidates:
+        f = getattr(m, "__file__", None)
+        if not isinstance(f, str) or f == own:
+            continue
+        path = Path(f).resolve()
+        if path.is_file() and path.is_relative_to(root) and not _not_ours(path):
+            found.add(path)
+    return found
+
+
+def local_imports(spec: str, source: str, key: str) -> list[Path]:
+    """The user's own Python modules that the code named by `spec` imports (and, for ``"module:Name"``, that module's
+    own file when it is the user's), found by loading it if it was not loaded yet: what a sweep's plan hashes.
+
+    A module counts as the user's when its file lies in the folder tree of the user's file (for ``"pkg.mod:Name"``,
+    of its top package) and not in an installed package or the standard library.
+    """
+    where = spec.rpartition(":")[0] if isinstance(spec, str) else ""
+    k = _key(where, source)
+    if k not in _IMPORTED:
+        load_object(spec, source, key)
+    return sorted(_IMPORTED.get(k, ()))
+
+
 def load_object(spec: str, source: str, key: str) -> Any:
     """The object named by ``"path/to/file.py:Name"`` or ``"package.module:Name"``."""
     if not isinstance(spec, str) or spec.count(":") < 1:
@@ -118,6 +185,7 @@ def load_object(spec: str, source: str, key: str) -> Any:
     where, _, name = spec.rpartition(":")
     if not where or not name.isidentifier():
         raise InputError(source, key, f"expected 'file.py:Name' or 'module:Name', got {spec!r}")
+    before = set(sys.modules)
     try:
         if where.endswith(".py"):
             path = Path(where)
@@ -142,6 +210,16 @@ def load_object(spec: str, source: str, key: str) -> Any:
         if isinstance(exc, KeyboardInterrupt):
             raise
         raise InputError(source, key, f"importing {where!r} {describe(exc)}") from None
+    own = getattr(module, "__file__", None)
+    if isinstance(own, str):
+        own_path = Path(own).resolve()
+        up = 0 if where.endswith(".py") else where.count(".") + (own_path.stem == "__init__")  # "pkg.mod": pkg's folder
+        root = own_path.parents[min(up, len(own_path.parents) - 1)]
+        new = [m for m in (sys.modules.get(n) for n in set(sys.modules) - before) if m is not None]
+        found = _local_modules(module, root, new)
+        if not where.endswith(".py") and not _not_ours(own_path):
+            found.add(own_path)  # "module:Name": the module itself is the user's file
+        _IMPORTED.setdefault(_key(where, source), set()).update(found)
     try:
         return getattr(module, name)
     except AttributeError:

@@ -183,26 +183,33 @@ def _absolute(key: str, value: Any, source: str) -> Any:
 
 
 def files_of(samples: Sequence[Sample]) -> list[Path]:
-    """Every file the samples read when they run (a law, a feedforward function, an MJCF model, a setpoint CSV), once each."""
+    """Every file the samples read when they run, once each: a law, a feedforward function and the user's own modules
+    they import (`usercode.local_imports`), an MJCF model, a setpoint CSV."""
     from ..plant import BUILTIN, MODELS_DIR
+    from ..sim.usercode import local_imports
 
     found: list[Path] = []
+    asked: set[str] = set()  # the user's code already asked for its imports
     for s in samples:
         for key in PATH_KEYS:
             value = _get(s.scenario, key)
             if not isinstance(value, str):
                 continue
+            paths: list[Path] = []
             if key in ("controller.law", "feedforward.function"):
                 where, sep, _ = value.rpartition(":")
-                if not sep or not where.endswith(".py"):
-                    continue  # an importable module: not a file of the plan
-                path = Path(where)
+                if not sep:
+                    continue
+                if where.endswith(".py"):
+                    paths.append(Path(where))
+                if value not in asked:
+                    asked.add(value)
+                    paths += local_imports(value, s.label, key)
             elif key == "plant.model" and value in BUILTIN:
-                path = MODELS_DIR / value / f"{value}.xml"
+                paths.append(MODELS_DIR / value / f"{value}.xml")
             else:
-                path = Path(value)
-            if path not in found:
-                found.append(path)
+                paths.append(Path(value))
+            found += [path for path in paths if path not in found]
     return found
 
 
