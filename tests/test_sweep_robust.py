@@ -74,6 +74,32 @@ def test_a_grid_over_setpoint_files_and_models_finds_them_beside_the_scenario_fi
     assert rows[1]["max_abs_error"] > rows[0]["max_abs_error"], "twice the distance in the same time: a larger error"
 
 
+@pytest.mark.parametrize("feedforward", ["gains", "model"])
+def test_a_grid_over_models_takes_each_models_own_mass(tmp_path, feedforward):
+    # The plan resolved plant.mass from the base model (1 kg) and gave it to every model on the grid: heavy.xml's
+    # 2 kg was never simulated. Each sample must be the plain run of its model (and a model-based feedforward
+    # designed on that model's mass), to the last bit that a run's determinism gives.
+    xml = (ROOT / "models" / "sliding_mass" / "sliding_mass.xml").read_text()
+    assert xml.count('mass="1"') == 1
+    (tmp_path / "light.xml").write_text(xml)
+    (tmp_path / "heavy.xml").write_text(xml.replace('mass="1"', 'mass="2"'))
+    (tmp_path / "m.toml").write_text(f'duration = 1.0\n[trajectory]\norder = 2\ndistance = 0.05\nmax_velocity = 0.2\n'
+                                     f'max_acceleration = 1.0\nstart = 0.1\n[feedforward]\nmode = "{feedforward}"\n')
+    s = ffbench.load(tmp_path / "m.toml")
+    p = sweeps.plan(s, ["plant.model=light.xml,heavy.xml"])
+    assert [smp.scenario["plant"]["mass"] for smp in p.samples] == [1.0, 2.0], "each sample's mass is its model file's"
+    rows = sweeps.run_sweep(p.samples, None, workers=1, progress=False)
+    for row, name in zip(rows, ("light.xml", "heavy.xml")):
+        plain = ffbench.run(ffbench.load(tmp_path / "m.toml", [f"plant.model={name}"]))
+        assert plain.scenario.plant.mass == (2.0 if name == "heavy.xml" else 1.0)
+        assert row["max_abs_error"] == pytest.approx(plain.metrics["max_abs_error"], rel=0, abs=1e-12), name
+    if feedforward == "gains":  # PD alone: twice the mass lags further behind
+        assert rows[1]["max_abs_error"] > 1.2 * rows[0]["max_abs_error"], rows
+    # A model that the scenario's explicit keys do not fit is refused in one line, naming the grid's value.
+    with pytest.raises(ffbench.InputError, match=r"--grid: plant.model=two_mass: plant.mass: does not apply to a two_mass plant"):
+        sweeps.plan(ffbench.load(tmp_path / "m.toml", ["plant.mass=3"]), ["plant.model=light.xml,two_mass"])
+
+
 @pytest.mark.parametrize("args, needles", [
     (dict(samples=10 ** 12, vary=["plant.mass=5%"]), ["--samples", "1000000000000 draws per grid point", "at most 100,000"]),
     (dict(grid=["controller.kp=" + ",".join(str(i + 1) for i in range(1000)), "controller.kv=" + ",".join(str(i + 1) for i in range(1000))]),
@@ -118,6 +144,46 @@ def test_resume_after_a_file_of_the_plan_changed_is_refused_naming_it(study, cha
     assert (folder / "out" / "samples.csv").read_bytes() == table, "the table is left as it was"
 
 
+HELPED = {  # a law and a feedforward function that import a module of the user's, beside them
+    "lawh.py": "import os, sys\nsys.path.insert(0, os.path.dirname(__file__))\nimport gains_helper\n\n\nclass PDH:\n"
+               "    def __call__(self, k, r):\n"
+               "        return gains_helper.K * (40 * (r.setpoint - r.position) + 8 * (r.setpoint_velocity - r.velocity))\n",
+    "ffh.py": "import os, sys\nimport numpy as np\nsys.path.insert(0, os.path.dirname(__file__))\nfrom gains_helper import K\n\n\n"
+              "def ff(setpoint, plant):\n    return K * np.asarray(setpoint.acceleration)\n",
+}
+
+
+@pytest.mark.parametrize("code", [("controller.law", "lawh.py:PDH"), ("controller.law", "lawh:PDH"), ("feedforward.function", "ffh.py:ff")],
+                         ids=["law-file", "law-module", "feedforward-function"])
+def test_resume_after_a_module_the_users_code_imports_changed_is_refused_naming_it(tmp_path, code):
+    # lawh.py imports gains_helper.py; gains_helper.py changed between the cut run and the resume: the samples would
+    # mix two laws (K = 1 and K = 3), and only the files the scenario names were hashed.
+    key, spec = code
+    for name, text in HELPED.items():
+        (tmp_path / name).write_text(text)
+    helper = tmp_path / "gains_helper.py"
+    helper.write_text("K = 1.0\n")
+    extra = '[feedforward]\nmode = "function"\n' if key == "feedforward.function" else ""
+    (tmp_path / "h.toml").write_text(f'duration = 1.0\n[trajectory]\ndistance = 0.05\nmax_acceleration = 1.0\n{extra}')
+    args = ["sweep", "h.toml", "--set", f"{key}={spec}", "--vary", "plant.mass=5%", "--samples", "3",
+            "--workers", "1", "--worst", "0", "--no-progress", "--out", "out"]
+    proc = ffbench_cli(tmp_path, *args)
+    assert proc.returncode == 0, proc.stderr
+    import json
+
+    files = json.loads((tmp_path / "out" / "plan.json").read_text())["files"]
+    assert str(helper.resolve()) in files, f"the imported module is one of the plan's files: {files}"
+    assert not any("site-packages" in f or "/numpy/" in f for f in files), files
+    assert ffbench_cli(tmp_path, *args, "--resume").returncode == 0, "an unchanged plan resumes"
+    table = (tmp_path / "out" / "samples.csv").read_bytes()
+    helper.write_text("K = 3.0\n")
+    proc = ffbench_cli(tmp_path, *args, "--resume")
+    assert proc.returncode == 2, proc.stderr
+    line, = proc.stderr.strip().splitlines()
+    assert f"--resume: out: {helper.resolve()} changed since the sweep started" in line, line
+    assert (tmp_path / "out" / "samples.csv").read_bytes() == table, "the table is left as it was"
+
+
 def test_a_missing_file_on_the_grid_is_refused_before_any_sample_runs(study, tmp_path):
     # The second law's file does not exist: found while planning, not after sample 0 has run (and written its row).
     out = tmp_path / "out"
@@ -136,6 +202,8 @@ def test_a_missing_file_on_the_grid_is_refused_before_any_sample_runs(study, tmp
 
 @pytest.mark.parametrize("args, needle", [
     (["--grid", "controller.kp=20,40", "--grid", "controller.kp=60"], "--grid: controller.kp: given twice"),
+    (["--grid", "controller.kp=20,40,20.0"], "--grid: controller.kp: value 20 given twice"),
+    (["--grid", "controller.law=laws/a.py:Law,./laws/a.py:Law"], "--grid: controller.law: value '"),
     (["--vary", "plant.mass=5%", "--vary", "plant.mass=1%"], "--vary: plant.mass: given twice"),
     (["--grid", "plant.mass=1,2", "--vary", "plant.mass=5%"], "--grid: plant.mass: is also varied"),
     (["--vary", "plant.mass=1e308"], "--vary: plant.mass: a width of 1e+308"),

@@ -183,26 +183,33 @@ def _absolute(key: str, value: Any, source: str) -> Any:
 
 
 def files_of(samples: Sequence[Sample]) -> list[Path]:
-    """Every file the samples read when they run (a law, a feedforward function, an MJCF model, a setpoint CSV), once each."""
+    """Every file the samples read when they run, once each: a law, a feedforward function and the user's own modules
+    they import (`usercode.local_imports`), an MJCF model, a setpoint CSV."""
     from ..plant import BUILTIN, MODELS_DIR
+    from ..sim.usercode import local_imports
 
     found: list[Path] = []
+    asked: set[str] = set()  # the user's code already asked for its imports
     for s in samples:
         for key in PATH_KEYS:
             value = _get(s.scenario, key)
             if not isinstance(value, str):
                 continue
+            paths: list[Path] = []
             if key in ("controller.law", "feedforward.function"):
                 where, sep, _ = value.rpartition(":")
-                if not sep or not where.endswith(".py"):
-                    continue  # an importable module: not a file of the plan
-                path = Path(where)
+                if not sep:
+                    continue
+                if where.endswith(".py"):
+                    paths.append(Path(where))
+                if value not in asked:
+                    asked.add(value)
+                    paths += local_imports(value, s.label, key)
             elif key == "plant.model" and value in BUILTIN:
-                path = MODELS_DIR / value / f"{value}.xml"
+                paths.append(MODELS_DIR / value / f"{value}.xml")
             else:
-                path = Path(value)
-            if path not in found:
-                found.append(path)
+                paths.append(Path(value))
+            found += [path for path in paths if path not in found]
     return found
 
 
@@ -229,6 +236,7 @@ def build(
     vary: Sequence[Variation],
     samples: int,
     seed: int,
+    models: dict[str, dict[str, Any]] | None = None,
 ) -> list[Sample]:
     """Every sample of a sweep, in index order.
 
@@ -239,14 +247,18 @@ def build(
         vary: the varied sources.
         samples: Monte Carlo draws per grid point (and per source, one at a time).
         seed: the sweep's seed.
+        models: for a grid over ``plant.model``, each model's own nominal (as `nominal`, its parameters its
+            file's): a sample of that model starts from it, and its feedforward's design is that model's.
     """
     points = [dict(zip([k for k, _ in grid], combo)) for combo in itertools.product(*[v for _, v in grid])] or [{}]
+    base_nominal = nominal
     draws = samples if vary else 1
     out: list[Sample] = []
 
     def make(group: str, point: dict, varied: Sequence[Variation]) -> None:
         index = len(out)
         rng = np.random.default_rng([seed, index])
+        nominal = (models or {}).get(point.get("plant.model"), base_nominal)
         data = copy.deepcopy(nominal)
         data["name"] = f"{base.name}-{index}"
         settings: dict[str, Any] = {}
