@@ -108,3 +108,41 @@ def test_a_sine_at_the_nyquist_frequency_and_a_zero_noise_still_run(tmp_path):
     path = tmp_path / "edge.toml"
     path.write_text(DISTURBED.format(entry='kind = "sine"\nforce = 0.1\nfrequency = 500.0') + '\n[[disturbance]]\nkind = "noise"\nforce = 0.0\n')
     assert ffbench.run(ffbench.load(path)).trace.interrupted_at is None
+
+
+PLAIN_MOVE = """
+duration = 1.0
+[trajectory]
+order = 2
+distance = 0.05
+max_velocity = 0.2
+max_acceleration = 1.0
+start = 0.1
+[expect]
+max_abs_error = 1.0
+"""
+
+
+def test_tune_judges_a_plant_whose_mass_is_the_model_files(tmp_path):
+    """No [plant] section (the fuzz report's m.toml): the over-compensation check divided by a mass of 0 (ZeroDivisionError).
+    It must judge with the model file's mass, as if the scenario had written it."""
+    import dataclasses
+
+    from ffbench.analysis.tuning import overcompensation, with_gains
+    from ffbench.plant import build
+
+    path = tmp_path / "m.toml"
+    path.write_text(PLAIN_MOVE)
+    s = ffbench.load(path)
+    assert s.plant.mass is None
+    t = ffbench.tune(s, max_runs=2)
+    assert t.error_before > 0 and set(t.error_after) == {"least squares", "phase procedure"}
+    exp, mass = t.experiment, build(s).params.mass
+    assert exp.plant.mass is None
+    written = exp.replace(plant=dataclasses.replace(exp.plant, mass=mass))
+    for gains in ({"kfa": 0.0, "kfv": 0.0, "kfc": 0.0}, {"kfa": 2 * mass, "kfv": 0.0, "kfc": 0.0}):
+        tr = ffbench.run(with_gains(exp, gains)).trace
+        left, given = overcompensation(tr, exp), overcompensation(tr, written)
+        assert left.judged and left == given, (left, given)
+    assert left.flagged, "a feedforward of twice the mass is over-compensated"
+

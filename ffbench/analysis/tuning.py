@@ -156,6 +156,10 @@ def overcompensation(tr: Trace, s: Scenario) -> Overcompensation:
         return no("no feedback to settle against (kp = 0)" if len(tr) else "empty run")
     two = "error_b" in tr
     p, c = s.plant.generic(), s.controller
+    if None in ((p.mass_a, p.mass_b) if two else (p.mass,)):  # left to the model file: its value, as the run had it
+        from .. import plant as plant_mod
+
+        p = plant_mod.build(s).params.generic()
     if two:
         target = c.measure if s.feedforward.mode == "gains" else s.feedforward.target
         e = measured_error(tr) if target == c.measure else (tr["error_b"] if target == "b" else tr["error_a"])
@@ -176,6 +180,8 @@ def overcompensation(tr: Trace, s: Scenario) -> Overcompensation:
         return no(f"no stretch of acceleration outlasts {SETTLED_TIME_CONSTANTS:g} closed-loop time constants ({settle:.3g} s)")
     opposite = -float(np.mean(e[idx] * np.sign(a[idx])))
     scale = mass * float(np.mean(np.abs(a[idx]))) / c.kp
+    if not scale > 0:
+        return no("no mass to compare the error against")
     rms = float(np.sqrt(np.mean(e[idx] ** 2)))
     measured = target == c.measure
     floor = (3 * s.sensor.noise / math.sqrt(len(idx)) + s.sensor.resolution) if measured else 0.0
