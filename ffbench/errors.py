@@ -24,3 +24,27 @@ class InputError(Exception):
     def __reduce__(self):
         return (type(self), (self.source, self.key, self.message))
 
+
+
+def check_seed(flag: str, seed) -> None:
+    """A random seed: a whole number >= 0 (numpy refuses a negative one with a traceback)."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InputError(flag, str(seed), "must be a whole number >= 0")
+
+
+def check_span(flag: str, seconds: float, rate: float, what: str = "the run", copies: float = 1.0) -> None:
+    """A length of time given by a flag [s]: finite and > 0, and `copies` of it at `rate` [Hz] within half the memory.
+
+    A time of 1e308 s is finite, but its tick count is not (`round` overflows) and no machine holds it.
+    """
+    from .scenario import BYTES_PER_TICK, _available_memory
+
+    if not (isinstance(seconds, (int, float)) and seconds > 0):  # nan fails too
+        raise InputError(flag, f"{seconds:g}" if isinstance(seconds, float) else str(seconds), "must be > 0 s")
+    ticks = seconds * rate * copies
+    need, available = ticks * BYTES_PER_TICK, _available_memory()
+    if need == float("inf"):
+        raise InputError(flag, f"{seconds:g}", f"too long: {what} at {rate:g} Hz is more control ticks than a number holds")
+    if need > 0.5 * available:
+        raise InputError(flag, f"{seconds:g}", f"too long: {what} at {rate:g} Hz is {ticks:.3g} control ticks, "
+                         f"about {need / 1e9:.3g} GB of memory: more than half of the {available / 1e9:.3g} GB available")

@@ -39,11 +39,25 @@ def test_wrong_python_types_are_a_clear_type_error(s, call, needle):
     assert time.monotonic() - t0 < 5.0, "refused before any run"
 
 
+def _plan(*args):
+    from ffbench.analysis.experiment import plan
+
+    return plan(*args)
+
+
 @pytest.mark.parametrize("call, needle", [
     (lambda s: ffbench.tune(s, max_runs=0), "ffbench.tune: max_runs: must be at least 1 (got 0)"),
     (lambda s: ffbench.learn(s, trials=0), "ffbench.learn: trials: must be at least 1 (got 0)"),
     (lambda s: ffbench.sweep(s, vary=["plant.mass=5%"], samples=10 ** 12), "at most 100,000 samples in one sweep"),
     (lambda s: ffbench.sweep(s, vary=["plant.mass=5%"], samples=2, executor="dask"), "ffbench.sweep: executor: 'local' or 'ray', got 'dask'"),
+    # a float whose tick count overflows (OverflowError from round), or forces beyond the largest double (a nan/inf plan)
+    (lambda s: ffbench.frf(s, period=1e308), "--period: 1e+308: with 4 periods x 2 realisations (and the transient) the measurement is more ticks than"),
+    (lambda s: ffbench.frf(s, amplitude=1e308), "--amplitude: 1e+308: too large: the excitation's forces are not finite"),
+    (lambda s: ffbench.learn(s, trials=2, model_error=1e308), "--model-error: 1e+308: must be a relative error in (-1, 100]"),
+    (lambda s: ffbench.learn(s, trials=2, weight=1e308), "--weight: 1e+308: must be in 1e-16 .. 1000"),
+    (lambda s: _plan(s, 1e308), "--duration: 1e+308: too long"),
+    (lambda s: _plan(s, 20.0, 1e308), "--amplitude: 1e+308: too large: the excitation's forces are not finite"),
+    (lambda s: _plan(s, 20.0, None, -1), "--seed: -1: must be a whole number >= 0"),
 ])
 def test_bad_values_are_one_input_error(s, call, needle):
     t0 = time.monotonic()

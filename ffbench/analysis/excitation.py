@@ -8,7 +8,7 @@ from typing import Mapping
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, check_seed
 from .sampled import MAX_TRANSIENT_PERIODS
 
 
@@ -100,23 +100,34 @@ def check_options(o: Options, rate: float, source: str = "ffbench frf") -> tuple
             raise InputError("--amplitude", f"{a:g}", "the excitation's RMS force must be finite and > 0 [N]")
     if not (math.isfinite(o.period) and o.period > 0):
         raise InputError("--period", f"{o.period:g}", "must be finite and > 0 [s]")
-    n = round(o.period * rate)
-    if n < 4 or abs(n - o.period * rate) > 1e-6 * max(1.0, n):
-        raise InputError("--period", f"{o.period:g}", f"must be a whole number of control ticks (of 1 / {rate:g} s), at least 4")
     if o.periods < 2:
         raise InputError("--periods", str(o.periods), "too few periods: at least 2 are measured, to average over")
     if o.realisations < 1:
         raise InputError("--realisations", str(o.realisations), "must be at least 1")
     if o.transient is not None and o.transient < 0:
         raise InputError("--transient", str(o.transient), "must be >= 0")
-    if o.seed < 0:
-        raise InputError("--seed", str(o.seed), "must be a whole number >= 0")
     from ..scenario import BYTES_PER_TICK, _available_memory
 
-    ticks = n * (o.periods + (o.transient if o.transient is not None else MAX_TRANSIENT_PERIODS)) * (o.realisations if o.kind == "multisine" else 1)
-    if ticks * BYTES_PER_TICK > 0.5 * _available_memory():
-        raise InputError("--period", f"{o.period:g}", f"with {o.periods} periods x {o.realisations} realisations (and the transient) the measurement is "
-                         f"{ticks:.3g} ticks, about {ticks * BYTES_PER_TICK / 1e9:.3g} GB of memory: more than half of what is available")
+    big = lambda i: float(min(i, 10**300))  # noqa: E731  (a float, however long the int)
+    transient = o.transient if o.transient is not None else MAX_TRANSIENT_PERIODS
+
+    def ticks(periods, realisations, transient):  # in floats, before the period's ticks are rounded (1e308 s has no integer tick count)
+        return o.period * rate * big(realisations if o.kind == "multisine" else 1) * (big(periods) + big(transient))
+
+    fits = lambda *a: ticks(*a) * BYTES_PER_TICK <= 0.5 * _available_memory()  # noqa: E731  (inf never fits)
+    if not fits(o.periods, o.realisations, transient):
+        # the flag that makes it too long: the transient's periods when the measured ones alone fit, and so on
+        flag, value = next(((f, v) for f, v, ok in (("--transient", str(o.transient), o.transient is not None and fits(o.periods, o.realisations, 0)),
+                                                    ("--periods", str(o.periods), fits(2, o.realisations, transient)),
+                                                    ("--realisations", str(o.realisations), fits(o.periods, 1, transient))) if ok), ("--period", f"{o.period:g}"))
+        n_ticks = ticks(o.periods, o.realisations, transient)
+        size = f"{n_ticks:.3g} ticks, about {n_ticks * BYTES_PER_TICK / 1e9:.3g} GB of memory: more than half of what is available" if n_ticks < 1e300 \
+            else "more ticks than any memory holds"
+        raise InputError(flag, value, f"with {o.periods} periods x {o.realisations} realisations (and the transient) the measurement is {size}")
+    n = round(o.period * rate)
+    if n < 4 or abs(n - o.period * rate) > 1e-6 * max(1.0, n):
+        raise InputError("--period", f"{o.period:g}", f"must be a whole number of control ticks (of 1 / {rate:g} s), at least 4")
+    check_seed("--seed", o.seed)
     nyquist = rate / 2
     resolution = rate / n
     lo, hi = o.band if o.band is not None else (resolution, min(rate / 4, nyquist))
@@ -143,6 +154,21 @@ def excitation(o: Options, rate: float, transient: int) -> Excitation:
     R = o.realisations if o.kind == "multisine" else 1  # sweep and noise: one record
     P = o.periods
     per = transient + P  # periods per realisation
+    with np.errstate(over="ignore", invalid="ignore"):  # an amplitude near the largest double: refused below, in one line
+        force = _signal(o, rate, n, band, lines, rng, R, per)
+    if not np.all(np.isfinite(force)):
+        raise InputError("--amplitude", f"{o.amplitude:g}", "too large: the excitation's forces are not finite (beyond the largest double)")
+    blocks, of = [], []
+    for r in range(R):
+        for p in range(P):
+            blocks.append((r * per + transient + p) * n)
+            of.append(r)
+    return Excitation(o, float(rate), band, n, transient, force, lines, np.asarray(blocks), np.asarray(of))
+
+
+def _signal(o: Options, rate: float, n: int, band: tuple[float, float], lines: np.ndarray, rng, R: int, per: int) -> np.ndarray:
+    """The excitation's forces: R realisations of `per` periods of n ticks (one record for a sweep or noise)."""
+    resolution = rate / n
     if o.kind == "multisine":
         parts = []
         for _ in range(R):
@@ -165,12 +191,7 @@ def excitation(o: Options, rate: float, transient: int) -> Excitation:
         spectrum[(f < band[0]) | (f > band[1])] = 0
         noise = np.fft.irfft(spectrum, per * n)
         force = noise / np.sqrt(np.mean(noise**2)) * o.amplitude
-    blocks, of = [], []
-    for r in range(R):
-        for p in range(P):
-            blocks.append((r * per + transient + p) * n)
-            of.append(r)
-    return Excitation(o, float(rate), band, n, transient, force, lines, np.asarray(blocks), np.asarray(of))
+    return force
 
 
 @dataclass(frozen=True)

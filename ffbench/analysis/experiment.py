@@ -73,8 +73,12 @@ def plan(s: Scenario, duration: float = 20.0, rms: float | None = None, seed: in
     """
     from .. import plant as plant_mod
 
-    p = plant_mod.build(s)
+    from ..errors import InputError, check_seed, check_span
+
     rate = s.controller.rate
+    check_span("--duration", duration, rate, "the experiment")
+    check_seed("--seed", seed)
+    p = plant_mod.build(s)
     n = int(round(duration * rate)) + 1
     t = np.arange(n) / rate
     ch = _channels(s, p)
@@ -93,7 +97,10 @@ def plan(s: Scenario, duration: float = 20.0, rms: float | None = None, seed: in
         phases = rng.uniform(0, 2 * np.pi, len(f))
         for fi, ph in zip(f, phases):
             u[:, j] += np.sin(2 * np.pi * fi * t + ph)
-        u[:, j] *= rms_[j] / np.sqrt(np.mean(u[:, j] ** 2))
+        with np.errstate(over="ignore", invalid="ignore"):  # an rms near the largest double: refused below, in one line
+            u[:, j] *= rms_[j] / np.sqrt(np.mean(u[:, j] ** 2))
+    if not np.all(np.isfinite(u)):
+        raise InputError("--amplitude", f"{rms:g}", "too large: the excitation's forces are not finite (beyond the largest double)")
     units = p.units if not p.lumped else ("rad" if plant_mod.is_rotary(s) else "m",)  # the plant's own joints decide (hinge, two_inertia, a user's MJCF)
     each = (lambda vals, fmt: fmt(vals[0])) if p.n == 1 else (lambda vals, fmt: ", ".join(f"{c.name} {fmt(v)}" for c, v in zip(p.channels, vals)))
     keys = {"rate": f"{rate:g}", "units": each(units, str), "band": f"{lo:g} .. {hi:g} Hz", "excitation_rms": each(rms_, lambda v: f"{v:.6g}"),

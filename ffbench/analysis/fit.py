@@ -335,6 +335,8 @@ def fit(log: Log, plant: str = "sliding_mass", validate: Log | None = None, max_
         if not Path(plant).is_file():
             raise InputError("--plant", plant, "no such MJCF file")
         sim = MjcfSimulator(plant, params, rate)
+    if not (window > 0 and window * rate <= log.n):  # nan, inf and 1e308 too (round would overflow)
+        raise InputError("--window", f"{window:g}", f"must be > 0 s and at most the log's length, {log.n / rate:g} s")
     w = max(int(round(window * rate)), 20)
     two = plant in PLANTS and two_body(plant)
     measured_b = two and log.position_b is not None

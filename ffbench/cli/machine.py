@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
-from ..errors import InputError
+from ..errors import InputError, check_seed, check_span
 from ..files import json_safe, write_atomic
 
 from .common import _check_outputs, _figure_path, _load, _reads, _json_path, _not_the_input, _scenario_files, _shown, _table
@@ -92,10 +93,10 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
     (path,) = _scenario_files([args.scenario])
     s = _load(path, args.set)
-    if not args.duration > 0:
-        raise InputError("--duration", str(args.duration), "must be > 0 s")
-    if args.amplitude is not None and not args.amplitude > 0:
-        raise InputError("--amplitude", str(args.amplitude), "must be > 0")
+    check_span("--duration", args.duration, s.controller.rate, "the experiment")
+    if args.amplitude is not None and not (math.isfinite(args.amplitude) and args.amplitude > 0):
+        raise InputError("--amplitude", str(args.amplitude), "must be finite and > 0")
+    check_seed("--seed", args.seed)
     _not_the_input("--out", args.out, path)
     _check_outputs(args, {"--out": [Path(args.out)]})
     t, sp, u, keys = experiment.plan(s, args.duration, args.amplitude, args.seed)

@@ -52,7 +52,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from ..errors import InputError
+from ..errors import InputError, check_seed
 from ..results.checks import Check, within
 from ..files import check_writable, write_atomic
 from ..plant import robot
@@ -295,8 +295,7 @@ def plan(base: Scenario, grid_args: Sequence[str] = (), vary_args: Sequence[str]
     if isinstance(draws, bool) or not isinstance(draws, int) or draws < 1:
         raise InputError("--samples", str(draws), "must be a whole number, at least 1")
     seed = base.sweep.seed if seed is None else seed
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise InputError("--seed", str(seed), "must be a whole number >= 0")
+    check_seed("--seed", seed)
     if draws > MAX_SAMPLES:
         raise InputError("--samples" if samples is not None else src, "" if samples is not None else "sweep.samples",
                          f"{draws} draws per grid point: at most {MAX_SAMPLES:,} samples in one sweep")
