@@ -92,9 +92,9 @@ from ..plan import feedforward, inverse, setpoint as setpoint_mod
 from ..sim import runner
 from ..errors import InputError
 from ..plant import Plant
-from ..scenario import Scenario
+from ..scenario import MAX_MODEL_ERROR, Scenario
 from .learning_design import (  # noqa: F401 (the design's public names, re-exported: ffbench.analysis.learning is their home for callers)
-    DENSE_TICKS, FALLBACK, FALLBACKS, IDENTIFY_WINDOWS, INVERSE_WEIGHT, WEIGHT, Design, Identified, Lifted, NormOptimal, _design,
+    DENSE_TICKS, FALLBACK, FALLBACKS, IDENTIFY_WINDOWS, INVERSE_WEIGHT, WEIGHT, WEIGHT_RANGE, Design, Identified, Lifted, NormOptimal, _design,
     error_range, identify, lifted, linearised, robust_steps, target_b)
 
 METHODS = ("norm-optimal", "inverse", "lq")
@@ -222,15 +222,18 @@ def check_settings(s: Scenario, trials: int, gain: float, lead: int | None, cuto
         raise InputError("--lead", str(lead), "must be >= 0 samples")
     if method not in METHODS:
         raise InputError("--method", str(method), f"must be one of {', '.join(METHODS)}")
-    if weight is not None and not (math.isfinite(weight) and weight > 0):
-        raise InputError("--weight", str(weight), "must be a finite number > 0 (norm-optimal's w over ||J||^2)")
+    lo, hi = WEIGHT_RANGE
+    if weight is not None and not lo <= weight <= hi:  # nan and inf too
+        raise InputError("--weight", str(weight), f"must be in {lo:g} .. {hi:g} (norm-optimal's w over ||J||^2: below, w is lost in the rounding of "
+                                                  f"||J||^2; above, the error shrinks by less than 0.1 % per trial)")
     nyquist = s.controller.rate / 2
     if cutoff is not None and not (math.isfinite(cutoff) and 0 < cutoff < nyquist):
         raise InputError("--cutoff", str(cutoff), f"must be > 0 Hz and below the Nyquist frequency, {nyquist:g} Hz (half the control rate)")
     values = model_error.values() if isinstance(model_error, Mapping) else [model_error]
     for v in values:
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > -1):
-            raise InputError("--model-error", str(model_error), "must be a finite number > -1 (the model's parameters are the plant's times 1 + error)")
+        if isinstance(v, bool) or not (isinstance(v, (int, float)) and -1 < v <= MAX_MODEL_ERROR):  # the cap of feedforward.model_error
+            raise InputError("--model-error", str(model_error), f"must be a relative error in (-1, {MAX_MODEL_ERROR:g}] "
+                                                                "(the model's parameters are the plant's times 1 + error)")
 
 
 # -- the lifted model ----------------------------------------------------------------------

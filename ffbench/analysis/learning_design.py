@@ -19,6 +19,9 @@ from ..scenario import Scenario
 WEIGHT = 1e-6
 #: The inverse method's w over ||J||^2: regularised against rounding only.
 INVERSE_WEIGHT = 1e-12
+#: The range of a given w over ||J||^2: below it w is lost in the rounding of ||J||^2 (a double's 2.2e-16); above it
+#: the error at the loop's peak gain shrinks by w / (1 + w), less than 0.1 % per trial (no learning).
+WEIGHT_RANGE = (1e-16, 1e3)
 #: Where the condition fails over the model-error range, w is multiplied by this, at most `FALLBACKS` times.
 FALLBACK = 10.0
 FALLBACKS = 8
