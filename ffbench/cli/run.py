@@ -292,6 +292,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise InputError("--worst", str(args.worst), "must be >= 0")
     if args.resume and not args.out:
         raise InputError("--resume", "", "needs --out DIR, where the finished samples are")
+    if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
+        raise InputError("--out", _shown(args.out), "is a file, not a folder: the sweep writes its samples into a folder (a new or an existing one)")
     if args.address is not None and args.executor != "ray":
         raise InputError("--address", args.address, "is the Ray cluster's address: give it with --executor ray")
     if args.executor == "ray":
