@@ -163,3 +163,57 @@ def test_list_orders_numbers_as_numbers(tmp_path):
     assert names.index("handbook-delay-k1-sampled-error5") < names.index("handbook-delay-k1-sampled-error10")
     assert names.index("handbook-two-mass-k1") < names.index("handbook-two-mass-k20")
     assert sorted(names) == sorted(p.stem for p in SCENARIOS.glob("*.toml")), "every shipped scenario, once"
+
+
+PLAIN_MOVE = """\
+duration = 1.0
+[trajectory]
+order = 2
+distance = 0.05
+max_velocity = 0.2
+max_acceleration = 1.0
+start = 0.1
+[expect]
+max_abs_error = 1.0
+"""
+
+
+@pytest.fixture(scope="module")
+def flags_folder(tmp_path_factory):
+    """The fuzz report's m.toml and a short stage log (tests/fitlogs.py) to fit."""
+    import fitlogs
+
+    d = tmp_path_factory.mktemp("flags")
+    (d / "m.toml").write_text(PLAIN_MOVE)
+    fitlogs.write_log(d / "log.csv", fitlogs.stage_log(duration=2.0), {"rate": 1000, "units": "m"})
+    return d
+
+
+@pytest.mark.parametrize("args, flag, words", [
+    (["frf", "m.toml", "--period", "1e308"], "--period", "1e+308: with 4 periods x 2 realisations (and the transient) the measurement is more ticks than"),
+    (["shaper", "m.toml", "--period", "1e308"], "--period", "1e+308: with 2 periods"),
+    (["frf", "m.toml", "--transient", "100000000000"], "--transient", "100000000000: with 4 periods x 2 realisations (and the transient) the measurement is 4e+14 ticks"),
+    (["frf", "m.toml", "--amplitude", "1e308"], "--amplitude", "1e+308: too large: the excitation's forces are not finite"),
+    (["shaper", "m.toml", "--amplitude", "1e308"], "--amplitude", "1e+308: too large: the excitation's forces are not finite"),
+    (["experiment", "m.toml", "--out", "e.csv", "--duration", "1e308"], "--duration", "1e+308: too long: the experiment at 1000 Hz"),
+    (["experiment", "m.toml", "--out", "e.csv", "--duration", "inf"], "--duration", "inf: too long"),
+    (["experiment", "m.toml", "--out", "e.csv", "--duration", "1e9"], "--duration", "1e+09: too long: the experiment at 1000 Hz is 1e+12 control ticks"),
+    (["experiment", "m.toml", "--out", "e.csv", "--seed", "-1"], "--seed", "-1: must be a whole number >= 0"),
+    (["experiment", "m.toml", "--out", "e.csv", "--amplitude", "1e308"], "--amplitude", "1e+308: too large: the excitation's forces are not finite"),
+    (["experiment", "m.toml", "--out", "e.csv", "--amplitude", "inf"], "--amplitude", "inf: must be finite and > 0"),
+    (["fit", "log.csv", "--no-rrd", "--window", "1e308"], "--window", "1e+308: must be > 0 s and at most the log's length, 2 s"),
+    (["learn", "m.toml", "--no-rrd", "--trials", "2", "--model-error", "1e308"], "--model-error", "1e+308: must be a relative error in (-1, 100]"),
+    (["learn", "m.toml", "--no-rrd", "--trials", "2", "--weight", "1e308"], "--weight", "1e+308: must be in 1e-16 .. 1000"),
+    (["learn", "m.toml", "--no-rrd", "--trials", "2", "--weight", "1e-300"], "--weight", "1e-300: must be in 1e-16 .. 1000"),
+    (["sweep", "m.toml", "--vary", "plant.mass=5%", "--out", "m.toml"], "--out", "m.toml: is a file, not a folder"),
+])
+def test_huge_or_misread_flags_are_one_line_naming_the_flag(flags_folder, args, flag, words):
+    """Fuzz findings: tracebacks (OverflowError for a tick count of 1e308 s, numpy's ValueError for a negative seed), a CSV of
+    nan/inf forces written with exit 0, learning that ran for 91 s on a model error of 1e308, messages that blamed the wrong flag."""
+    before = sorted(p.name for p in flags_folder.iterdir())
+    proc = ffbench(flags_folder, *args, timeout=60)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    line = one_line(proc)
+    assert line.startswith(f"ffbench: error: {flag}: {words}"), line
+    assert proc.stderr.endswith("\n"), repr(proc.stderr)
+    assert sorted(p.name for p in flags_folder.iterdir()) == before, "nothing written"
