@@ -17,6 +17,7 @@ Nothing here prints; the CLI (`ffbench.cli`) is a layer that formats these.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -49,6 +50,27 @@ def _real(call: str, name: str, value: Any, optional: bool = False) -> None:
         return
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise TypeError(f"ffbench.{call}: {name} must be a number (float), got {type(value).__name__} {value!r:.40}")
+
+
+#: The CLI flags whose API keyword is not the flag's name (`_keywords`).
+_FLAG_KEYWORDS = {"--excitation": "kind", "--from": "source"}
+_MEASUREMENT = ("kind", "band", "amplitude", "amplitudes", "period", "periods", "realisations", "seed", "transient", "move")
+
+
+@contextmanager
+def _keywords(call: str, names: Sequence[str]):
+    """The checks are the CLI's, so their `InputError` names a flag ("--amplitude"): name the call's keyword instead."""
+    try:
+        yield
+    except InputError as exc:
+        for part in ("source", "key"):
+            flag = getattr(exc, part)
+            name = _FLAG_KEYWORDS.get(flag, flag[2:].replace("-", "_"))
+            if flag.startswith("--") and name in names:
+                source, key = (f"ffbench.{call}", name) if part == "source" else (exc.source, name)
+                value = exc.key if part == "source" else ""
+                raise InputError(source, key, f"{value}: {exc.message}" if value else exc.message) from None
+        raise
 
 
 def _measurement_options(call: str, options: dict[str, Any]) -> None:
@@ -158,7 +180,8 @@ def learn(s: Scenario, trials: int = 10, **options: Any):
             _real("learn", name, options[name], optional=name != "gain")
     if "lead" in options:
         _whole("learn", "lead", options["lead"], optional=True)
-    return learning.learn(s, trials=trials, **options)
+    with _keywords("learn", ("trials", "gain", "lead", "cutoff", "model_error", "method", "weight")):
+        return learning.learn(s, trials=trials, **options)
 
 
 @dataclass(frozen=True)
@@ -271,7 +294,8 @@ def frf(s: Scenario, **options: Any):
         opts = frequency.Options(**options)
     except TypeError as exc:
         raise TypeError(f"ffbench.frf: {exc}; the options are those of ffbench.analysis.frequency.Options") from None
-    return frequency.measure(s, opts)
+    with _keywords("frf", _MEASUREMENT):
+        return frequency.measure(s, opts)
 
 
 def shaper_selection(s: Scenario, source: str = "frf", threshold: float = 0.05, frequency_error: float = 0.1, **options: Any):
@@ -297,4 +321,5 @@ def shaper_selection(s: Scenario, source: str = "frf", threshold: float = 0.05, 
         opts = dataclasses.replace(selection.SHAPER_MEASUREMENT, **options)
     except TypeError as exc:
         raise TypeError(f"ffbench.shaper_selection: {exc}; the options are those of ffbench.analysis.frequency.Options") from None
-    return selection.shaper_selection(s, source=source, threshold=threshold, band=frequency_error, options=opts)
+    with _keywords("shaper_selection", _MEASUREMENT + ("source", "threshold", "frequency_error")):
+        return selection.shaper_selection(s, source=source, threshold=threshold, band=frequency_error, options=opts)
