@@ -32,8 +32,8 @@ def check_seed(flag: str, seed) -> None:
         raise InputError(flag, str(seed), "must be a whole number >= 0")
 
 
-def check_span(flag: str, seconds: float, rate: float, what: str = "the run", copies: float = 1.0) -> None:
-    """A length of time given by a flag [s]: finite and > 0, and `copies` of it at `rate` [Hz] within half the memory.
+def check_span(flag: str, seconds: float, rate: float, what: str = "the run") -> None:
+    """A length of time given by a flag [s]: > 0, and its ticks at `rate` [Hz] within half the memory.
 
     A time of 1e308 s is finite, but its tick count is not (`round` overflows) and no machine holds it.
     """
@@ -41,7 +41,7 @@ def check_span(flag: str, seconds: float, rate: float, what: str = "the run", co
 
     if not (isinstance(seconds, (int, float)) and seconds > 0):  # nan fails too
         raise InputError(flag, f"{seconds:g}" if isinstance(seconds, float) else str(seconds), "must be > 0 s")
-    ticks = seconds * rate * copies
+    ticks = seconds * rate
     need, available = ticks * BYTES_PER_TICK, _available_memory()
     if need == float("inf"):
         raise InputError(flag, f"{seconds:g}", f"too long: {what} at {rate:g} Hz is more control ticks than a number holds")
