@@ -39,11 +39,30 @@ def test_wrong_python_types_are_a_clear_type_error(s, call, needle):
     assert time.monotonic() - t0 < 5.0, "refused before any run"
 
 
+def _plan(*args):
+    from ffbench.analysis.experiment import plan
+
+    return plan(*args)
+
+
 @pytest.mark.parametrize("call, needle", [
     (lambda s: ffbench.tune(s, max_runs=0), "ffbench.tune: max_runs: must be at least 1 (got 0)"),
     (lambda s: ffbench.learn(s, trials=0), "ffbench.learn: trials: must be at least 1 (got 0)"),
     (lambda s: ffbench.sweep(s, vary=["plant.mass=5%"], samples=10 ** 12), "at most 100,000 samples in one sweep"),
     (lambda s: ffbench.sweep(s, vary=["plant.mass=5%"], samples=2, executor="dask"), "ffbench.sweep: executor: 'local' or 'ray', got 'dask'"),
+    # a float whose tick count overflows (OverflowError from round), or forces beyond the largest double (a nan/inf plan)
+    (lambda s: ffbench.frf(s, period=1e308), "ffbench.frf: period: 1e+308: with 4 periods x 2 realisations (and the transient) the measurement is more ticks than"),
+    (lambda s: ffbench.frf(s, amplitude=1e308), "ffbench.frf: amplitude: 1e+308: too large: the excitation's forces are not finite"),
+    (lambda s: ffbench.learn(s, trials=2, model_error=1e308), "ffbench.learn: model_error: 1e+308: must be a relative error in (-1, 100]"),
+    (lambda s: ffbench.learn(s, trials=2, weight=1e308), "ffbench.learn: weight: 1e+308: must be in 1e-16 .. 1000"),
+    # the API names its keywords, not the CLI's flags (the checks are shared)
+    (lambda s: ffbench.frf(s, amplitude=float("nan")), "ffbench.frf: amplitude: nan: the excitation's RMS force must be finite and > 0"),
+    (lambda s: ffbench.learn(s, trials=2, method="x"), "ffbench.learn: method: x: must be one of norm-optimal, inverse, lq"),
+    (lambda s: ffbench.learn(s, trials=2, gain=float("nan")), "ffbench.learn: gain: nan: must be a finite number > 0"),
+    (lambda s: ffbench.shaper_selection(s, threshold=2.0), "ffbench.shaper_selection: threshold: 2: the vibration allowed is a fraction"),
+    (lambda s: _plan(s, 1e308), "--duration: 1e+308: too long"),
+    (lambda s: _plan(s, 20.0, 1e308), "--amplitude: 1e+308: too large: the excitation's forces are not finite"),
+    (lambda s: _plan(s, 20.0, None, -1), "--seed: -1: must be a whole number >= 0"),
 ])
 def test_bad_values_are_one_input_error(s, call, needle):
     t0 = time.monotonic()
@@ -117,3 +136,41 @@ def test_record_of_something_that_is_not_results_says_what_it_expects(tmp_path):
     with pytest.raises(TypeError, match="ffbench.record expects a Result or a list of them, got int"):
         ffbench.record(3, tmp_path / "r.rrd")
     assert not (tmp_path / "r.rrd").exists()
+
+
+PLAIN_MOVE = """
+duration = 1.0
+[trajectory]
+order = 2
+distance = 0.05
+max_velocity = 0.2
+max_acceleration = 1.0
+start = 0.1
+[expect]
+max_abs_error = 1.0
+"""
+
+
+def test_tune_judges_a_plant_whose_mass_is_the_model_files(tmp_path):
+    """No [plant] section (the fuzz report's m.toml): the over-compensation check divided by a mass of 0 (ZeroDivisionError).
+    It must judge with the model file's mass, as if the scenario had written it."""
+    import dataclasses
+
+    from ffbench.analysis.tuning import overcompensation, with_gains
+    from ffbench.plant import build
+
+    path = tmp_path / "m.toml"
+    path.write_text(PLAIN_MOVE)
+    s = ffbench.load(path)
+    assert s.plant.mass is None
+    t = ffbench.tune(s, max_runs=2)
+    assert t.error_before > 0 and set(t.error_after) == {"least squares", "phase procedure"}
+    exp, mass = t.experiment, build(s).params.mass
+    assert exp.plant.mass is None
+    written = exp.replace(plant=dataclasses.replace(exp.plant, mass=mass))
+    for gains in ({"kfa": 0.0, "kfv": 0.0, "kfc": 0.0}, {"kfa": 2 * mass, "kfv": 0.0, "kfc": 0.0}):
+        tr = ffbench.run(with_gains(exp, gains)).trace
+        left, given = overcompensation(tr, exp), overcompensation(tr, written)
+        assert left.judged and left == given, (left, given)
+    assert left.flagged, "a feedforward of twice the mass is over-compensated"
+
