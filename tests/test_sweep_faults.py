@@ -113,9 +113,12 @@ def test_resume_with_another_plan_is_refused_and_leaves_the_directory_as_it_was(
     args, out = small
     before = snapshot(out)
     assert {"samples.csv", "plan.json"} <= set(before)
+    def replaced(flag: str, value: str) -> list:  # the plan's flag with another value (a flag given twice is refused)
+        return [value if i and args[i - 1] == flag else a for i, a in enumerate(args)] if flag in args else [*args, flag, value]
+
     changes = {  # what differs: as the message must name it; the command line that differs so
-        "seed 0 in plan.json, 1 now": [*args, "--seed", "1"],
-        "samples 4 in plan.json, 5 now": [*args, "--samples", "5"],
+        "seed 0 in plan.json, 1 now": replaced("--seed", "1"),
+        "samples 4 in plan.json, 5 now": replaced("--samples", "5"),
         "scenario controller.kp 40.0 in plan.json, 50.0 now": [*args, "--set", "controller.kp=50"],
         "scenario duration 2.0 in plan.json, 3.0 now": [*args, "--set", "duration=3"],
         # the same key's --vary in place of the plan's (given twice, a key is refused)
