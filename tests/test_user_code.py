@@ -315,3 +315,23 @@ def test_set_reaches_a_laws_params(tmp_path):
     assert np.max(np.abs(own.trace["position"] - builtin.trace["position"])) <= 1e-12, "the law with its params set is the built-in PD"
     with pytest.raises(ffbench.InputError, match="controller.params: only with controller.law"):
         ffbench.load(tmp_path / "pd.toml", ["controller.params.kp=1"])
+
+
+def test_a_file_set_on_a_shipped_scenario_is_the_users(tmp_path, monkeypatch):
+    """--set controller.law=law.py:PD on a shipped scenario looked for law.py in the installed package's scenarios
+    folder; it is the user's, in the working folder (no shipped scenario reads a file)."""
+    (tmp_path / "law.py").write_text(
+        "class PD:\n"
+        "    def __init__(self, kp=40.0, kv=8.0):\n"
+        "        self.kp, self.kv = kp, kv\n"
+        "    def __call__(self, k, r):\n"
+        "        return self.kp * (r.setpoint - r.position) + self.kv * (r.setpoint_velocity - r.velocity)\n")
+    monkeypatch.chdir(tmp_path)
+    builtin = ffbench.load("notes-pd-order1")
+    c = builtin.controller
+    s = ffbench.load("notes-pd-order1", ["controller.law=law.py:PD", f"controller.params.kp={c.kp!r}", f"controller.params.kv={c.kv!r}"])
+    assert s.controller.law == f"{tmp_path / 'law.py'}:PD", s.controller.law
+    a, b = ffbench.run(s).trace["position"], ffbench.run(builtin).trace["position"]
+    assert np.max(np.abs(a - b)) <= 1e-12
+    with pytest.raises(ffbench.InputError, match=f"no such file '{tmp_path / 'missing.py'}'"):
+        ffbench.run(ffbench.load("notes-pd-order1", ["controller.law=missing.py:PD"]))

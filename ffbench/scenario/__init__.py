@@ -540,4 +540,31 @@ def load(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:
         raise InputError(repr(str(path)), "", "not a usable path (NUL character)")
     path = Path(path)
     raw = apply_overrides(read_toml(path), overrides)
+    _here(path, raw, overrides)
     return from_dict(raw, source=str(path), default_name=path.stem)
+
+
+#: The keys that name a file, as the scenario's folder resolves it (a law or function as "file.py:Name").
+FILE_KEYS = ("plant.model", "controller.law", "feedforward.function", "trajectory.path")
+
+
+def _here(path: Path, raw: dict, overrides: Sequence[str]) -> None:
+    """A file a ``--set`` names on a shipped scenario is the user's, in the working folder (the scenario's own folder is
+    the installed package's, and no shipped scenario reads a file): made absolute there."""
+    from .. import resources
+
+    try:
+        shipped = path.resolve().parent == Path(resources.SCENARIOS_DIR).resolve()
+    except OSError:
+        return
+    if not shipped:
+        return
+    for text in overrides:
+        key = text.partition("=")[0].strip()
+        section, _, name = key.partition(".")
+        value = raw.get(section, {}).get(name) if key in FILE_KEYS and isinstance(raw.get(section), dict) else None
+        if not isinstance(value, str) or not value:
+            continue
+        file, colon, rest = value.rpartition(":") if key in ("controller.law", "feedforward.function") else (value, "", "")
+        if file and not Path(file).is_absolute() and (key != "plant.model" or file.endswith(".xml")):
+            raw[section][name] = str(Path.cwd() / file) + colon + rest
