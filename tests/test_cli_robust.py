@@ -80,6 +80,7 @@ def test_a_diverged_run_shows_no_pass(tmp_path):
     (["--json", "a.json", "--json", "b.json"], "--json: given 2 times"),
     (["--trace=a.csv", "--trace", "b.csv"], "--trace: given 2 times"),
     (["--rrd", "x.rrd"], "--rrd: x.rrd: given with --no-rrd"),
+    (["--spawn", "--connect", "rerun+http://127.0.0.1:9/proxy"], "--connect: rerun+http://127.0.0.1:9/proxy: given with --spawn"),
 ])
 def test_a_flag_of_one_value_given_twice_is_refused(tmp_path, args, needle):
     """argparse lets the last of a repeated flag win silently (found by fuzzing: --json a.json --json b.json wrote only

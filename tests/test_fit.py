@@ -352,3 +352,15 @@ def test_mujocos_warnings_during_a_fit_stay_out_of_the_users_folder(tmp_path, mo
     fit_mod.fit(log, "sliding_mass", progress=progress)
     assert data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0, "the step did warn"
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists() and "QACC" not in capfd.readouterr().err
+
+
+def test_a_parameter_given_twice_is_refused(tmp_path, capsys):
+    """fit --param carriage.mass twice was fitted as two parameters of one value (found by fuzzing)."""
+    cols = fitlogs.stage_log(m=STAGE["mass"], b=STAGE["viscous"], fc=STAGE["coulomb"], delay=STAGE_DELAY, duration=2.0)
+    log = fitlogs.write_log(tmp_path / "stage.csv", cols, {"rate": 1000, "units": "m"})
+    from ffbench import resources
+
+    mjcf = str(resources.MODELS_DIR / "sliding_mass.xml")
+    code = main(["fit", str(log), "--plant", mjcf, "--param", "carriage.mass", "--param", "carriage.mass", "--no-rrd"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--param: carriage.mass: given twice" in err and len(err.strip().splitlines()) == 1, err

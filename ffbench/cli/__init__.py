@@ -214,6 +214,8 @@ def _one_of_each(argv: list[str], args: argparse.Namespace) -> None:
             raise InputError(name, "", f"given {n} times: one value is used, give it once")
     if getattr(args, "no_rrd", False) and getattr(args, "rrd", None):
         raise InputError("--rrd", str(args.rrd), "given with --no-rrd, which records nothing: give one of them")
+    if getattr(args, "spawn", False) and getattr(args, "connect", None):
+        raise InputError("--connect", str(args.connect), "given with --spawn, which opens a viewer of its own: stream to one of them")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -24,6 +24,9 @@ def cmd_fit(args: argparse.Namespace) -> int:
         raise InputError("--plant", args.plant, f"not a plant ffbench fits: one of {', '.join(fit_mod.PLANTS)}, or an MJCF file (.xml) with --param")
     if args.param and not mjcf:
         raise InputError("--param", args.param[0], f"is for an MJCF plant; {args.plant} fits its own parameters ({', '.join(fit_mod.PLANTS[args.plant][2])})")
+    twice = next((p for i, p in enumerate(args.param or []) if p in args.param[:i]), None)
+    if twice is not None:
+        raise InputError("--param", twice, "given twice: fit each parameter once")
     if mjcf and not Path(args.plant).is_file():
         raise InputError("--plant", args.plant, "no such MJCF file")
     if args.write and Path(args.write).suffix != ".toml":
