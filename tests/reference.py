@@ -14,6 +14,19 @@ from ruckig import InputParameter, Result, Ruckig, Trajectory
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
 
+#: A 5 cm move of the model file's sliding mass (no [plant]: its mass is the model's), as the fuzz report wrote it.
+PLAIN_MOVE = """\
+duration = 1.0
+[trajectory]
+order = 2
+distance = 0.05
+max_velocity = 0.2
+max_acceleration = 1.0
+start = 0.1
+[expect]
+max_abs_error = 1.0
+"""
+
 
 def zoh(A: np.ndarray, B: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold discretisation: Phi = e^(A T), Gamma = int_0^T e^(A s) ds B (Van Loan)."""

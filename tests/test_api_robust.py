@@ -9,7 +9,7 @@ import time
 import pytest
 
 import ffbench
-from reference import SCENARIOS
+from reference import PLAIN_MOVE, SCENARIOS
 
 
 @pytest.fixture(scope="module")
@@ -138,17 +138,6 @@ def test_record_of_something_that_is_not_results_says_what_it_expects(tmp_path):
     assert not (tmp_path / "r.rrd").exists()
 
 
-PLAIN_MOVE = """
-duration = 1.0
-[trajectory]
-order = 2
-distance = 0.05
-max_velocity = 0.2
-max_acceleration = 1.0
-start = 0.1
-[expect]
-max_abs_error = 1.0
-"""
 
 
 def test_tune_judges_a_plant_whose_mass_is_the_model_files(tmp_path):

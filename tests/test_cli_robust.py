@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from reference import ROOT, SCENARIOS
+from reference import PLAIN_MOVE, ROOT, SCENARIOS
 
 
 def ffbench(cwd: Path, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -216,17 +216,6 @@ def test_list_orders_numbers_as_numbers(tmp_path):
     assert sorted(names) == sorted(p.stem for p in SCENARIOS.glob("*.toml")), "every shipped scenario, once"
 
 
-PLAIN_MOVE = """\
-duration = 1.0
-[trajectory]
-order = 2
-distance = 0.05
-max_velocity = 0.2
-max_acceleration = 1.0
-start = 0.1
-[expect]
-max_abs_error = 1.0
-"""
 
 
 @pytest.fixture(scope="module")

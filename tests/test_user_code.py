@@ -297,15 +297,21 @@ def test_user_signals_and_disturbances_are_in_the_recording(tmp_path):
     np.testing.assert_allclose(got["signals/force/disturbance"][0], result.trace.t, atol=1e-9)
 
 
+#: A PD law whose gains are its constructor's keyword arguments.
+PD_LAW = """\
+class PD:
+    def __init__(self, kp=40.0, kv=8.0):
+        self.kp, self.kv = kp, kv
+
+    def __call__(self, k, r):
+        return self.kp * (r.setpoint - r.position) + self.kv * (r.setpoint_velocity - r.velocity)
+"""
+
+
 def test_set_reaches_a_laws_params(tmp_path):
     """--set controller.params.kp=400 sets one keyword argument of the user's law (it was "unknown key"): the PD law with
     kp 400 is the built-in PD with kp 400, and the other params stay as the file has them."""
-    (tmp_path / "law.py").write_text(
-        "class PD:\n"
-        "    def __init__(self, kp=40.0, kv=8.0):\n"
-        "        self.kp, self.kv = kp, kv\n"
-        "    def __call__(self, k, r):\n"
-        "        return self.kp * (r.setpoint - r.position) + self.kv * (r.setpoint_velocity - r.velocity)\n")
+    (tmp_path / "law.py").write_text(PD_LAW)
     base = 'duration = 1.0\n[trajectory]\ndistance = 0.05\nmax_velocity = 0.2\nmax_acceleration = 1.0\nstart = 0.1\n'
     (tmp_path / "law.toml").write_text(base + '[controller]\nlaw = "law.py:PD"\nparams = {kv = 20.0}\n')
     (tmp_path / "pd.toml").write_text(base + "[controller]\nkp = 400.0\nkv = 20.0\n")
@@ -320,12 +326,7 @@ def test_set_reaches_a_laws_params(tmp_path):
 def test_a_file_set_on_a_shipped_scenario_is_the_users(tmp_path, monkeypatch):
     """--set controller.law=law.py:PD on a shipped scenario looked for law.py in the installed package's scenarios
     folder; it is the user's, in the working folder (no shipped scenario reads a file)."""
-    (tmp_path / "law.py").write_text(
-        "class PD:\n"
-        "    def __init__(self, kp=40.0, kv=8.0):\n"
-        "        self.kp, self.kv = kp, kv\n"
-        "    def __call__(self, k, r):\n"
-        "        return self.kp * (r.setpoint - r.position) + self.kv * (r.setpoint_velocity - r.velocity)\n")
+    (tmp_path / "law.py").write_text(PD_LAW)
     monkeypatch.chdir(tmp_path)
     builtin = ffbench.load("notes-pd-order1")
     c = builtin.controller
