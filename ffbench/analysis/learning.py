@@ -121,7 +121,8 @@ ROUNDING_FLOOR = 1e-12
 FIT_IMPROVEMENT = 2.0
 #: Gains are given only where the basis carries the learned force: the fit's rms residual at most this share of the
 #: force's rms in motion (measured on the shipped scenarios: 0.5-17 % where the gains are the plant's, 43-82 % where
-#: they are not: a shaped command on a two-body plant, whose force the setpoint's derivatives cannot express).
+#: they are not: a two-body plant whose A tracks the move, its force holding the spring's ringing pull, which the
+#: setpoint's derivatives cannot express).
 BASIS_SHARE = 0.25
 
 
