@@ -19,6 +19,7 @@ import pytest
 
 import ffbench
 from ffbench.outputs.recording import PALETTE, SERIES, Recorder, RecordingError, record_learning
+from ffbench.outputs.rrd_writer import TERM_GRACE
 from ffbench.results.trace import Trace
 from reference import SCENARIOS
 from rrd import blueprint_contents, blueprint_views, entities, scalars, static_component, static_text, time_panel_timeline, timelines
@@ -327,11 +328,12 @@ def test_writer_killed_is_one_line_and_keeps_the_old_file(tmp_path):
 
 @pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="finds the writer through /proc")
 def test_writer_given_sigterm_lets_the_run_close_the_recording(tmp_path):
-    """A service stop signals every process: the writer still completes the recording its caller closes in time."""
+    """A service stop signals every process: the writer still completes the recording its caller, still sending,
+    closes (here well after the writer's `TERM_GRACE`: the grace counts from the caller's last message)."""
     rrd = tmp_path / "keep.rrd"
-    proc = long_run(tmp_path, rrd, duration=60)
+    proc = long_run(tmp_path, rrd, duration=3 * 60)
     try:
-        wait_for(lambda: writers_of(proc.pid), what="the writer")
+        wait_for(lambda: temporaries(tmp_path, "keep") and writers_of(proc.pid), what="the recording to start")
         (writer,) = writers_of(proc.pid)
         os.kill(writer, signal.SIGTERM)
         out, err = proc.communicate(timeout=300)
@@ -342,7 +344,33 @@ def test_writer_given_sigterm_lets_the_run_close_the_recording(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         t, _ = scalars(rrd)["signals/error"]
-    assert t[-1] == pytest.approx(60.0, abs=1e-3) and not temporaries(tmp_path, "keep")
+    assert t[-1] == pytest.approx(3 * 60.0, abs=1e-3) and not temporaries(tmp_path, "keep")
+
+
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="finds the writer through /proc")
+def test_writer_given_sigterm_drops_the_recording_of_a_caller_gone_silent(tmp_path):
+    """A caller that sends nothing for `TERM_GRACE` seconds after the writer's SIGTERM loses the recording: the writer
+    removes its temporary file and ends, and the caller, going on, says so in one line and keeps the old file."""
+    rrd = tmp_path / "keep.rrd"
+    rrd.write_bytes(b"old recording")
+    proc = long_run(tmp_path, rrd, duration=60)
+    try:
+        wait_for(lambda: temporaries(tmp_path, "keep") and writers_of(proc.pid), what="the recording to start")
+        (writer,) = writers_of(proc.pid)
+        proc.send_signal(signal.SIGSTOP)  # silent, as a caller hung in its own code would be
+        os.kill(writer, signal.SIGTERM)
+        wait_for(lambda: not Path(f"/proc/{writer}").exists() or b"zombie" in Path(f"/proc/{writer}/status").read_bytes().lower(),
+                 timeout=TERM_GRACE + 30, what="the writer to end")
+        assert not temporaries(tmp_path, "keep")
+        proc.send_signal(signal.SIGCONT)
+        out, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert proc.returncode == 2 and len(lines) == 1, err
+    assert str(rrd) in lines[0] and "exit code 143" in lines[0]
+    assert rrd.read_bytes() == b"old recording" and not temporaries(tmp_path, "keep")
 
 
 def test_writer_error_comes_back_as_one_line(tmp_path):

@@ -74,8 +74,9 @@ class Writer:
     so that Ctrl-C and a signal to the caller's process group (``timeout``,
     ``kill -- -PGID``) go to the caller alone, which then closes or drops the
     recording. A SIGTERM sent to the writer itself (a service stop signals
-    every process) gives the caller `TERM_GRACE` seconds to close it, then the
-    writer drops it and ends.
+    every process, the caller with it) lets the caller close it: the writer
+    goes on while the caller keeps sending, and drops the recording and ends
+    once the caller has been silent for `TERM_GRACE` seconds.
     """
 
     def __init__(self) -> None:

@@ -16,6 +16,7 @@ import socket
 import struct
 import sys
 import threading
+import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,7 +67,7 @@ def _receive_message(sock: socket.socket) -> Any:
     return pickle.loads(data, buffers=[exactly(k) for k in lengths])
 
 
-#: Seconds a writer that got SIGTERM still waits for its caller to close the recording.
+#: Seconds of silence from its caller after which a writer that got SIGTERM drops the recording and ends.
 TERM_GRACE = 5.0
 #: The signals the writer handles itself (blocked until its handlers are in place).
 _WRITER_SIGNALS = {signal.SIGTERM, signal.SIGHUP}
@@ -353,12 +354,19 @@ def _writer_main(fd: int, parent: int, watch_parent: int) -> None:
     exit_ = _Exit()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's: it says what to do with the recording
     signal.signal(signal.SIGHUP, lambda *_: exit_.now(128 + signal.SIGHUP, locked=False))  # the caller died
-    grace: list[threading.Timer] = []
+    heard = [time.monotonic()]  # when the caller last sent a message
+    grace: list[threading.Thread] = []
 
-    def terminated(*_) -> None:  # the caller, stopped too, may still close the recording: give it time
+    def wait_for_silence() -> None:
+        while (quiet := time.monotonic() - heard[0]) < TERM_GRACE:
+            time.sleep(TERM_GRACE - quiet)
+        exit_.now(128 + signal.SIGTERM)
+
+    def terminated(*_) -> None:
+        # The caller, stopped too, closes or drops the recording at once; one still running (only the writer
+        # was signalled) keeps its recording while it keeps sending. A caller silent for TERM_GRACE loses it.
         if not grace:
-            grace.append(threading.Timer(TERM_GRACE, exit_.now, args=(128 + signal.SIGTERM,)))
-            grace[0].daemon = True
+            grace.append(threading.Thread(target=wait_for_silence, daemon=True))
             grace[0].start()
 
     signal.signal(signal.SIGTERM, terminated)
@@ -386,6 +394,7 @@ def _writer_main(fd: int, parent: int, watch_parent: int) -> None:
                 message = _receive_message(sock)
             except Exception:  # noqa: BLE001  (the caller went, or cut a message short)
                 exit_.now(0)
+            heard[0] = time.monotonic()
             if message[0] == "abort":
                 exit_.now(0)
             if message[0] == "open":
