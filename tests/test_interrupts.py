@@ -164,6 +164,41 @@ def test_a_law_that_calls_sys_exit_fails_check_and_run(tmp_path, what, call):
         assert "Traceback" not in proc.stderr
 
 
+EXITS_BEFORE_THE_RUN = textwrap.dedent("""\
+    import os
+    import sys
+
+
+    def ff(at, plant, how="exit"):
+        sys.exit(3) if how == "exit" else os._exit(0)
+
+
+    class Law:
+        def __init__(self):
+            sys.exit()
+    """)
+
+
+@pytest.mark.parametrize("key, table, call", [
+    ("feedforward.function", '[feedforward]\nmode = "function"\nfunction = "user.py:ff"\n', "sys.exit(3)"),
+    ("feedforward.function", '[feedforward]\nmode = "function"\nfunction = "user.py:ff"\nparams = { how = "hard" }\n', "os._exit(0)"),
+    ("controller.law", '[controller]\nlaw = "user.py:Law"\n', "sys.exit()"),
+])
+def test_user_code_that_calls_sys_exit_before_the_run_names_its_file_and_key(tmp_path, key, table, call):
+    """sys.exit() in a feedforward function (called once, before the run) or a law's constructor: the scenario's file,
+    the key and the call in one line, exit 1, as for a law that exits during the run."""
+    (tmp_path / "user.py").write_text(EXITS_BEFORE_THE_RUN)
+    path = tmp_path / "exits.toml"
+    path.write_text("duration = 1.0\n[trajectory]\norder = 2\ndistance = 0.05\nmax_velocity = 0.2\nmax_acceleration = 1.0\n"
+                    "[expect]\nmax_abs_error = 1.0\n" + table)
+    for command in (("check", path), ("run", path, "--no-rrd")):
+        proc = _ffbench(tmp_path, *command)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 1 and len(lines) == 1, (command, proc.stdout, proc.stderr)
+        assert lines[0].startswith(f"ffbench: error: {path}: {key}: ") and lines[0].endswith(f"called {call}"), lines[0]
+        assert "passed" not in proc.stdout, proc.stdout
+
+
 def test_a_law_that_calls_sys_exit_in_the_python_api_is_reported_as_its_failure(tmp_path):
     from ffbench.sim.usercode import guard_prepared
 

@@ -185,7 +185,7 @@ def _user_feedforward(s: Scenario, plant: plant_mod.Plant, fn: Callable, at: set
     params = dict(s.feedforward.params or {})
     try:
         out = fn(read_only(squeezed(plant, at)), Parameters(plant_parameters(plant)), **params)
-    except Exception as exc:
+    except (Exception, SystemExit) as exc:  # sys.exit() in it is its failure, not the command's end
         raise UserCodeError(s.source, key, "before the run", describe(exc), exc) from None
     return _user_array(s, plant, key, "before the run", out, len(at.t), "force")
 
@@ -216,7 +216,7 @@ class _UserSetpoint:
         t = np.asarray(t, dtype=float)
         try:
             out = self.sp.sample(t.copy())
-        except Exception as exc:
+        except (Exception, SystemExit) as exc:
             raise UserCodeError(self.s.source, "setpoint", "sampling it before the run", describe(exc), exc) from None
         arrays = {}
         for f in setpoint_mod.DERIVATIVES:

@@ -207,7 +207,7 @@ def _controller_of(s: Scenario, controller: Any) -> Any:
                 controller = target(**params)
             except TypeError as exc:
                 raise InputError(s.source, "controller.params", f"{s.controller.law} does not take these parameters: {describe(exc)}") from None
-            except Exception as exc:
+            except (Exception, SystemExit) as exc:
                 raise UserCodeError(s.source, key, "constructing it", describe(exc), exc) from None
         elif params:
             raise InputError(s.source, "controller.params", f"{s.controller.law} is not a class: it takes no parameters")

@@ -107,6 +107,8 @@ def describe(exc: BaseException) -> str:
     """An exception as one line: its type and message."""
     if isinstance(exc, LawExited):
         return str(exc)
+    if isinstance(exc, SystemExit):
+        return str(LawExited(exc.code, _exit_call(exc)))
     text = " ".join(str(exc).split())
     return f"raised {type(exc).__name__}" + (f": {text}" if text else "")
 
