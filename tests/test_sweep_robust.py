@@ -234,3 +234,45 @@ def test_a_ray_address_where_no_cluster_listens_is_refused_at_once(address, need
     assert time.monotonic() - start < 10
     check_address("auto")  # Ray's own names are Ray's to resolve
     check_address(None)
+
+
+PARAM_LAW = """class Law:
+    '''PD with kp a parameter and kv 2, written out.'''
+
+    def __init__(self, kp=40.0):
+        self.kp = kp
+
+    def __call__(self, k, r):
+        return self.kp * (r.setpoint - r.position) + 2.0 * (r.setpoint_velocity - r.velocity)
+"""
+
+
+def test_a_grid_and_a_draw_over_a_laws_parameter(study):
+    """--grid controller.params.kp: each sample is the run of a law with that kp written in its file (laws/a.py, b.py);
+    --vary draws it around the scenario's [controller.params] value."""
+    (study.parent / "laws" / "param.py").write_text(PARAM_LAW)
+    s = ffbench.load(study, ['controller.law="laws/param.py:Law"', "controller.params.kp=40.0"])
+    p = sweeps.plan(s, ["controller.params.kp=40,60"])
+    assert [smp.scenario["controller"]["params"] for smp in p.samples] == [{"kp": 40}, {"kp": 60}]
+    rows = sweeps.run_sweep(p.samples, None, workers=1, progress=False)
+    for row, name in zip(rows, "ab"):
+        written = ffbench.run(ffbench.load(study, [f'controller.law="laws/{name}.py:Law"']))
+        assert row["max_abs_error"] == written.metrics["max_abs_error"], (row["controller.params.kp"], name)
+    drawn = sweeps.plan(s, (), ["controller.params.kp=10%"], samples=5)
+    kps = [smp.settings["controller.params.kp"] for smp in drawn.samples]
+    assert len(set(kps)) == 5 and all(36.0 <= kp <= 44.0 for kp in kps), kps
+    assert all(smp.scenario["controller"]["params"] == {"kp": kp} for smp, kp in zip(drawn.samples, kps))
+
+
+@pytest.mark.parametrize("args, needle", [
+    (dict(grid=["controller.params.kq=40,60"]), "sample 0 (controller.params.kq=40): controller.params: "),
+    (dict(vary=["controller.params.kd=5%"]), "controller.params.kd: has no nominal value to vary"),
+])
+def test_a_parameter_the_law_does_not_take_is_refused_before_any_sample_runs(study, args, needle):
+    (study.parent / "laws" / "param.py").write_text(PARAM_LAW)
+    s = ffbench.load(study, ['controller.law="laws/param.py:Law"', "controller.params.kp=40.0"])
+    with pytest.raises(ffbench.InputError) as info:
+        sweeps.plan(s, args.get("grid", ()), args.get("vary", ()))
+    assert needle in str(info.value) and "\n" not in str(info.value), str(info.value)
+    if "kq" in needle:
+        assert "does not take these parameters: got an unexpected keyword argument 'kq'" in str(info.value)

@@ -96,7 +96,7 @@ def parse_vary(text: str, source: str = "--vary") -> Variation:
         raise InputError(source, key, f"width {spec!r} is not a number") from None
     if not width >= 0 or not math.isfinite(width):
         raise InputError(source, key, f"width must be >= 0 and finite (got {spec!r})")
-    kind = schema_keys()[key].metadata["kind"]
+    kind = float if user_param(key) else schema_keys()[key].metadata["kind"]  # a law's parameter: its nominal must be a number (`plan`)
     if kind is not float:
         raise InputError(source, key, f"cannot be varied: it is {_KIND_NAMES.get(kind, kind.__name__)}, and Monte Carlo draws real numbers (give its values with --grid)")
     return Variation(key, dist, width, relative)
@@ -117,13 +117,22 @@ def parse_grid(text: str, source: str = "--grid") -> tuple[str, list[Any]]:
 
 def grid_values(key: str, values: Sequence[Any], source: str) -> list[Any]:
     """The values of a grid axis in the key's type (20 -> 20.0 for a real key), each checked like the scenario's."""
+    if user_param(key):  # the user's law or function takes them as they are given (TOML's types)
+        return list(values)
     f = schema_keys()[key]
     return [_coerce(source, key, v, f) for v in values]
 
 
+def user_param(key: str) -> bool:
+    """Whether `key` is one keyword argument of the user's law or feedforward function: controller.params.NAME,
+    feedforward.params.NAME (its [controller.params] table's NAME)."""
+    section, _, name = key.partition(".")
+    return section in ("controller", "feedforward") and name.startswith("params.") and len(name) > len("params.")
+
+
 def _check_key(key: str, source: str) -> None:
     known = list(schema_keys())
-    if key not in known:
+    if key not in known and not user_param(key):
         from ..scenario import _suggest
 
         raise InputError(source, key, "unknown key" + _suggest(key, known))
@@ -154,11 +163,17 @@ def _show(value: Any) -> str:
 
 def _set(data: dict, key: str, value: Any) -> None:
     section, name = key.split(".", 1)
-    data.setdefault(section, {})[name] = value
+    table = data.setdefault(section, {})
+    if user_param(key):  # controller.params.NAME: NAME in the section's params table
+        table["params"] = {**(table.get("params") or {}), name[len("params."):]: value}
+    else:
+        table[name] = value
 
 
 def _get(data: dict, key: str) -> Any:
     section, name = key.split(".", 1)
+    if user_param(key):
+        return ((data.get(section) or {}).get("params") or {}).get(name[len("params."):])
     return data.get(section, {}).get(name)
 
 
@@ -316,23 +331,45 @@ def validate(samples: Sequence[Sample]) -> None:
     from ..sim.usercode import load_object
 
     built: set = set()
-    checked: set = set()  # (key, value) of the files already loaded or found
+    checked: dict = {}  # (key, value) of the files already loaded or found -> the object loaded
+    bound: set = set()  # (key, value, parameter names) already bound to the law's or function's signature
     for sample in samples:
         s = from_dict(sample.scenario, source=sample.label, default_name=sample.scenario.get("name", "sample"))
         for key in ("controller.law", "feedforward.function", "trajectory.path"):  # as the sample's run will, before any runs
             value = _get(sample.scenario, key)
-            if not isinstance(value, str) or (key, value) in checked:
+            if not isinstance(value, str):
                 continue
-            if key == "trajectory.path":
-                if not Path(value).is_file():
+            if (key, value) not in checked:
+                if key == "trajectory.path" and not Path(value).is_file():
                     raise InputError(sample.label, key, f"no such file {value!r}")
-            else:
-                load_object(value, sample.label, key)
-            checked.add((key, value))
+                checked[key, value] = None if key == "trajectory.path" else load_object(value, sample.label, key)
+            params = (sample.scenario.get(key.split(".")[0]) or {}).get("params") or {}
+            if key != "trajectory.path" and (key, value, tuple(params)) not in bound:
+                _bind(checked[key, value], key, value, params, sample.label)
+                bound.add((key, value, tuple(params)))
         key = (dataclasses.astuple(s.plant), s.timestep, s.physics.integrator, s.physics.noslip_iterations, s.physics.noslip_tolerance, s.controller.measure)
         if key not in built:  # the plant the sample changes: applicable keys, a model MuJoCo compiles
             build_plant(s)
             built.add(key)
+
+
+def _bind(target: Any, key: str, value: str, params: dict, label: str) -> None:
+    """A sample's params (a grid over controller.params.NAME, say) checked against the signature that takes them, before
+    any runs: a law's class (its constructor), a feedforward function (after its setpoint and plant arguments)."""
+    import inspect
+
+    if key == "controller.law" and not isinstance(target, type):
+        if params:  # as the run would refuse it (`ffbench.sim.runner`)
+            raise InputError(label, "controller.params", f"{value} is not a class: it takes no parameters")
+        return
+    try:
+        signature = inspect.signature(target)
+    except (TypeError, ValueError):  # no signature to read (a builtin): the run says what it takes
+        return
+    try:
+        signature.bind(**params) if key == "controller.law" else signature.bind(None, None, **params)
+    except TypeError as exc:
+        raise InputError(label, key.split(".")[0] + ".params", f"{value} does not take these parameters: {exc}") from None
 
 
 def run_sample(sample: Sample) -> dict[str, Any]:
