@@ -111,6 +111,11 @@ def _log(path, rows, header="t,force,position", keys=("# rate = 1000",)):
     ("short", "too short"),
     ("still", "never changes"),
     ("rate", "rate: 500 Hz"),
+    ("rad", "units: the log is in rad, but the plant moves in m"),
+    ("furlong", "units: 'furlong' is not a unit"),
+    ("pairs", "units: names the joint 'a', which the plant does not have (it has one"),
+    ("kp", "kp: not a number: 'fast'"),
+    ("kv", "kv: -3: the written scenario's gain must be a finite number > 0"),
 ])
 def test_bad_logs_one_line_exit_2(tmp_path, capsys, case, needle):
     t = np.arange(2000) / 1000.0
@@ -130,6 +135,10 @@ def test_bad_logs_one_line_exit_2(tmp_path, capsys, case, needle):
         rows = [[r[0], r[1], 0.0] for r in rows]
     elif case == "rate":
         keys = ("# rate = 500",)
+    elif case in ("rad", "furlong", "pairs"):
+        keys += ("# units = " + {"rad": "rad", "furlong": "furlong", "pairs": "a m, b m"}[case],)
+    elif case in ("kp", "kv"):
+        keys += ("# kp = fast",) if case == "kp" else ("# kv = -3",)
     path = _log(tmp_path / f"{case}.csv", rows, header, keys)
     assert main(["fit", str(path), "--no-rrd"]) == 2
     err = capsys.readouterr().err.strip()
@@ -364,3 +373,24 @@ def test_a_parameter_given_twice_is_refused(tmp_path, capsys):
     code = main(["fit", str(log), "--plant", mjcf, "--param", "carriage.mass", "--param", "carriage.mass", "--no-rrd"])
     err = capsys.readouterr().err
     assert code == 2 and "--param: carriage.mass: given twice" in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_a_key_the_fit_does_not_read_is_named_in_a_note(tmp_path, capsys):
+    """`# kP = 40` (a typo of kp) would be ignored without a word; an experiment plan's own keys pass quietly."""
+    cols = fitlogs.stage_log(m=STAGE["mass"], b=STAGE["viscous"], fc=STAGE["coulomb"], delay=STAGE_DELAY, duration=3.0)
+    log = fitlogs.write_log(tmp_path / "stage.csv", cols, {"rate": 1000, "units": "m", "kP": 40, "band": "0.5 .. 50 Hz", "machine": "X1"})
+    assert main(["fit", str(log), "--no-rrd", "--max-delay", "4"]) == 0
+    notes = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(notes) == 1 and notes[0].startswith(f"note: {log}: keys kP, machine ignored: the fit reads rate, units, kp, kv"), notes
+
+
+def test_a_robots_units_are_checked_per_joint(tmp_path, capsys):
+    """The units key as `ffbench experiment` writes it for several joints ("joint unit, ..."), checked against each joint."""
+    cols = fitlogs.arm_log(**{"m1": 1.2, "m2": 0.6, "b1": 0.05, "b2": 0.03, "delay": 2}, duration=3.0)
+    log = fitlogs.write_log(tmp_path / "arm.csv", cols, {"rate": 1000, "units": "shoulder rad, elbow m"})
+    xml = tmp_path / "arm.xml"
+    xml.write_text(fitlogs.arm_mjcf(1.0, 0.5, 0.02, 0.02))
+    assert main(["fit", str(log), "--plant", str(xml), "--param", "link1.mass", "--no-rrd"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"ffbench: error: {log}: units: the log is in m, but the joint elbow moves in rad: fitted so, a mass would be an inertia " \
+                  "(or the reverse); fit a plant in m", err

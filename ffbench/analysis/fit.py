@@ -25,7 +25,7 @@ import numpy as np
 
 from ..errors import InputError
 from .fit_log import MAX_WINDOWS, MIN_WINDOWS, VALIDATION_SHARE, WINDOW, _slope, two_body
-from .fit_log import Log, PLANTS, read_log  # noqa: F401  (re-exported: the names users import from here)
+from .fit_log import LOG_KEYS, Log, PLANTS, check_units, read_log, unknown_keys  # noqa: F401  (re-exported: the names users import from here)
 from .fit_outputs import figure, fitted_mjcf, record, scenario_dict  # noqa: F401  (re-exported: the names users import from here)
 from .fit_sim import MjcfSimulator
 from .fit_sim import Simulator, mjcf_joints  # noqa: F401  (re-exported: the names users import from here)
@@ -353,6 +353,9 @@ def _fit(log: Log, plant: str, validate: Log | None, max_delay: int, window: flo
     measured_b = two and log.position_b is not None
     if plant in PLANTS:
         sim = Simulator(plant, rate, measured_b)
+    check_units(log, sim.joint_units())
+    if validate is not None:
+        check_units(validate, sim.joint_units())
     n_fit = log.n if validate is not None else int(log.n * (1 - VALIDATION_SHARE))
     k0 = max(max_delay if delays is None else max(delays), 11)
     starts = _windows(log, k0, n_fit, w)

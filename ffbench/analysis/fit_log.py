@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -76,6 +77,42 @@ class Log:
         return Log(self.path, self.t, self.force[:, c], self.position[:, self.joints.index(self.driven[c])], keys=self.keys)
 
 
+#: The ``# key = value`` lines a log may carry: the fit reads rate, units, kp and kv; `ffbench experiment`'s plan
+#: also writes the others, which a log recorded from it may keep. Any other key is named in a note (a typo, say).
+LOG_KEYS = ("rate", "units", "kp", "kv", "band", "excitation_rms", "move_period", "joints")
+
+
+def unknown_keys(log: Log) -> list[str]:
+    """The log's ``# key = value`` keys that ffbench does not read (`LOG_KEYS`)."""
+    return [k for k in log.keys if k not in LOG_KEYS]
+
+
+def check_units(log: Log, units: dict[str, str]) -> None:
+    """The log's ``# units`` against the plant's: one unit for every joint, or "joint unit, ..." as `ffbench experiment`
+    writes them for several; `units` maps each of the plant's joints to m or rad."""
+    given = log.keys.get("units")
+    if given is None:
+        return
+    parts = [p.split() for p in given.split(",")]
+    if len(parts) == 1 and len(parts[0]) == 1:
+        pairs = [(j, parts[0][0]) for j in units]
+    elif all(len(p) == 2 for p in parts):
+        pairs = [(p[0], p[1]) for p in parts]
+    else:
+        raise InputError(log.path, "units", f"expected m or rad, or 'joint unit, ...' for several joints (got {given!r})")
+    for joint, unit in pairs:
+        if unit not in ("m", "rad"):
+            raise InputError(log.path, "units", f"{unit!r} is not a unit ffbench fits in: m (a slide) or rad (a hinge)")
+        if joint not in units:
+            joints = "it has one: give one unit" if len(units) == 1 else f"its joints: {', '.join(units)}"
+            raise InputError(log.path, "units", f"names the joint {joint!r}, which the plant does not have ({joints})")
+        if units[joint] != unit:
+            which = f"joint {joint}" if len(units) > 1 else "plant"
+            other = {"m": "hinge or two_inertia", "rad": "sliding_mass or two_mass"}[units[joint]]
+            raise InputError(log.path, "units", f"the log is in {unit}, but the {which} moves in {units[joint]}: fitted so, a mass would be "
+                             f"an inertia (or the reverse); fit a plant in {unit}" + (f" (--plant {other})" if len(units) == 1 and "" in units else ""))
+
+
 def read_log(path: str | Path, joints: Sequence[str] = (), driven: Sequence[str] = ()) -> Log:
     """Read and check a log: columns t, force, position, optionally position_b, setpoint; for a model of several
     joints (`joints`, the actuated ones `driven`) position_<joint> for each joint and force_<joint> for each driven one.
@@ -139,6 +176,14 @@ def read_log(path: str | Path, joints: Sequence[str] = (), driven: Sequence[str]
             raise InputError(src, "rate", f"not a number: {keys['rate']!r}") from None
         if not abs(rate * period - 1) < 1e-3:
             raise InputError(src, "rate", f"{rate:g} Hz, but the ticks are {period:g} s apart ({1 / period:g} Hz)")
+    for gain in ("kp", "kv"):  # the written scenario's gains: checked here, not after the fit
+        if gain in keys:
+            try:
+                value = float(keys[gain])
+            except ValueError:
+                raise InputError(src, gain, f"not a number: {keys[gain]!r}") from None
+            if not (math.isfinite(value) and value > 0):
+                raise InputError(src, gain, f"{keys[gain]}: the written scenario's gain must be a finite number > 0")
     for name in forces:
         if not np.any(col[name] != 0):
             raise InputError(src, name, "zero throughout: the log shows no force, so nothing to fit")

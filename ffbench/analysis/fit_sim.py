@@ -59,6 +59,10 @@ class Simulator:
         """Each measured output's unit (m or rad)."""
         return [p.units[0]] * len(self.names)
 
+    def joint_units(self) -> dict[str, str]:
+        """Each joint's unit, m or rad (a lumped plant: one, its motor's, under the name "")."""
+        return {"": self.units(self.model(np.ones(len(self.keys))))[0]}
+
     def run(self, theta: np.ndarray, x0: np.ndarray, forces: np.ndarray) -> np.ndarray:
         """Positions at ticks 1..W-1 of each window (nwin, W-1, ny) from states x0 (nwin, nq + nv) and applied forces (nwin, W-1[, nu])."""
         import mujoco
@@ -177,6 +181,9 @@ class MjcfSimulator(Simulator):
         import mujoco
 
         return ["rad" if int(p.model.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_HINGE) else "m" for j in range(p.model.njnt)]
+
+    def joint_units(self) -> dict[str, str]:
+        return dict(zip(self.joints, self.units(self.base)))
 
 
 def mjcf_scenario(model: str | Path, rate: float, n: int, source: str = "<fit>", **physics):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 from ..errors import InputError, check_seed, check_span
@@ -44,6 +45,10 @@ def cmd_fit(args: argparse.Namespace) -> int:
             _reads(path, what)
     log = fit_mod.read_log(args.log, *joints)
     validate = fit_mod.read_log(args.validate, *joints) if args.validate else None
+    for read in (log, validate):
+        if read is not None and (unknown := fit_mod.unknown_keys(read)):
+            print(f"note: {_shown(read.path)}: {'key' if len(unknown) == 1 else 'keys'} {', '.join(unknown)} ignored: the fit reads "
+                  f"{', '.join(fit_mod.LOG_KEYS[:4])} (a typo?)", file=sys.stderr)
     if validate is not None and abs(validate.rate - log.rate) > 1e-6 * log.rate:
         raise InputError(args.validate, "t", f"sampled at {validate.rate:g} Hz, the fitted log at {log.rate:g} Hz")
     rrd = None if args.no_rrd else Path(args.rrd or Path("runs") / f"{Path(args.log).stem}-fit.rrd")
