@@ -380,8 +380,13 @@ def test_a_key_the_fit_does_not_read_is_named_in_a_note(tmp_path, capsys):
     cols = fitlogs.stage_log(m=STAGE["mass"], b=STAGE["viscous"], fc=STAGE["coulomb"], delay=STAGE_DELAY, duration=3.0)
     log = fitlogs.write_log(tmp_path / "stage.csv", cols, {"rate": 1000, "units": "m", "kP": 40, "band": "0.5 .. 50 Hz", "machine": "X1"})
     assert main(["fit", str(log), "--no-rrd", "--max-delay", "4"]) == 0
-    notes = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    err = capsys.readouterr().err.splitlines()
+    notes = [line for line in err if line.strip() and not line.startswith("fit: ")]
     assert len(notes) == 1 and notes[0].startswith(f"note: {log}: keys kP, machine ignored: the fit reads rate, units, kp, kv"), notes
+    # and the fit says what it does while it takes its time: the delays it tries, then the final fit at the true delay
+    progress = [line for line in err if line.startswith("fit: ")]
+    assert progress[0].startswith("fit: ") and "delay candidates 0..4 ticks" in progress[0], progress
+    assert any(line.startswith(f"fit: delay {STAGE_DELAY} ticks: cost ") for line in progress) and progress[-1].startswith(f"fit: the final fit: delay {STAGE_DELAY} ticks"), progress
 
 
 def test_a_robots_units_are_checked_per_joint(tmp_path, capsys):

@@ -366,6 +366,8 @@ def _fit(log: Log, plant: str, validate: Log | None, max_delay: int, window: flo
     candidates = list(range(0, max_delay + 1)) if delays is None else list(delays)
     # The search: the regression ranks every candidate (cheap); the output-error fit runs at the best and its
     # neighbours on a subset of the windows, and its cost decides; the final fit uses every window (at most MAX_WINDOWS).
+    if progress:
+        progress(f"{len(starts)} windows of {w} ticks; delay candidates {candidates[0]}..{candidates[-1]} ticks ranked by regression")
     ranked = {d: (_guess if plant in PLANTS else _mjcf_start)(sim, log, k0, n_fit, d) for d in candidates}
     first = min(candidates, key=lambda d: ranked[d][1])
     coarse = starts[np.linspace(0, len(starts) - 1, min(len(starts), 6)).round().astype(int)]
@@ -399,6 +401,8 @@ def _fit(log: Log, plant: str, validate: Log | None, max_delay: int, window: flo
     theta = thetas[d]
     most = windows or MAX_WINDOWS * 2 // sim.states(log, starts[:1]).shape[1]  # a window of a two-body plant or several joints carries more states and encoders
     use = starts if len(starts) <= most else starts[np.linspace(0, len(starts) - 1, most).round().astype(int)]
+    if progress:
+        progress(f"the final fit: delay {d} ticks, {len(use)} windows")
     prob = _Problem(sim, log, use, w, d)
     res = _solve(prob, theta, max_nfev=30, robust=True)
     theta = res.x[: prob.np]

@@ -58,7 +58,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     outputs = {"--write": [Path(args.write)] + ([model] if model else []) if args.write else [], "--json": [Path(args.json)] if args.json else [],
                "--plot": [Path(args.plot)] if args.plot else [], "--rrd": [rrd] if rrd else []}
     _check_outputs(args, outputs)
-    result = fit_mod.fit(log, args.plant, validate=validate, max_delay=args.max_delay, window=args.window, params=args.param)
+    result = fit_mod.fit(log, args.plant, validate=validate, max_delay=args.max_delay, window=args.window, params=args.param,
+                         progress=lambda line: print(f"fit: {line}", file=sys.stderr, flush=True))
     unit = result.unit
     print(f"== fit of {args.plant} to {_shown(args.log)}: {log.n} ticks at {log.rate:g} Hz, {result.windows} windows of {args.window:g} s, "
           f"rms residual {result.rms:.3g} {unit}, {result.seconds:.1f} s")
