@@ -215,7 +215,7 @@ def test_the_csv_setpoint_passes_through_the_files_samples_and_follows_the_job()
     h = 1e-6
     velocity = (job.profile(tr.t + h) - job.profile(tr.t - h)) / (2 * h)
     np.testing.assert_allclose(tr["setpoint_velocity"], velocity, rtol=0, atol=1e-5)
-    # Feedforward on those derivatives: the error falls over 1000-fold from PD alone (measured 66 mm to 38 um).
+    # Feedforward on those derivatives: the error falls over 1000-fold from PD alone (measured 66 mm to 34 um).
     pd = ffbench.run(s.replace(feedforward=dataclasses.replace(s.feedforward, kfa=0.0, kfv=0.0, kfc=0.0)))
     assert pd.metrics["max_abs_error"] > 1000 * r.metrics["max_abs_error"], (pd.metrics["max_abs_error"], r.metrics["max_abs_error"])
 
@@ -239,3 +239,24 @@ def test_the_api_tour_runs(tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert (tmp_path / "api_tour.png").stat().st_size > 0 and (tmp_path / "api_tour.rrd").stat().st_size > 0
     assert "largest difference in the load's position" in proc.stdout
+
+
+def test_a_plan_played_on_ffbenchs_own_stage_is_fitted_back_to_the_scenarios_plant(tmp_path):
+    """docs/fit.md's three commands for a user with no machine: experiment, play_plan.py, fit. The fit must give the
+    scenario's own plant back (notes-friction-no-ff: mass 1, viscous 1, Coulomb 0.5, no delay) to 0.1 %."""
+    import json
+
+    truth = {"mass": 1.0, "viscous": 1.0, "coulomb": 0.5}
+    assert {k: getattr(ffbench.load("notes-friction-no-ff").plant, k) for k in truth} == truth
+    plan, log = tmp_path / "plan.csv", tmp_path / "log.csv"
+    assert ffbench_cli("experiment", "notes-friction-no-ff", "--out", str(plan)).returncode == 0
+    played = subprocess.run([sys.executable, str(EXAMPLES / "play_plan.py"), "notes-friction-no-ff", str(plan), str(log)],
+                            capture_output=True, text=True, timeout=300)
+    assert played.returncode == 0, played.stderr
+    proc = ffbench_cli("fit", str(log), "--plant", "sliding_mass", "--json", str(tmp_path / "fit.json"), "--no-rrd")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads((tmp_path / "fit.json").read_text())
+    for name, true in truth.items():
+        assert out["parameters"][name]["value"] == pytest.approx(true, rel=1e-3), (name, out["parameters"][name])
+        assert out["parameters"][name]["determined"], (name, out["parameters"][name])  # (a noise-free log: intervals of 1e-6)
+    assert out["delay"]["ticks"] == 0 and out["fit_percent"] > 99.9, (out["delay"], out["fit_percent"])
