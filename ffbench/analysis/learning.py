@@ -339,7 +339,7 @@ def _verdict(trials: list[Trial], best: int, level: float) -> tuple[str, str] | 
     if settled or j - best >= STALLED_TRIALS:
         why = f"the error norm changed by under {SETTLED_CHANGE:.0%} from trial {j - 1}" if settled else f"no trial beat trial {best} for {STALLED_TRIALS} trials"
         if norms[best] <= CONVERGED * first:
-            return "converged", f"{why}, at {norms[best] / first:.3g} of the first trial's"
+            return "converged", f"the best trial is at {norms[best] / first:.3g} of the first trial's (at most {CONVERGED:g}), and {why}"
         return "stalled", why
     return None
 
