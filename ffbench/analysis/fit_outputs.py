@@ -88,8 +88,8 @@ def scenario_dict(result: Fit, log: Log, name: str, source: str, model: tuple | 
     what = result.kind if model is None else Path(source).name
     return {
         "name": name,
-        "description": (f"Fitted by ffbench fit to {Path(log.path).name} ({what}, delay {result.delay_ticks} ticks): validation fit "
-                        f"{result.fit_percent:.1f} %, max error {result.max_error:.3g}." + (f" Not determined by the log: {', '.join(undetermined)}." if undetermined else "")),
+        "description": (f"Fitted by ffbench fit to {Path(log.path).name} ({what}, delay {result.delay_ticks} ticks): validated at "
+                        f"{result.fit_percent:.1f} % fit, max error {result.max_error:.3g} on the log's validation part (not this scenario's run)." + (f" Not determined by the log: {', '.join(undetermined)}." if undetermined else "")),
         "duration": duration,
         "plant": plant,
         "physics": {"friction": "stiff"},  # the friction model the fit identified with
