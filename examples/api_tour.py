@@ -55,12 +55,13 @@ print(f"  worst at t = {trace.t[worst]:.3f} s, while {('at rest', 'accelerating'
       f"{len(trace)} ticks, columns {', '.join(list(trace.columns)[:6])}, ...")
 
 # %% Your own feedback law: any object with reset(info) and __call__(k, reading) -> force (ffbench.protocols.Controller).
-# The same plain PID written in Python reproduces the built-in law; with a notch at the 12.33 Hz resonance it damps the ring.
+# The same plain PID written in Python reproduces the built-in law; with a notch at the 12.33 Hz resonance it damps the ring
+# (its run without plain PID's [expect] bounds, which are not its own).
 mine = ffbench.run(plain, controller=PID(kp=60.0, kv=8.0, ki=100.0))
 built_in = ffbench.run(plain)
 print(f"PID written in Python vs the built-in: largest difference in the load's position "
       f"{np.max(np.abs(mine.trace['position_b'] - built_in.trace['position_b'])):.2g} m")
-notched = ffbench.run(plain.replace(name="pid-plus-notch"), controller=PIDNotch(kp=60.0, kv=8.0, ki=100.0, frequency=12.33, width=0.3))
+notched = ffbench.run(plain.replace(name="pid-plus-notch", expect={}), controller=PIDNotch(kp=60.0, kv=8.0, ki=100.0, frequency=12.33, width=0.3))
 print(f"settling into 0.1 mm: plain PID {built_in.metrics['settling_time']:.2f} s, PID + notch {notched.metrics['settling_time']:.2f} s")
 
 # %% Your own feedforward function: called once with the whole setpoint, it returns one force per tick.
