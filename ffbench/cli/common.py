@@ -191,7 +191,8 @@ def summary(result: runner.Result, failed: bool = False) -> str:
         else:
             verdict = "pass" if value <= bound else "FAIL"
         rows.append([name, _fmt(value), metric_unit_of(name, result.trace, s.plant.rotary), _fmt(bound) if bound is not None else "", verdict])
-    lines = [head, info, _table(rows, ["metric", "value", "unit", "bound", ""])]
+    judged = any(row[4] for row in rows)  # the result column, where a bound judged something
+    lines = [head, info, _table([row if judged else row[:4] for row in rows], ["metric", "value", "unit", "bound"] + ["result"] * judged)]
     if result.metrics.get("max_abs_force_feedforward") and len(result.trace):
         from ..analysis.tuning import overcompensation
 
