@@ -112,6 +112,12 @@ def test_a_csv_of_positions_at_another_rate_is_a_smooth_interpolant(tmp_path):
     ("t,speed\n0,0\n1,1\n", "unknown column 'speed'"),
     ("t\n0\n1\n", "missing column 'position'"),
     ("t,position,acceleration\n0,0,0\n1,1,0\n", "without velocity"),
+    # the line named is the file's line, comment and blank lines counted (it counted samples only)
+    ("# job\n\nt,position\n# start\n0,0\n\n1,nan\n", "bad.csv: line 7: NaN or infinite"),
+    ("# job\nt,position\n0,0\n# back\n1,1\n0.5,2\n", "(line 6)"),
+    ("# job\nt,position\n0,0\n\n1,x\n", "bad.csv: line 5: not a number in '1,x'"),
+    ("# job\nt,position\n0,0\n# back\n1\n", "bad.csv: line 5: 1 values for 2 columns"),
+    ("t;position\n0;0\n1;1\n", "separated by commas"),
 ])
 def test_bad_csv_setpoints_get_one_line(tmp_path, text, needle):
     (tmp_path / "bad.csv").write_text(text)

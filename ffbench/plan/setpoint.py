@@ -344,35 +344,41 @@ def from_file(path: Path, source: str = "<dict>", key: str = "trajectory.path", 
     known = ("t",) + tuple(b + x for x in suffixes for b in bases)
     for name in header:
         if name not in known:
-            raise InputError(source, key, f"{path}: unknown column {name!r}; columns are {', '.join(known)}")
+            raise InputError(source, key, f"{path}: unknown column {name!r}; columns are {', '.join(known)}" + _separator_hint(every[first]))
     for name in ("t",) + tuple(f"position{x}" for x in suffixes):
         if name not in header:
             raise InputError(source, key, f"{path}: missing column {name!r} (t and {', '.join(f'position{x}' for x in suffixes)} are required)")
     if len(set(header)) != len(header):
         raise InputError(source, key, f"{path}: a column appears twice")
-    data = _numbers(every[first + 1:], len(header))
+    numbered = [(i + 1, line) for i, line in enumerate(every) if i > first and line.strip() and not line.lstrip().startswith("#")]
+    lineno = [n for n, _ in numbered]  # the file's line number of each sample (comment and blank lines skipped)
+    data = _numbers([line for _, line in numbered], len(header))
     if data is None:  # numpy's parser refused a line: find it, and say what is wrong with it
-        lines = [line for line in every if line.strip() and not line.lstrip().startswith("#")]
         rows = []
-        for i, line in enumerate(lines[1:], start=2):
+        for i, line in numbered:
             cells = line.split(",")
             if len(cells) != len(header):
-                raise InputError(source, key, f"{path}: line {i}: {len(cells)} values for {len(header)} columns")
+                raise InputError(source, key, f"{path}: line {i}: {len(cells)} values for {len(header)} columns" + _separator_hint(line))
             try:
                 rows.append([float(c) for c in cells])
             except ValueError:
                 raise InputError(source, key, f"{path}: line {i}: not a number in {line.strip()!r}") from None
         data = np.array(rows, dtype=float)
     if not np.all(np.isfinite(data)):
-        bad = int(np.flatnonzero(~np.all(np.isfinite(data), axis=1))[0]) + 2
+        bad = lineno[int(np.flatnonzero(~np.all(np.isfinite(data), axis=1))[0])]
         raise InputError(source, key, f"{path}: line {bad}: NaN or infinite value")
     col = {name: data[:, i] for i, name in enumerate(header)}
     t = col["t"]
     if len(t) < 2 or np.any(np.diff(t) <= 0):
         raise InputError(source, key, f"{path}: t must increase strictly from sample to sample" + (" (it needs two samples)" if len(t) < 2 else
-                         f" (line {int(np.flatnonzero(np.diff(t) <= 0)[0]) + 3})"))
+                         f" (line {lineno[int(np.flatnonzero(np.diff(t) <= 0)[0]) + 1]})"))
     each = [_sampled(t, {b: col[b + x] for b in bases if b + x in col}, source, key, path) for x in suffixes]
     return JointSpace(tuple(each), end=max(e.end for e in each)) if joints else each[0]
+
+
+def _separator_hint(line: str) -> str:
+    """For a line split on commas that holds semicolons or tabs instead: the words that say the separator is a comma."""
+    return "" if "," in line or not (";" in line or "\t" in line) else " (the columns are separated by commas, not semicolons or tabs)"
 
 
 def _numbers(lines: list[str], columns: int) -> np.ndarray | None:
