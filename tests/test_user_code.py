@@ -242,6 +242,32 @@ def test_bad_law_values_get_one_line_and_exit_2(tmp_path, change, needle):
     assert proc.returncode == 2 and needle in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
+@pytest.mark.parametrize("section, code, setting, status, line", [
+    # parameters the law's or the function's signature does not take: the scenario's error (exit 2)
+    ("controller", "class Law:\n    def __init__(self, kp):\n        self.kp = float(kp)\n    def __call__(self, k, r):\n        return 0.0\n",
+     "nosuch=1", 2, "controller.params: law.py:Law does not take these parameters: got an unexpected keyword argument 'nosuch'"),
+    ("feedforward", "def f(sp, plant, gain):\n    return gain * sp.acceleration\n", "nosuch=1", 2,
+     "feedforward.params: law.py:f does not take these parameters: got an unexpected keyword argument 'nosuch'"),
+    ("feedforward", "def f(sp):\n    return sp.acceleration\n", None, 2,
+     "feedforward.function: law.py:f must take (setpoint, plant, **params): too many positional arguments"),
+    # parameters that fit, with a value the user's own code cannot use: that code failing (exit 1), not "does not take"
+    ("controller", "class Law:\n    def __init__(self, kp):\n        self.kp = float(kp)\n    def __call__(self, k, r):\n        return 0.0\n",
+     "kp=[1, 2]", 1, "controller.law: constructing it: raised TypeError: float() argument must be a string or a real number, not 'tuple'"),
+    ("feedforward", "def f(sp, plant, gain):\n    return gain * sp.acceleration\n", "gain=nan", 1,
+     "feedforward.function: before the run: returned nan at tick 0 (t = 0 s): forces must be finite"),
+])
+def test_a_laws_and_a_functions_parameters_are_told_from_their_code_failing(tmp_path, section, code, setting, status, line):
+    """A TypeError raised inside the user's constructor is not "does not take these parameters" (it said so for kp = [1, 2]),
+    and an unknown feedforward parameter is refused as a law's is (it was exit 1, "raised TypeError"); the value a
+    function returned is printed as a number (it said np.float64(nan))."""
+    (tmp_path / "law.py").write_text(code)
+    use = 'law = "law.py:Law"\nparams = {kp = 1.0}' if section == "controller" else 'mode = "function"\nfunction = "law.py:f"' + ("\nparams = {gain = 1.0}" if "gain" in code else "")
+    (tmp_path / "s.toml").write_text(f"duration = 0.2\n[{section}]\n{use}\n")
+    extra = ["--set", f"{section}.params.{setting}"] if setting else []
+    proc = subprocess.run([sys.executable, "-m", "ffbench", "run", "s.toml", "--no-rrd", *extra], capture_output=True, text=True, cwd=tmp_path)
+    assert (proc.returncode, proc.stderr.strip().splitlines()) == (status, [f"ffbench: error: s.toml: {line}"]), proc.stderr
+
+
 def test_bad_feedforward_function_values_get_one_line(tmp_path):
     for text, needle in (('mode = "function"', "needs feedforward.function"), ('mode = "function"\nfunction = "ff.py:nope"', "has no 'nope'"),
                          ('function = "ff.py:f"', 'mode must be "function"')):

@@ -172,17 +172,22 @@ def _user_array(s: Scenario, plant: plant_mod.Plant, key: str, when: str, out: A
     bad = np.argwhere(~np.isfinite(values))
     if len(bad):
         k = int(bad[0][0])
-        raise UserCodeError(s.source, key, when, f"returned {values[k, bad[0][1]]!r} at tick {k} (t = {k / s.controller.rate:g} s): {what}s must be finite")
+        raise UserCodeError(s.source, key, when, f"returned {float(values[k, bad[0][1]])!r} at tick {k} (t = {k / s.controller.rate:g} s): {what}s must be finite")
     return values
 
 
 def _user_feedforward(s: Scenario, plant: plant_mod.Plant, fn: Callable, at: setpoint_mod.Samples) -> np.ndarray:
     """The user's feedforward function, called once: one finite force per tick (and joint), or a clear error."""
     from ..protocols import Parameters
-    from ..sim.usercode import UserCodeError, describe
+    from ..sim.usercode import UserCodeError, describe, refused
 
     key = "feedforward.function"
     params = dict(s.feedforward.params or {})
+    why = refused(fn, params, None, None)
+    if why is not None:  # as a law's: the call does not fit the function (exit 2), not the function failing
+        fits = params and refused(fn, {}, None, None, partial=True) is None
+        raise InputError(s.source, "feedforward.params" if fits else key, f"{s.feedforward.function or getattr(fn, '__name__', 'the function')} "
+                         + ("does not take these parameters" if fits else "must take (setpoint, plant, **params)") + f": {why}")
     try:
         out = fn(read_only(squeezed(plant, at)), Parameters(plant_parameters(plant)), **params)
     except Exception as exc:

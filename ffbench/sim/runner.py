@@ -194,7 +194,7 @@ PreparedJoints = Prepared
 
 def _controller_of(s: Scenario, controller: Any) -> Any:
     """The user's law: the object given, or the scenario's controller.law built with its params (None: the built-in PD)."""
-    from .usercode import UserCodeError, describe, load_object
+    from .usercode import UserCodeError, describe, load_object, refused
 
     if controller is None and s.controller.law is None:
         return None
@@ -203,11 +203,12 @@ def _controller_of(s: Scenario, controller: Any) -> Any:
         target = load_object(s.controller.law, s.source, key)
         params = dict(s.controller.params or {})
         if isinstance(target, type):
+            why = refused(target, params)
+            if why is not None:
+                raise InputError(s.source, "controller.params", f"{s.controller.law} does not take these parameters: {why}")
             try:
                 controller = target(**params)
-            except TypeError as exc:
-                raise InputError(s.source, "controller.params", f"{s.controller.law} does not take these parameters: {describe(exc)}") from None
-            except Exception as exc:
+            except Exception as exc:  # the parameters fit: what failed is the law's own code (kp = [1, 2] where it wants a number)
                 raise UserCodeError(s.source, key, "constructing it", describe(exc), exc) from None
         elif params:
             raise InputError(s.source, "controller.params", f"{s.controller.law} is not a class: it takes no parameters")

@@ -111,6 +111,22 @@ def describe(exc: BaseException) -> str:
     return f"raised {type(exc).__name__}" + (f": {text}" if text else "")
 
 
+def refused(fn: Any, params: dict[str, Any], *args: Any, partial: bool = False) -> str | None:
+    """Why ``fn(*args, **params)`` does not fit fn's signature (a parameter it does not take, one left out unless
+    `partial`), or None where it fits or the signature is unknown: a TypeError raised inside a call that fits is the
+    user's code failing."""
+    import inspect
+
+    try:
+        signature = inspect.signature(fn)
+        (signature.bind_partial if partial else signature.bind)(*args, **params)
+    except TypeError as exc:
+        return " ".join(str(exc).split())
+    except ValueError:  # no signature to read (a builtin)
+        return None
+    return None
+
+
 #: The user's own modules that loading each user's file (or module) brought in: its key (`_key`) -> their files.
 #: Recorded when it is loaded (Python imports a module once per process, so a later load sees nothing new).
 _IMPORTED: dict[str, set[Path]] = {}
