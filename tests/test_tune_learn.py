@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 import tomllib
+import warnings
 
 import numpy as np
 import pytest
@@ -170,6 +172,17 @@ def test_ilc_divergence_is_reported(tmp_path):
     assert "no gains fitted" in proc.stdout and "kfa =" not in proc.stdout
 
 
+def test_a_learn_whose_last_trial_diverged_does_not_say_it_was_improving():
+    """Two trials at a gain whose update overflows: trial 1 is not finite. The learn is diverged (it said "stopped:
+    the 2 trials ran out while the error was still improving"), and trial 0 stays the best."""
+    s = ffbench.load(SCENARIOS / "notes-friction-no-ff.toml").with_overrides({"duration": 2.0})
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = learn.learn(s, trials=2, gain=1e308)
+    assert not math.isfinite(r.trials[1].rms_error), "the premise: the overflowing update diverges the run"
+    assert (r.state, r.best) == ("diverged", 0) and "improving" not in r.reason and "trial 1" in r.reason, r.reason
+
+
 def test_learn_json_and_plot(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "ffbench", "learn", SCENARIOS / "notes-friction-no-ff.toml", "--trials", "3", "--no-rrd",
@@ -194,7 +207,9 @@ def test_learn_json_and_plot(tmp_path):
 
 @pytest.mark.parametrize("flag, value", [("--cutoff", "0"), ("--cutoff", "500"), ("--cutoff", "-3"), ("--model-error", "-1"),
                                          ("--gain", "0"), ("--gain", "nan"), ("--gain", "inf"), ("--trials", "0"), ("--weight", "0"),
-                                         ("--weight", "nan"), ("--method", "ilc")])
+                                         ("--weight", "nan"), ("--method", "ilc"),
+                                         ("--cutoff", "1e-300"),  # scipy's filter design raised LinAlgError: a traceback
+                                         ("--lead", "1000000")])  # beyond the trial: accepted, and the floor blamed on friction
 def test_learn_bad_values_are_one_line_exit_2(tmp_path, flag, value):
     proc = subprocess.run([sys.executable, "-m", "ffbench", "learn", SCENARIOS / "notes-pd-order2.toml", "--no-rrd", flag, value],
                           capture_output=True, text=True, timeout=120, cwd=tmp_path)

@@ -99,6 +99,9 @@ from .learning_design import (  # noqa: F401 (the design's public names, re-expo
 
 METHODS = ("norm-optimal", "inverse", "lq")
 STATES = ("converged", "stalled", "stopped", "diverged")
+#: The slowest Q filter, over the control rate: its second-order poles sit (2 pi fc / rate)^2 ~ 4e-9 from 1, which
+#: double precision still resolves (at 1e-7 of the rate scipy's filter design fails, at 1e-9 its output is wrong).
+MIN_CUTOFF = 1e-5
 #: A model-based learner whose trial is worse than the best goes back to the best with a quarter of the step, at most this often in a row.
 BACKOFFS = 3
 #: Diverged: the error norm over this multiple of the first trial's.
@@ -231,8 +234,8 @@ def check_settings(s: Scenario, trials: int, gain: float, lead: int | None, cuto
         raise InputError("--trials", str(trials), "must be at least 1")
     if not (isinstance(gain, (int, float)) and math.isfinite(gain) and gain > 0):
         raise InputError("--gain", str(gain), "must be a finite number > 0 (the learning gain alpha)")
-    if lead is not None and lead < 0:
-        raise InputError("--lead", str(lead), "must be >= 0 samples")
+    if lead is not None and not 0 <= lead < s.n_ticks:
+        raise InputError("--lead", str(lead), f"must be >= 0 samples and below the trial's {s.n_ticks} ticks" if lead >= 0 else "must be >= 0 samples")
     if method not in METHODS:
         raise InputError("--method", str(method), f"must be one of {', '.join(METHODS)}")
     lo, hi = WEIGHT_RANGE
@@ -242,6 +245,10 @@ def check_settings(s: Scenario, trials: int, gain: float, lead: int | None, cuto
     nyquist = s.controller.rate / 2
     if cutoff is not None and not (math.isfinite(cutoff) and 0 < cutoff < nyquist):
         raise InputError("--cutoff", str(cutoff), f"must be > 0 Hz and below the Nyquist frequency, {nyquist:g} Hz (half the control rate)")
+    slowest = MIN_CUTOFF * s.controller.rate
+    if cutoff is not None and cutoff < slowest:  # 1e-300 Hz: scipy's filtfilt raised LinAlgError (a traceback)
+        raise InputError("--cutoff", str(cutoff), f"must be at least {slowest:g} Hz ({MIN_CUTOFF:g} of the control rate): a slower Q filter's "
+                                                  "poles are lost in rounding ((2 pi fc / rate)^2 against 1)")
     values = model_error.values() if isinstance(model_error, Mapping) else [model_error]
     for v in values:
         if isinstance(v, bool) or not (isinstance(v, (int, float)) and -1 < v <= MAX_MODEL_ERROR):  # the cap of feedforward.model_error
@@ -453,6 +460,11 @@ def learn(
                 state, reason = verdict
                 break
         if j == trials - 1:
+            if worse:  # it ran out while backing off from this trial: not "still improving"
+                reason = (f"trial {j}'s run diverged and" if not math.isfinite(out[-1].rms_error) else f"trial {j} made the error worse than trial {best}, and")
+                reason += f" the {trials} trials ran out"
+                if not math.isfinite(out[-1].rms_error):
+                    state = "diverged"
             break
         if j == 0 and not design.contraction["guaranteed"] and design.settings["method"] in ("norm-optimal", "inverse") and plant.lumped:
             # The model is not good enough to promise contraction: re-identify it from the trial just run, design on that.
