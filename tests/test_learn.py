@@ -224,3 +224,14 @@ def test_gains_only_where_the_basis_carries_the_learned_force():
     assert share < learn.BASIS_SHARE and theta == pytest.approx([r.gains[k] for k in ("kfa", "kfv", "kfc")], rel=1e-9)
     truth = {"kfa": s.plant.mass, "kfv": s.plant.viscous, "kfc": s.plant.coulomb}
     assert r.gains == pytest.approx(truth, rel=0.1), (r.gains, truth)
+
+
+def test_no_gains_from_a_move_that_does_not_tell_them_apart():
+    """notes-pd-order2 cut at 3 s: the move only accelerates (a = 0.05 m/s^2, v > 0 throughout), so kfa a and kfc sign(v)
+    are one column up to scale and the learned force (m a = 0.05 N) fits kfa = 0.0025, kfc = 0.05 as well as kfa = 1: it
+    printed those gains. None now, naming the two; the whole move separates them and finds the mass (1 kg)."""
+    s = ffbench.load(SCENARIOS / "notes-pd-order2.toml")
+    cut = learn.learn(s.with_overrides({"duration": 3.0}), trials=2, model_error=0.9)
+    assert cut.state == "converged" and cut.gains == {} and "kfa, kfc apart" in cut.unfitted, (cut.state, cut.gains, cut.unfitted)
+    whole = learn.learn(s, trials=3, model_error=0.9)
+    assert whole.gains["kfa"] == pytest.approx(1.0, rel=2e-3) and abs(whole.gains["kfc"]) < 1e-9, whole.gains

@@ -259,9 +259,16 @@ def check_settings(s: Scenario, trials: int, gain: float, lead: int | None, cuto
 # -- the lifted model ----------------------------------------------------------------------
 
 
-def fit_basis(s: Scenario, t: np.ndarray, force: np.ndarray, two_mass: bool) -> tuple[dict[str, float], float, float]:
+#: Columns of the basis (each scaled to norm 1) whose smallest singular value is below this are collinear over the move:
+#: the move does not tell their gains apart (an acceleration that only rises, with one sign of velocity: kfa ~ kfc).
+COLLINEAR = 1e-6
+
+
+def fit_basis(s: Scenario, t: np.ndarray, force: np.ndarray, two_mass: bool) -> tuple[dict[str, float], float, float, list[str]]:
     """Least-squares gains of a feedforward force on the setpoint's derivatives (samples in motion): the gains, the
-    rms residual [N] and that residual over the force's rms in motion (the share of the force the basis leaves).
+    rms residual [N], that residual over the force's rms in motion (the share of the force the basis leaves), and
+    the gains the move does not tell apart (their columns collinear; an all-zero column, such as snap on an
+    acceleration-limited move, is left at 0 and not counted).
 
     The force computed at tick k acts after the input delay, over the period
     that follows: the derivatives are taken at t + (delay ticks + 1/2) / rate.
@@ -274,7 +281,14 @@ def fit_basis(s: Scenario, t: np.ndarray, force: np.ndarray, two_mass: bool) -> 
     theta, *_ = np.linalg.lstsq(A, force[moving], rcond=None)
     resid = force[moving] - A @ theta
     rms, scale = (float(np.sqrt(np.mean(x**2))) if len(x) else 0.0 for x in (resid, force[moving]))
-    return dict(zip(names, map(float, theta))), rms, rms / scale if scale else 0.0
+    norms = np.linalg.norm(A, axis=0)
+    used = np.flatnonzero(norms > 0)
+    tied: list[str] = []
+    if len(used) > 1 and len(A) >= len(used):
+        _, sv, vt = np.linalg.svd(A[:, used] / norms[used], full_matrices=False)
+        if sv[-1] < COLLINEAR * sv[0]:
+            tied = [names[used[i]] for i in np.flatnonzero(np.abs(vt[-1]) > 0.1)]
+    return dict(zip(names, map(float, theta))), rms, rms / scale if scale else 0.0, tied
 
 
 def inverse_force(s: Scenario, plant: Plant, t: np.ndarray) -> np.ndarray | None:
@@ -510,8 +524,12 @@ def learn(
                     f"under {FIT_IMPROVEMENT:g}x): nothing to carry over to other moves")
     else:
         unfitted = ""
-    gains, fit_rms, share = fit_basis(s, b.t, b.feedforward, plant.two_mass) if not unfitted else ({}, math.nan, math.nan)
-    if gains and not share <= BASIS_SHARE:  # the learned force is not one the gains can carry to other moves
+    gains, fit_rms, share, tied = fit_basis(s, b.t, b.feedforward, plant.two_mass) if not unfitted else ({}, math.nan, math.nan, [])
+    if tied:  # a move that only accelerates (cut by the duration): kfa and kfc fitted as any of a line of pairs
+        unfitted = (f"the move does not tell {', '.join(tied)} apart (their columns are collinear over the motion, e.g. a move that only accelerates): "
+                    "any of many gains fit this force; learn on a move that accelerates, cruises and decelerates")
+        gains = {}
+    elif gains and not share <= BASIS_SHARE:  # the learned force is not one the gains can carry to other moves
         unfitted = (f"the basis leaves {share:.0%} of the learned force's rms unexplained (rms residual {fit_rms:.3g} {'N m' if plant.units[0] == 'rad' else 'N'}, over {BASIS_SHARE:.0%}): "
                     "gains fitted to it would not give that force on this move, let alone on others")
         gains = {}
