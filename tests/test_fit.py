@@ -111,6 +111,9 @@ def _log(path, rows, header="t,force,position", keys=("# rate = 1000",)):
     ("short", "too short"),
     ("still", "never changes"),
     ("rate", "rate: 500 Hz"),
+    ("huge", "force: 1e+300 at sample 6 (t = 0.005 s): beyond MuJoCo's limit"),  # it fitted a mass of 1e298 kg, with numpy's warnings
+    ("text", "line 8: not a number in '0.005,x,0.0'"),  # the file's line, the rate line counted (it said line 7)
+    ("ragged", "line 9: 2 values for 3 columns"),  # the file's line, the comment and blank line counted (it said line 7)
 ])
 def test_bad_logs_one_line_exit_2(tmp_path, capsys, case, needle):
     t = np.arange(2000) / 1000.0
@@ -130,6 +133,12 @@ def test_bad_logs_one_line_exit_2(tmp_path, capsys, case, needle):
         rows = [[r[0], r[1], 0.0] for r in rows]
     elif case == "rate":
         keys = ("# rate = 500",)
+    elif case == "huge":
+        rows[5][1] = 1e300
+    elif case == "text":
+        rows[5] = [0.005, "x", 0.0]
+    elif case == "ragged":
+        rows[4:5] = [["# a comment"], [""], [0.004, 1.0]]
     path = _log(tmp_path / f"{case}.csv", rows, header, keys)
     assert main(["fit", str(path), "--no-rrd"]) == 2
     err = capsys.readouterr().err.strip()

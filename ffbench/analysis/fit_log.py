@@ -89,8 +89,8 @@ def read_log(path: str | Path, joints: Sequence[str] = (), driven: Sequence[str]
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(src, "", f"cannot read the log: {exc.strerror if isinstance(exc, OSError) else exc}") from None
     keys: dict[str, str] = {}
-    lines = []
-    for line in text.splitlines():
+    lines, numbers = [], []  # the header and sample lines, and their line numbers in the file (comments and blanks counted)
+    for number, line in enumerate(text.splitlines(), start=1):
         s = line.strip()
         if s.startswith("#"):
             if "=" in s:
@@ -98,6 +98,7 @@ def read_log(path: str | Path, joints: Sequence[str] = (), driven: Sequence[str]
                 keys[k.strip()] = v.strip()
         elif s:
             lines.append(s)
+            numbers.append(number)
     if len(lines) < 2:
         raise InputError(src, "", "expected a header row (t, force, position) and samples")
     header = [h.strip() for h in lines[0].split(",")]
@@ -109,7 +110,7 @@ def read_log(path: str | Path, joints: Sequence[str] = (), driven: Sequence[str]
         if name not in header:
             raise InputError(src, name, f"missing column (the log needs t, {', '.join(forces + positions)}; it has {', '.join(header)})")
     rows = []
-    for i, line in enumerate(lines[1:], start=2):
+    for i, line in zip(numbers[1:], lines[1:]):
         cells = line.split(",")
         if len(cells) != len(header):
             raise InputError(src, f"line {i}", f"{len(cells)} values for {len(header)} columns")
@@ -123,6 +124,12 @@ def read_log(path: str | Path, joints: Sequence[str] = (), driven: Sequence[str]
         bad = np.flatnonzero(~np.isfinite(col[name]))
         if len(bad):
             raise InputError(src, name, f"NaN or infinite value at sample {bad[0] + 1} (t = {col['t'][bad[0]]:g} s)" if name != "t" else f"NaN or infinite time at sample {bad[0] + 1}")
+    from ..sim.loop import MAX_FORCE
+
+    for name in forces:  # 1e300 N: the fit overflowed (numpy warnings) and printed a mass of 1e298 kg
+        big = np.flatnonzero(np.abs(col[name]) >= MAX_FORCE)
+        if len(big):
+            raise InputError(src, name, f"{col[name][big[0]]:g} at sample {big[0] + 1} (t = {col['t'][big[0]]:g} s): beyond MuJoCo's limit of {MAX_FORCE:g}")
     t = col["t"]
     dt = np.diff(t)
     if len(t) < 3 or np.any(dt <= 0):
