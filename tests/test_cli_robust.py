@@ -241,6 +241,9 @@ def flags_folder(tmp_path_factory):
     (["experiment", "m.toml", "--out", "e.csv", "--seed", "-1"], "--seed", "-1: must be a whole number >= 0"),
     (["experiment", "m.toml", "--out", "e.csv", "--amplitude", "1e308"], "--amplitude", "1e+308: too large: the excitation's forces are not finite"),
     (["experiment", "m.toml", "--out", "e.csv", "--amplitude", "inf"], "--amplitude", "inf: must be finite and > 0"),
+    (["experiment", "m.toml", "--out", "e.csv", "--duration", "1e-9"], "--duration", "1e-09: must be at least 2 s: one period of the multisine"),  # a one-row plan
+    (["experiment", "m.toml", "--out", "e.csv", "--amplitude", "1e11"], "--amplitude", "1e+11: too large: the excitation's peak force"),  # past MuJoCo's 1e10
+    (["experiment", "m.toml", "--out", "README.md"], "--out", "README.md: the plan is CSV: give a path ending in .csv"),  # it replaced the file
     (["fit", "log.csv", "--no-rrd", "--window", "1e308"], "--window", "1e+308: must be > 0 s and at most the log's length, 2 s"),
     (["learn", "m.toml", "--no-rrd", "--trials", "2", "--model-error", "1e308"], "--model-error", "1e+308: must be a relative error in (-1, 100]"),
     (["learn", "m.toml", "--no-rrd", "--trials", "2", "--weight", "1e308"], "--weight", "1e+308: must be in 1e-16 .. 1000"),

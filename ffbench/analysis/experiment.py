@@ -64,6 +64,10 @@ def band(s: Scenario, p=None) -> tuple[float, float]:
     return 0.5, min(high, s.controller.rate / 4)
 
 
+#: The multisine's period [s]: its lines are 1 / LINES_PERIOD apart, and an experiment holds at least one period.
+LINES_PERIOD = 2.0
+
+
 def plan(s: Scenario, duration: float = 20.0, rms: float | None = None, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """t, setpoint, excitation and the plan's keys for scenario `s` (its rate, distance and velocity limit).
 
@@ -77,6 +81,8 @@ def plan(s: Scenario, duration: float = 20.0, rms: float | None = None, seed: in
 
     rate = s.controller.rate
     check_span("--duration", duration, rate, "the experiment")
+    if duration < LINES_PERIOD:  # 1e-9 s wrote a plan of one row, which ffbench fit refuses
+        raise InputError("--duration", f"{duration:g}", f"must be at least {LINES_PERIOD:g} s: one period of the multisine (its lines are {1 / LINES_PERIOD:g} Hz apart)")
     check_seed("--seed", seed)
     p = plant_mod.build(s)
     n = int(round(duration * rate)) + 1
@@ -90,8 +96,7 @@ def plan(s: Scenario, duration: float = 20.0, rms: float | None = None, seed: in
     # enough to move the plant's mass at the move's acceleration, and above the friction level
     rms_ = np.full(p.n, rms) if rms is not None else np.maximum(np.maximum(2 * ch["coulomb"], ch["mass"] * ch["amax"]), 1e-3)
     rng = np.random.default_rng(seed)
-    lines_period = 2.0
-    f = np.arange(math.ceil(lo * lines_period), math.floor(hi * lines_period) + 1) / lines_period
+    f = np.arange(math.ceil(lo * LINES_PERIOD), math.floor(hi * LINES_PERIOD) + 1) / LINES_PERIOD
     u = np.zeros((n, p.n))
     for j in range(p.n):
         phases = rng.uniform(0, 2 * np.pi, len(f))
@@ -101,6 +106,10 @@ def plan(s: Scenario, duration: float = 20.0, rms: float | None = None, seed: in
             u[:, j] *= rms_[j] / np.sqrt(np.mean(u[:, j] ** 2))
     if not np.all(np.isfinite(u)):
         raise InputError("--amplitude", f"{rms:g}", "too large: the excitation's forces are not finite (beyond the largest double)")
+    from ..sim.loop import MAX_FORCE
+
+    if np.max(np.abs(u)) >= MAX_FORCE:  # a plan no simulation (nor ffbench fit, on its log) takes
+        raise InputError("--amplitude", f"{rms:g}", f"too large: the excitation's peak force {np.max(np.abs(u)):.3g} is beyond MuJoCo's limit of {MAX_FORCE:g}")
     units = p.units if not p.lumped else ("rad" if plant_mod.is_rotary(s) else "m",)  # the plant's own joints decide (hinge, two_inertia, a user's MJCF)
     each = (lambda vals, fmt: fmt(vals[0])) if p.n == 1 else (lambda vals, fmt: ", ".join(f"{c.name} {fmt(v)}" for c, v in zip(p.channels, vals)))
     keys = {"rate": f"{rate:g}", "units": each(units, str), "band": f"{lo:g} .. {hi:g} Hz", "excitation_rms": each(rms_, lambda v: f"{v:.6g}"),

@@ -100,6 +100,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.amplitude is not None and not (math.isfinite(args.amplitude) and args.amplitude > 0):
         raise InputError("--amplitude", str(args.amplitude), "must be finite and > 0")
     check_seed("--seed", args.seed)
+    if Path(args.out).suffix.lower() != ".csv":  # --out ../README.md replaced the README with the plan
+        raise InputError("--out", _shown(args.out), "the plan is CSV: give a path ending in .csv")
     _not_the_input("--out", args.out, path)
     _check_outputs(args, {"--out": [Path(args.out)]})
     t, sp, u, keys = experiment.plan(s, args.duration, args.amplitude, args.seed)
