@@ -81,10 +81,12 @@ def test_a_diverged_run_shows_no_pass(tmp_path):
     (["--trace=a.csv", "--trace", "b.csv"], "--trace: given 2 times"),
     (["--rrd", "x.rrd"], "--rrd: x.rrd: given with --no-rrd"),
     (["--spawn", "--connect", "rerun+http://127.0.0.1:9/proxy"], "--connect: rerun+http://127.0.0.1:9/proxy: given with --spawn"),
+    (["--set", "controller.kp=10", "--set", "controller.kp = 20"], "--set: controller.kp: set 2 times"),  # the last won, silently
+    (["--set", "controller.params.g=1", "--set", "controller.params.g=2"], "--set: controller.params.g: set 2 times"),
 ])
 def test_a_flag_of_one_value_given_twice_is_refused(tmp_path, args, needle):
     """argparse lets the last of a repeated flag win silently (found by fuzzing: --json a.json --json b.json wrote only
-    b.json); --no-rrd with --rrd recorded nothing without a word. --set, which collects, may repeat."""
+    b.json); --no-rrd with --rrd recorded nothing without a word. --set, which collects, may repeat, each key once."""
     proc = ffbench(tmp_path, "run", "notes-pd-order1", "--no-rrd", *args)
     assert proc.returncode == 2 and needle in one_line(proc), proc.stderr
     assert not list(tmp_path.iterdir()), "nothing written"

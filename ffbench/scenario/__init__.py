@@ -225,8 +225,12 @@ def apply_overrides(raw: dict[str, Any], overrides: Sequence[str]) -> dict[str, 
     """A copy of the raw scenario data with ``--set`` overrides applied (keys checked)."""
     data = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
     known = list(schema_keys()) + list(TOP_LEVEL)
+    seen: set[str] = set()
     for text in overrides:
         key, value = parse_override(text)
+        if key in seen:  # the last one won, silently (as a flag given twice did)
+            raise InputError("--set", key, "set 2 times: one value is used, give it once")
+        seen.add(key)
         if key in TOP_LEVEL:
             data[key] = value
             continue
