@@ -20,6 +20,7 @@ from __future__ import annotations
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Iterable, Mapping
 from typing import Any, Sequence
 
 import numpy as np
@@ -224,9 +225,13 @@ def sweep(s: Scenario, grid: Sequence[str] = (), vary: Sequence[str] = (), sampl
     _whole("sweep", "workers", workers, 1, optional=True)
     if executor not in ("local", "ray"):
         raise InputError("ffbench.sweep", "executor", f"'local' or 'ray', got {executor!r:.40}")
-    for name, value in (("grid", grid), ("vary", vary)):
-        if isinstance(value, str) or not all(isinstance(v, str) for v in value):
-            raise TypeError(f"{name} is a list of 'KEY=...' strings, e.g. ['controller.kp=20,40'], got {value!r:.80}")
+    lists = {}
+    for name, value, example in (("grid", grid, "['controller.kp=20,40']"), ("vary", vary, "['plant.mass=5%']")):
+        # a number is not iterable, and a dict iterates over its keys alone (vary={'plant.mass': '5%'} was read as 'plant.mass')
+        lists[name] = list(value) if isinstance(value, Iterable) and not isinstance(value, (str, bytes, Mapping)) else None
+        if lists[name] is None or not all(isinstance(v, str) for v in lists[name]):
+            raise TypeError(f"{name} is a list of 'KEY=...' strings, e.g. {example}, got {value!r:.80}")
+    grid, vary = lists["grid"], lists["vary"]
     p = sweep_mod.plan(s, grid, vary, samples, seed)
     if not p.grid and not p.vary:
         raise InputError(s.source, "sweep", "nothing to sweep: give grid or vary (or a [sweep] section)")

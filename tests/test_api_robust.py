@@ -26,6 +26,9 @@ def s():
     (lambda s: ffbench.learn(s, trials=2, gain="1"), "ffbench.learn: gain must be a number (float), got str '1'"),
     (lambda s: ffbench.sweep(s, vary=["plant.mass=5%"], samples="10"), "ffbench.sweep: samples must be a whole number (int), got str '10'"),
     (lambda s: ffbench.sweep(s, vary=["plant.mass=5%"], samples=2, workers="2"), "ffbench.sweep: workers must be a whole number (int)"),
+    (lambda s: ffbench.sweep(s, vary=3), "vary is a list of 'KEY=...' strings, e.g. ['plant.mass=5%'], got 3"),  # was 'int' object is not iterable
+    (lambda s: ffbench.sweep(s, vary={"plant.mass": "5%"}), "vary is a list of 'KEY=...' strings"),  # was read as its key alone, '--vary: plant.mass'
+    (lambda s: ffbench.sweep(s, grid=None), "grid is a list of 'KEY=...' strings"),
     (lambda s: ffbench.shaper_selection(s, threshold="0.1"), "ffbench.shaper_selection: threshold must be a number (float), got str '0.1'"),
     (lambda s: ffbench.plot([]), "ffbench.plot expects a Result (ffbench.run(scenario) makes one) or a list of them, got an empty list"),
     (lambda s: ffbench.plot("notes-pd-order1"), "ffbench.plot expects a Result (ffbench.run(scenario) makes one) or a list of them, got str"),
