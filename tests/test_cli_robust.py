@@ -247,6 +247,8 @@ def flags_folder(tmp_path_factory):
     (["experiment", "m.toml", "--out", "e.csv", "--amplitude", "1e11"], "--amplitude", "1e+11: too large: the excitation's peak force"),  # past MuJoCo's 1e10
     (["experiment", "m.toml", "--out", "README.md"], "--out", "README.md: the plan is CSV: give a path ending in .csv"),  # it replaced the file
     (["fit", "log.csv", "--no-rrd", "--window", "1e308"], "--window", "1e+308: must be > 0 s and at most the log's length, 2 s"),
+    (["fit", "log.csv", "--no-rrd", "--window", "1e-9"], "--window", "1e-09: must be at least 20 ticks (0.02 s at 1000 Hz)"),  # raised to 20 silently
+    (["fit", "log.csv", "--no-rrd", "--max-delay", "100000"], "log.csv", "t: too short: 2000 ticks (2 s); the fit needs at least 8 windows"),
     (["learn", "m.toml", "--no-rrd", "--trials", "2", "--model-error", "1e308"], "--model-error", "1e+308: must be a relative error in (-1, 100]"),
     (["learn", "m.toml", "--no-rrd", "--trials", "2", "--weight", "1e308"], "--weight", "1e+308: must be in 1e-16 .. 1000"),
     (["learn", "m.toml", "--no-rrd", "--trials", "2", "--weight", "1e-300"], "--weight", "1e-300: must be in 1e-16 .. 1000"),

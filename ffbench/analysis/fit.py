@@ -87,6 +87,10 @@ class Fit:
                 "rms_residual": self.rms, "windows": self.windows, "seconds": self.seconds}
 
 
+#: The shortest window [ticks] (--window): each window's initial state is fitted on it.
+MIN_WINDOW_TICKS = 20
+
+
 def _windows(log: Log, k0: int, k1: int, w: int) -> np.ndarray:
     """Start ticks of the windows of w ticks inside [k0, k1)."""
     return np.arange(k0, k1 - w + 1, w)
@@ -348,7 +352,10 @@ def _fit(log: Log, plant: str, validate: Log | None, max_delay: int, window: flo
         sim = MjcfSimulator(plant, params, rate)
     if not (window > 0 and window * rate <= log.n):  # nan, inf and 1e308 too (round would overflow)
         raise InputError("--window", f"{window:g}", f"must be > 0 s and at most the log's length, {log.n / rate:g} s")
-    w = max(int(round(window * rate)), 20)
+    w = int(round(window * rate))
+    if w < MIN_WINDOW_TICKS:  # it was raised to 20 ticks silently, and the result said "windows of 1e-09 s"
+        raise InputError("--window", f"{window:g}", f"must be at least {MIN_WINDOW_TICKS} ticks ({MIN_WINDOW_TICKS / rate:g} s at {rate:g} Hz): "
+                         "a window's initial state is fitted, and shorter ones leave it nothing to fit against")
     two = plant in PLANTS and two_body(plant)
     measured_b = two and log.position_b is not None
     if plant in PLANTS:
@@ -359,7 +366,8 @@ def _fit(log: Log, plant: str, validate: Log | None, max_delay: int, window: flo
     need = MIN_WINDOWS * w + k0
     if len(starts) < MIN_WINDOWS or (validate is None and log.n - n_fit < w):
         raise InputError(log.path, "t", f"too short: {log.n} ticks ({log.n / rate:g} s); the fit needs at least {MIN_WINDOWS} windows of "
-                         f"{w} ticks{'' if validate is not None else ' and a quarter more for validation'} (about {need / rate / (1 if validate is not None else 1 - VALIDATION_SHARE):.3g} s)")
+                         f"{w} ticks{'' if validate is not None else ' and a quarter more for validation'} (about {need / rate / (1 if validate is not None else 1 - VALIDATION_SHARE):.3g} s)"
+                         + (f", after the {k0} ticks of --max-delay" if k0 > 11 and k0 * 2 > MIN_WINDOWS * w else ""))
     candidates = list(range(0, max_delay + 1)) if delays is None else list(delays)
     # The search: the regression ranks every candidate (cheap); the output-error fit runs at the best and its
     # neighbours on a subset of the windows, and its cost decides; the final fit uses every window (at most MAX_WINDOWS).
