@@ -81,10 +81,12 @@ def test_a_diverged_run_shows_no_pass(tmp_path):
     (["--trace=a.csv", "--trace", "b.csv"], "--trace: given 2 times"),
     (["--rrd", "x.rrd"], "--rrd: x.rrd: given with --no-rrd"),
     (["--spawn", "--connect", "rerun+http://127.0.0.1:9/proxy"], "--connect: rerun+http://127.0.0.1:9/proxy: given with --spawn"),
+    (["--set", "controller.kp=10", "--set", "controller.kp = 20"], "--set: controller.kp: set 2 times"),  # the last won, silently
+    (["--set", "controller.params.g=1", "--set", "controller.params.g=2"], "--set: controller.params.g: set 2 times"),
 ])
 def test_a_flag_of_one_value_given_twice_is_refused(tmp_path, args, needle):
     """argparse lets the last of a repeated flag win silently (found by fuzzing: --json a.json --json b.json wrote only
-    b.json); --no-rrd with --rrd recorded nothing without a word. --set, which collects, may repeat."""
+    b.json); --no-rrd with --rrd recorded nothing without a word. --set, which collects, may repeat, each key once."""
     proc = ffbench(tmp_path, "run", "notes-pd-order1", "--no-rrd", *args)
     assert proc.returncode == 2 and needle in one_line(proc), proc.stderr
     assert not list(tmp_path.iterdir()), "nothing written"
@@ -241,7 +243,12 @@ def flags_folder(tmp_path_factory):
     (["experiment", "m.toml", "--out", "e.csv", "--seed", "-1"], "--seed", "-1: must be a whole number >= 0"),
     (["experiment", "m.toml", "--out", "e.csv", "--amplitude", "1e308"], "--amplitude", "1e+308: too large: the excitation's forces are not finite"),
     (["experiment", "m.toml", "--out", "e.csv", "--amplitude", "inf"], "--amplitude", "inf: must be finite and > 0"),
+    (["experiment", "m.toml", "--out", "e.csv", "--duration", "1e-9"], "--duration", "1e-09: must be at least 2 s: one period of the multisine"),  # a one-row plan
+    (["experiment", "m.toml", "--out", "e.csv", "--amplitude", "1e11"], "--amplitude", "1e+11: too large: the excitation's peak force"),  # past MuJoCo's 1e10
+    (["experiment", "m.toml", "--out", "README.md"], "--out", "README.md: the plan is CSV: give a path ending in .csv"),  # it replaced the file
     (["fit", "log.csv", "--no-rrd", "--window", "1e308"], "--window", "1e+308: must be > 0 s and at most the log's length, 2 s"),
+    (["fit", "log.csv", "--no-rrd", "--window", "1e-9"], "--window", "1e-09: must be at least 20 ticks (0.02 s at 1000 Hz)"),  # raised to 20 silently
+    (["fit", "log.csv", "--no-rrd", "--max-delay", "100000"], "log.csv", "t: too short: 2000 ticks (2 s); the fit needs at least 8 windows"),
     (["learn", "m.toml", "--no-rrd", "--trials", "2", "--model-error", "1e308"], "--model-error", "1e+308: must be a relative error in (-1, 100]"),
     (["learn", "m.toml", "--no-rrd", "--trials", "2", "--weight", "1e308"], "--weight", "1e+308: must be in 1e-16 .. 1000"),
     (["learn", "m.toml", "--no-rrd", "--trials", "2", "--weight", "1e-300"], "--weight", "1e-300: must be in 1e-16 .. 1000"),

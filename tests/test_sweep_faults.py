@@ -120,7 +120,7 @@ def test_resume_with_another_plan_is_refused_and_leaves_the_directory_as_it_was(
         "seed 0 in plan.json, 1 now": replaced("--seed", "1"),
         "samples 4 in plan.json, 5 now": replaced("--samples", "5"),
         "scenario controller.kp 40.0 in plan.json, 50.0 now": [*args, "--set", "controller.kp=50"],
-        "scenario duration 2.0 in plan.json, 3.0 now": [*args, "--set", "duration=3"],
+        "scenario duration 2.0 in plan.json, 3.0 now": ["duration=3" if a == "duration=2" else a for a in args],
         # the same key's --vary in place of the plan's (given twice, a key is refused)
         "vary plant.mass uniform +-5 % in plan.json, normal std 5 % now": ["plant.mass=normal:5%" if a == "plant.mass=5%" else a for a in args],
         "grid controller.kv (none) in plan.json, [2.0, 4.0] now": [*args, "--grid", "controller.kv=2,4"],

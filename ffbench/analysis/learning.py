@@ -99,6 +99,9 @@ from .learning_design import (  # noqa: F401 (the design's public names, re-expo
 
 METHODS = ("norm-optimal", "inverse", "lq")
 STATES = ("converged", "stalled", "stopped", "diverged")
+#: The slowest Q filter, over the control rate: its second-order poles sit (2 pi fc / rate)^2 ~ 4e-9 from 1, which
+#: double precision still resolves (at 1e-7 of the rate scipy's filter design fails, at 1e-9 its output is wrong).
+MIN_CUTOFF = 1e-5
 #: A model-based learner whose trial is worse than the best goes back to the best with a quarter of the step, at most this often in a row.
 BACKOFFS = 3
 #: Diverged: the error norm over this multiple of the first trial's.
@@ -231,8 +234,8 @@ def check_settings(s: Scenario, trials: int, gain: float, lead: int | None, cuto
         raise InputError("--trials", str(trials), "must be at least 1")
     if not (isinstance(gain, (int, float)) and math.isfinite(gain) and gain > 0):
         raise InputError("--gain", str(gain), "must be a finite number > 0 (the learning gain alpha)")
-    if lead is not None and lead < 0:
-        raise InputError("--lead", str(lead), "must be >= 0 samples")
+    if lead is not None and not 0 <= lead < s.n_ticks:
+        raise InputError("--lead", str(lead), f"must be >= 0 samples and below the trial's {s.n_ticks} ticks" if lead >= 0 else "must be >= 0 samples")
     if method not in METHODS:
         raise InputError("--method", str(method), f"must be one of {', '.join(METHODS)}")
     lo, hi = WEIGHT_RANGE
@@ -242,6 +245,10 @@ def check_settings(s: Scenario, trials: int, gain: float, lead: int | None, cuto
     nyquist = s.controller.rate / 2
     if cutoff is not None and not (math.isfinite(cutoff) and 0 < cutoff < nyquist):
         raise InputError("--cutoff", str(cutoff), f"must be > 0 Hz and below the Nyquist frequency, {nyquist:g} Hz (half the control rate)")
+    slowest = MIN_CUTOFF * s.controller.rate
+    if cutoff is not None and cutoff < slowest:  # 1e-300 Hz: scipy's filtfilt raised LinAlgError (a traceback)
+        raise InputError("--cutoff", str(cutoff), f"must be at least {slowest:g} Hz ({MIN_CUTOFF:g} of the control rate): a slower Q filter's "
+                                                  "poles are lost in rounding ((2 pi fc / rate)^2 against 1)")
     values = model_error.values() if isinstance(model_error, Mapping) else [model_error]
     for v in values:
         if isinstance(v, bool) or not (isinstance(v, (int, float)) and -1 < v <= MAX_MODEL_ERROR):  # the cap of feedforward.model_error
@@ -252,9 +259,16 @@ def check_settings(s: Scenario, trials: int, gain: float, lead: int | None, cuto
 # -- the lifted model ----------------------------------------------------------------------
 
 
-def fit_basis(s: Scenario, t: np.ndarray, force: np.ndarray, two_mass: bool) -> tuple[dict[str, float], float, float]:
+#: Columns of the basis (each scaled to norm 1) whose smallest singular value is below this are collinear over the move:
+#: the move does not tell their gains apart (an acceleration that only rises, with one sign of velocity: kfa ~ kfc).
+COLLINEAR = 1e-6
+
+
+def fit_basis(s: Scenario, t: np.ndarray, force: np.ndarray, two_mass: bool) -> tuple[dict[str, float], float, float, list[str]]:
     """Least-squares gains of a feedforward force on the setpoint's derivatives (samples in motion): the gains, the
-    rms residual [N] and that residual over the force's rms in motion (the share of the force the basis leaves).
+    rms residual [N], that residual over the force's rms in motion (the share of the force the basis leaves), and
+    the gains the move does not tell apart (their columns collinear; an all-zero column, such as snap on an
+    acceleration-limited move, is left at 0 and not counted).
 
     The force computed at tick k acts after the input delay, over the period
     that follows: the derivatives are taken at t + (delay ticks + 1/2) / rate.
@@ -267,7 +281,14 @@ def fit_basis(s: Scenario, t: np.ndarray, force: np.ndarray, two_mass: bool) -> 
     theta, *_ = np.linalg.lstsq(A, force[moving], rcond=None)
     resid = force[moving] - A @ theta
     rms, scale = (float(np.sqrt(np.mean(x**2))) if len(x) else 0.0 for x in (resid, force[moving]))
-    return dict(zip(names, map(float, theta))), rms, rms / scale if scale else 0.0
+    norms = np.linalg.norm(A, axis=0)
+    used = np.flatnonzero(norms > 0)
+    tied: list[str] = []
+    if len(used) > 1 and len(A) >= len(used):
+        _, sv, vt = np.linalg.svd(A[:, used] / norms[used], full_matrices=False)
+        if sv[-1] < COLLINEAR * sv[0]:
+            tied = [names[used[i]] for i in np.flatnonzero(np.abs(vt[-1]) > 0.1)]
+    return dict(zip(names, map(float, theta))), rms, rms / scale if scale else 0.0, tied
 
 
 def inverse_force(s: Scenario, plant: Plant, t: np.ndarray) -> np.ndarray | None:
@@ -453,6 +474,11 @@ def learn(
                 state, reason = verdict
                 break
         if j == trials - 1:
+            if worse:  # it ran out while backing off from this trial: not "still improving"
+                reason = (f"trial {j}'s run diverged and" if not math.isfinite(out[-1].rms_error) else f"trial {j} made the error worse than trial {best}, and")
+                reason += f" the {trials} trials ran out"
+                if not math.isfinite(out[-1].rms_error):
+                    state = "diverged"
             break
         if j == 0 and not design.contraction["guaranteed"] and design.settings["method"] in ("norm-optimal", "inverse") and plant.lumped:
             # The model is not good enough to promise contraction: re-identify it from the trial just run, design on that.
@@ -498,8 +524,12 @@ def learn(
                     f"under {FIT_IMPROVEMENT:g}x): nothing to carry over to other moves")
     else:
         unfitted = ""
-    gains, fit_rms, share = fit_basis(s, b.t, b.feedforward, plant.two_mass) if not unfitted else ({}, math.nan, math.nan)
-    if gains and not share <= BASIS_SHARE:  # the learned force is not one the gains can carry to other moves
+    gains, fit_rms, share, tied = fit_basis(s, b.t, b.feedforward, plant.two_mass) if not unfitted else ({}, math.nan, math.nan, [])
+    if tied:  # a move that only accelerates (cut by the duration): kfa and kfc fitted as any of a line of pairs
+        unfitted = (f"the move does not tell {', '.join(tied)} apart (their columns are collinear over the motion, e.g. a move that only accelerates): "
+                    "any of many gains fit this force; learn on a move that accelerates, cruises and decelerates")
+        gains = {}
+    elif gains and not share <= BASIS_SHARE:  # the learned force is not one the gains can carry to other moves
         unfitted = (f"the basis leaves {share:.0%} of the learned force's rms unexplained (rms residual {fit_rms:.3g} {'N m' if plant.units[0] == 'rad' else 'N'}, over {BASIS_SHARE:.0%}): "
                     "gains fitted to it would not give that force on this move, let alone on others")
         gains = {}

@@ -355,21 +355,18 @@ def validate(samples: Sequence[Sample]) -> None:
 
 def _bind(target: Any, key: str, value: str, params: dict, label: str) -> None:
     """A sample's params (a grid over controller.params.NAME, say) checked against the signature that takes them, before
-    any runs: a law's class (its constructor), a feedforward function (after its setpoint and plant arguments)."""
-    import inspect
+    any runs, as its run will (`usercode.refused`): a law's class (its constructor), a feedforward function (after its
+    setpoint and plant arguments)."""
+    from ..sim.usercode import refused
 
-    if key == "controller.law" and not isinstance(target, type):
+    law = key == "controller.law"
+    if law and not isinstance(target, type):
         if params:  # as the run would refuse it (`ffbench.sim.runner`)
             raise InputError(label, "controller.params", f"{value} is not a class: it takes no parameters")
         return
-    try:
-        signature = inspect.signature(target)
-    except (TypeError, ValueError):  # no signature to read (a builtin): the run says what it takes
-        return
-    try:
-        signature.bind(**params) if key == "controller.law" else signature.bind(None, None, **params)
-    except TypeError as exc:
-        raise InputError(label, key.split(".")[0] + ".params", f"{value} does not take these parameters: {exc}") from None
+    why = refused(target, params) if law else refused(target, params, None, None)
+    if why is not None:
+        raise InputError(label, key.split(".")[0] + ".params", f"{value} does not take these parameters: {why}")
 
 
 def run_sample(sample: Sample) -> dict[str, Any]:
