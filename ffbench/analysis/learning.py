@@ -526,8 +526,9 @@ def learn(
         unfitted = ""
     gains, fit_rms, share, tied = fit_basis(s, b.t, b.feedforward, plant.two_mass) if not unfitted else ({}, math.nan, math.nan, [])
     if tied:  # a move that only accelerates (cut by the duration): kfa and kfc fitted as any of a line of pairs
-        unfitted = (f"the move does not tell {', '.join(tied)} apart (their columns are collinear over the motion, e.g. a move that only accelerates): "
-                    "any of many gains fit this force; learn on a move that accelerates, cruises and decelerates")
+        unfitted = (f"the move does not tell {', '.join(tied)} apart (their columns are collinear over the motion: a move that only "
+                    "accelerates, or a cosine path, whose snap is its acceleration times -w^2): any of many gains fit this force; "
+                    "learn on a move that accelerates, cruises and decelerates")
         gains = {}
     elif gains and not share <= BASIS_SHARE:  # the learned force is not one the gains can carry to other moves
         unfitted = (f"the basis leaves {share:.0%} of the learned force's rms unexplained (rms residual {fit_rms:.3g} {'N m' if plant.units[0] == 'rad' else 'N'}, over {BASIS_SHARE:.0%}): "
