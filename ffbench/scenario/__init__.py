@@ -221,6 +221,13 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key, doc["v"]
 
 
+def user_param(key: str) -> bool:
+    """Whether `key` is one keyword argument of the user's law or feedforward function: controller.params.NAME,
+    feedforward.params.NAME (its [controller.params] table's NAME)."""
+    section, _, name = key.partition(".")
+    return section in ("controller", "feedforward") and name.startswith("params.") and len(name) > len("params.")
+
+
 def apply_overrides(raw: dict[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
     """A copy of the raw scenario data with ``--set`` overrides applied (keys checked)."""
     data = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
@@ -238,8 +245,7 @@ def apply_overrides(raw: dict[str, Any], overrides: Sequence[str]) -> dict[str, 
         if section == "expect" and name:
             if not (is_metric(name) or is_sweep_metric(name)):
                 raise InputError("--set", key, "unknown metric" + _suggest(name, METRIC_NAMES + SWEEP_METRIC_NAMES))
-        elif section in ("controller", "feedforward") and name.startswith("params.") and len(name) > len("params."):
-            # one keyword argument of the user's law or feedforward function (its [controller.params] table)
+        elif user_param(key):  # one keyword argument of the user's law or feedforward function (its [controller.params] table)
             sub = data.setdefault(section, {})
             if not isinstance(sub, dict):
                 raise InputError("--set", key, f"[{section}] is not a table in the scenario")

@@ -17,7 +17,7 @@ from ..errors import InputError
 from ..results import metrics as metrics_mod
 from ..plant import robot
 from ..results.metrics import METRIC_NAMES
-from ..scenario import MODEL_PARAMETERS, Scenario, _coerce, parse_override, schema_keys
+from ..scenario import MODEL_PARAMETERS, Scenario, _coerce, parse_override, schema_keys, user_param
 
 
 PERCENTILES = {"p50": 50.0, "p95": 95.0, "p99": 99.0, "pmax": 100.0}
@@ -121,13 +121,6 @@ def grid_values(key: str, values: Sequence[Any], source: str) -> list[Any]:
         return list(values)
     f = schema_keys()[key]
     return [_coerce(source, key, v, f) for v in values]
-
-
-def user_param(key: str) -> bool:
-    """Whether `key` is one keyword argument of the user's law or feedforward function: controller.params.NAME,
-    feedforward.params.NAME (its [controller.params] table's NAME)."""
-    section, _, name = key.partition(".")
-    return section in ("controller", "feedforward") and name.startswith("params.") and len(name) > len("params.")
 
 
 def _check_key(key: str, source: str) -> None:
